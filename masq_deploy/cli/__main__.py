@@ -1,0 +1,7 @@
+"""``python -m masq_deploy.cli``."""
+
+import sys
+
+from masq_deploy.cli import main
+
+sys.exit(main())

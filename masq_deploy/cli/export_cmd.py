@@ -1,0 +1,1 @@
+"""``masq-deploy export`` and ``masq-deploy inspect``."""

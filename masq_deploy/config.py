@@ -1,0 +1,171 @@
+"""Robot configuration (firmware_configs/<robot>.toml): typed, validated, units in comments.
+
+Every array over joints is in SDK (motor) order. Loading fails with one line that names the file, the
+key and what was expected.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+from masq_deploy.config_schema import check, from_dict, read_toml, to_dict
+from masq_deploy.errors import ConfigError
+
+NUM_JOINTS = 12
+_J = {"length": NUM_JOINTS}
+
+#: Where firmware configs live: $MASQ_DEPLOY_CONFIG_DIR, else the repository's firmware_configs/.
+CONFIG_DIR = Path(os.environ.get("MASQ_DEPLOY_CONFIG_DIR", Path(__file__).resolve().parent.parent / "firmware_configs"))
+
+
+@dataclasses.dataclass(kw_only=True, frozen=True)
+class RobotSection:
+    """Identity and joint naming of the robot."""
+
+    #: Robot name, as passed to ``--robot``.
+    name: str
+    #: Joint names in SDK (motor) order.
+    joint_names: list[str] = dataclasses.field(metadata=_J)
+    #: Leg names in SDK order; foot_force[i] on the wire belongs to legs[i].
+    legs: list[str] = dataclasses.field(metadata={"length": 4})
+    #: Motor slots on the wire; the first len(joint_names) are used.
+    num_motor_slots: int = dataclasses.field(default=20, metadata={"min": NUM_JOINTS})
+
+    def __post_init__(self) -> None:
+        check(len(set(self.joint_names)) == NUM_JOINTS, "joint_names", "12 distinct names")
+        check(len(set(self.legs)) == 4, "legs", "4 distinct leg names")
+        for i, name in enumerate(self.joint_names):
+            check(name.split("_")[0] == self.legs[i // 3], f"joint_names[{i}]",
+                  f"a joint of leg {self.legs[i // 3]} (three joints per leg, legs in the order of 'legs'), got {name!r}")
+
+
+@dataclasses.dataclass(kw_only=True, frozen=True)
+class JointMapSection:
+    """The explicit map between the training code's joint order and the SDK's."""
+
+    #: Joint names in the order most training code uses (FL, FR, RL, RR).
+    policy_joint_names: list[str] = dataclasses.field(metadata=_J)
+    #: policy index i -> SDK index (a permutation of 0..11).
+    policy_to_sdk: list[int] = dataclasses.field(metadata={**_J, "min": 0, "max": NUM_JOINTS - 1})
+
+    def __post_init__(self) -> None:
+        check(sorted(self.policy_to_sdk) == list(range(NUM_JOINTS)), "policy_to_sdk",
+              f"a permutation of 0..11, got {self.policy_to_sdk}")
+
+
+@dataclasses.dataclass(kw_only=True, frozen=True)
+class JointsSection:
+    """Poses and limits, SDK order."""
+
+    #: Default standing pose (rad).
+    default_pos: list[float] = dataclasses.field(metadata=_J)
+    #: Lying pose after power-up (rad).
+    lying_pos: list[float] = dataclasses.field(metadata=_J)
+    #: Lower position limits (rad).
+    pos_min: list[float] = dataclasses.field(metadata=_J)
+    #: Upper position limits (rad).
+    pos_max: list[float] = dataclasses.field(metadata=_J)
+    #: Velocity limits (rad/s).
+    vel_max: list[float] = dataclasses.field(metadata={**_J, "min": 0.0})
+    #: Torque limits (N m).
+    tau_max: list[float] = dataclasses.field(metadata={**_J, "min": 0.0})
+
+    def __post_init__(self) -> None:
+        for i, (lo, hi) in enumerate(zip(self.pos_min, self.pos_max)):
+            check(lo < hi, f"pos_min[{i}]", f"pos_min < pos_max, got min {lo} >= max {hi}")
+        for key in ("default_pos", "lying_pos"):
+            for i, q in enumerate(getattr(self, key)):
+                check(self.pos_min[i] <= q <= self.pos_max[i], f"{key}[{i}]",
+                      f"a value inside [{self.pos_min[i]}, {self.pos_max[i]}], got {q}")
+
+
+@dataclasses.dataclass(kw_only=True, frozen=True)
+class GainsSection:
+    """PD gains (N m/rad, N m s/rad)."""
+
+    kp: float = dataclasses.field(metadata={"min": 0.0})
+    kd: float = dataclasses.field(metadata={"min": 0.0})
+    stand_kp: float = dataclasses.field(metadata={"min": 0.0})
+    stand_kd: float = dataclasses.field(metadata={"min": 0.0})
+    damping_kd: float = dataclasses.field(metadata={"min": 0.0})
+    passive_kd: float = dataclasses.field(metadata={"min": 0.0})
+
+
+@dataclasses.dataclass(kw_only=True, frozen=True)
+class RatesSection:
+    """Loop rates (Hz)."""
+
+    command_hz: int = dataclasses.field(metadata={"min": 1, "max": 2000})
+    policy_hz: int = dataclasses.field(metadata={"min": 1, "max": 1000})
+
+    def __post_init__(self) -> None:
+        check(self.command_hz % self.policy_hz == 0, "policy_hz",
+              f"a divisor of command_hz ({self.command_hz}), got {self.policy_hz}")
+
+    @property
+    def decimation(self) -> int:
+        """Command ticks per policy step."""
+        return self.command_hz // self.policy_hz
+
+
+@dataclasses.dataclass(kw_only=True, frozen=True)
+class DdsSection:
+    """DDS link to the robot."""
+
+    domain: int = dataclasses.field(metadata={"min": 0, "max": 232})
+    interface: str
+    lowcmd_topic: str
+    lowstate_topic: str
+    sportstate_topic: str
+    wireless_topic: str
+    motion_switcher_service: str
+    state_timeout_s: float = dataclasses.field(metadata={"min": 0.0})
+    rpc_timeout_s: float = dataclasses.field(metadata={"min": 0.0})
+
+
+@dataclasses.dataclass(kw_only=True, frozen=True)
+class RobotConfig:
+    """A whole firmware config file."""
+
+    robot: RobotSection
+    joint_map: JointMapSection
+    joints: JointsSection
+    gains: GainsSection
+    rates: RatesSection
+    dds: DdsSection
+
+    def __post_init__(self) -> None:
+        names = self.robot.joint_names
+        check(sorted(self.joint_map.policy_joint_names) == sorted(names), "joint_map.policy_joint_names",
+              "the same 12 names as robot.joint_names")
+        derived = [names.index(n) for n in self.joint_map.policy_joint_names]
+        check(derived == list(self.joint_map.policy_to_sdk), "joint_map.policy_to_sdk",
+              f"{derived} (the SDK index of each name in joint_map.policy_joint_names), got {self.joint_map.policy_to_sdk}")
+
+    def to_dict(self) -> dict:
+        """Plain values, as they would be written back to TOML."""
+        return to_dict(self)
+
+
+def available_robots() -> list[str]:
+    """Names of the robots that have a config file in :data:`CONFIG_DIR`."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+
+
+def load_robot_config(robot_or_path: str | Path) -> RobotConfig:
+    """Load and validate a robot config.
+
+    Args:
+        robot_or_path: A robot name (looked up in :data:`CONFIG_DIR`) or a path to a TOML file.
+
+    Returns:
+        The validated config.
+    """
+    path = Path(robot_or_path)
+    if path.suffix != ".toml":
+        path = CONFIG_DIR / f"{robot_or_path}.toml"
+        if not path.exists():
+            raise ConfigError(f"--robot {robot_or_path}: no config {path}; known robots: {', '.join(available_robots())}")
+    return from_dict(RobotConfig, read_toml(path), str(path))

@@ -1,0 +1,190 @@
+"""A small typed loader: TOML tables -> keyword-only dataclasses, with errors that name file and key.
+
+Each dataclass field may carry metadata:
+
+- ``length``: the exact length a list must have (an int, or the name of another field whose length it must match).
+- ``choices``: the allowed values of a string.
+- ``min`` / ``max``: bounds for a number (or for every element of a list of numbers).
+
+Unknown keys, missing keys, wrong types and wrong lengths all raise :class:`ConfigError` with one line:
+``<file>: <dotted.key>: expected <what>, got <what>``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar, get_args, get_origin, get_type_hints
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on 3.10 only
+    import tomli as tomllib
+
+from masq_deploy.errors import ConfigError
+
+T = TypeVar("T")
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Read a TOML file, turning every failure into a one-line :class:`ConfigError`.
+
+    Args:
+        path: The file to read.
+
+    Returns:
+        The parsed document.
+    """
+    path = Path(path)
+    try:
+        text = path.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        return tomllib.loads(text.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: expected a UTF-8 TOML text file, got binary data") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, list):
+        return f"a list of length {len(value)}"
+    if isinstance(value, dict):
+        return "a table"
+    return f"{type(value).__name__} {value!r}"
+
+
+class _Ctx:
+    """Where a value came from, for error messages."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, key: str, expected: str, got: Any = dataclasses.MISSING) -> typing.NoReturn:
+        suffix = "" if got is dataclasses.MISSING else f", got {_describe(got)}"
+        raise ConfigError(f"{self.source}: {key}: expected {expected}{suffix}")
+
+
+def _convert(ctx: _Ctx, key: str, tp: Any, value: Any, meta: typing.Mapping[str, Any]) -> Any:
+    origin = get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in get_args(tp) if a is not type(None)]
+        if value is None and len(args) < len(get_args(tp)):
+            return None
+        errors = []
+        for arg in args:
+            try:
+                return _convert(ctx, key, arg, value, meta)
+            except ConfigError as exc:
+                errors.append(exc)
+        raise errors[0]
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            ctx.fail(key, "a table", value)
+        return _build(ctx, tp, value, prefix=key + ".")
+    if origin in (list, tuple):
+        (item_tp, *_rest) = get_args(tp) or (Any,)
+        if not isinstance(value, list):
+            ctx.fail(key, "a list", value)
+        length = meta.get("length")
+        if isinstance(length, int) and len(value) != length:
+            ctx.fail(key, f"a list of {length} values", value)
+        items = [_convert(ctx, f"{key}[{i}]", item_tp, v, {k: m for k, m in meta.items() if k != "length"})
+                 for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if origin is dict:
+        key_tp, val_tp = get_args(tp)
+        if not isinstance(value, dict):
+            ctx.fail(key, "a table", value)
+        return {k: _convert(ctx, f"{key}.{k}", val_tp, v, meta) for k, v in value.items()}
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            ctx.fail(key, "a number", value)
+        value = float(value)
+    elif tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            ctx.fail(key, "an integer", value)
+    elif tp is bool:
+        if not isinstance(value, bool):
+            ctx.fail(key, "true or false", value)
+    elif tp is str:
+        if not isinstance(value, str):
+            ctx.fail(key, "a string", value)
+        choices = meta.get("choices")
+        if choices is not None and value not in choices:
+            ctx.fail(key, "one of " + ", ".join(map(repr, choices)), value)
+    elif tp is Any:
+        return value
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        lo, hi = meta.get("min"), meta.get("max")
+        if lo is not None and value < lo:
+            ctx.fail(key, f"a value >= {lo}", value)
+        if hi is not None and value > hi:
+            ctx.fail(key, f"a value <= {hi}", value)
+    return value
+
+
+def _build(ctx: _Ctx, cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        ctx.fail(prefix + unknown[0], "one of the known keys (" + ", ".join(sorted(fields)) + ")")
+    kwargs: dict[str, Any] = {}
+    for name, field in fields.items():
+        key = prefix + name
+        if name not in data:
+            if field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING:
+                ctx.fail(key, "this key (it is required)")
+            continue
+        kwargs[name] = _convert(ctx, key, hints[name], data[name], field.metadata)
+    for name, field in fields.items():
+        ref = field.metadata.get("length")
+        if isinstance(ref, str) and name in kwargs:
+            other = kwargs.get(ref, getattr(cls, ref, None))
+            if other is not None and len(kwargs[name]) != len(other):
+                ctx.fail(prefix + name, f"a list of {len(other)} values (one per entry of {prefix}{ref})",
+                         kwargs[name])
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:
+        # __post_init__ checks raise ConfigError("key: message"); prepend the source and prefix.
+        raise ConfigError(f"{ctx.source}: {prefix}{exc}") from None
+
+
+def from_dict(cls: type[T], data: dict[str, Any], source: str) -> T:
+    """Build ``cls`` from a parsed TOML document, validating every key.
+
+    Args:
+        cls: A dataclass type.
+        data: The parsed document.
+        source: What to name in error messages (normally the file path).
+
+    Returns:
+        An instance of ``cls``.
+    """
+    return _build(_Ctx(source), cls, data)
+
+
+def to_dict(obj: Any) -> Any:
+    """Turn a (nested) config dataclass back into plain TOML/JSON-compatible values."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: to_dict(v) for k, v in obj.items()}
+    return obj
+
+
+def check(condition: bool, key: str, expected: str) -> None:
+    """Raise a :class:`ConfigError` for ``key`` unless ``condition`` holds (for ``__post_init__``)."""
+    if not condition:
+        raise ConfigError(f"{key}: expected {expected}")
