@@ -37,8 +37,11 @@ class RobotSection:
         check(len(set(self.joint_names)) == NUM_JOINTS, "joint_names", "12 distinct names")
         check(len(set(self.legs)) == 4, "legs", "4 distinct leg names")
         for i, name in enumerate(self.joint_names):
-            check(name.split("_")[0] == self.legs[i // 3], f"joint_names[{i}]",
-                  f"a joint of leg {self.legs[i // 3]} (three joints per leg, legs in the order of 'legs'), got {name!r}")
+            check(
+                name.split("_")[0] == self.legs[i // 3],
+                f"joint_names[{i}]",
+                f"a joint of leg {self.legs[i // 3]} (three joints per leg, legs in the order of 'legs'), got {name!r}",
+            )
 
 
 @dataclasses.dataclass(kw_only=True, frozen=True)
@@ -51,8 +54,11 @@ class JointMapSection:
     policy_to_sdk: list[int] = dataclasses.field(metadata={**_J, "min": 0, "max": NUM_JOINTS - 1})
 
     def __post_init__(self) -> None:
-        check(sorted(self.policy_to_sdk) == list(range(NUM_JOINTS)), "policy_to_sdk",
-              f"a permutation of 0..11, got {self.policy_to_sdk}")
+        check(
+            sorted(self.policy_to_sdk) == list(range(NUM_JOINTS)),
+            "policy_to_sdk",
+            f"a permutation of 0..11, got {self.policy_to_sdk}",
+        )
 
 
 @dataclasses.dataclass(kw_only=True, frozen=True)
@@ -73,12 +79,15 @@ class JointsSection:
     tau_max: list[float] = dataclasses.field(metadata={**_J, "min": 0.0})
 
     def __post_init__(self) -> None:
-        for i, (lo, hi) in enumerate(zip(self.pos_min, self.pos_max)):
+        for i, (lo, hi) in enumerate(zip(self.pos_min, self.pos_max, strict=True)):
             check(lo < hi, f"pos_min[{i}]", f"pos_min < pos_max, got min {lo} >= max {hi}")
         for key in ("default_pos", "lying_pos"):
             for i, q in enumerate(getattr(self, key)):
-                check(self.pos_min[i] <= q <= self.pos_max[i], f"{key}[{i}]",
-                      f"a value inside [{self.pos_min[i]}, {self.pos_max[i]}], got {q}")
+                check(
+                    self.pos_min[i] <= q <= self.pos_max[i],
+                    f"{key}[{i}]",
+                    f"a value inside [{self.pos_min[i]}, {self.pos_max[i]}], got {q}",
+                )
 
 
 @dataclasses.dataclass(kw_only=True, frozen=True)
@@ -101,8 +110,11 @@ class RatesSection:
     policy_hz: int = dataclasses.field(metadata={"min": 1, "max": 1000})
 
     def __post_init__(self) -> None:
-        check(self.command_hz % self.policy_hz == 0, "policy_hz",
-              f"a divisor of command_hz ({self.command_hz}), got {self.policy_hz}")
+        check(
+            self.command_hz % self.policy_hz == 0,
+            "policy_hz",
+            f"a divisor of command_hz ({self.command_hz}), got {self.policy_hz}",
+        )
 
     @property
     def decimation(self) -> int:
@@ -138,11 +150,17 @@ class RobotConfig:
 
     def __post_init__(self) -> None:
         names = self.robot.joint_names
-        check(sorted(self.joint_map.policy_joint_names) == sorted(names), "joint_map.policy_joint_names",
-              "the same 12 names as robot.joint_names")
+        check(
+            sorted(self.joint_map.policy_joint_names) == sorted(names),
+            "joint_map.policy_joint_names",
+            "the same 12 names as robot.joint_names",
+        )
         derived = [names.index(n) for n in self.joint_map.policy_joint_names]
-        check(derived == list(self.joint_map.policy_to_sdk), "joint_map.policy_to_sdk",
-              f"{derived} (the SDK index of each name in joint_map.policy_joint_names), got {self.joint_map.policy_to_sdk}")
+        check(
+            derived == list(self.joint_map.policy_to_sdk),
+            "joint_map.policy_to_sdk",
+            f"{derived} (the SDK index of each policy_joint_names entry), got {self.joint_map.policy_to_sdk}",
+        )
 
     def to_dict(self) -> dict:
         """Plain values, as they would be written back to TOML."""
@@ -167,5 +185,7 @@ def load_robot_config(robot_or_path: str | Path) -> RobotConfig:
     if path.suffix != ".toml":
         path = CONFIG_DIR / f"{robot_or_path}.toml"
         if not path.exists():
-            raise ConfigError(f"--robot {robot_or_path}: no config {path}; known robots: {', '.join(available_robots())}")
+            raise ConfigError(
+                f"--robot {robot_or_path}: no config {path}; known robots: {', '.join(available_robots())}"
+            )
     return from_dict(RobotConfig, read_toml(path), str(path))

@@ -2,7 +2,7 @@
 
 Each dataclass field may carry metadata:
 
-- ``length``: the exact length a list must have (an int, or the name of another field whose length it must match).
+- ``length``: the exact length a list must have.
 - ``choices``: the allowed values of a string.
 - ``min`` / ``max``: bounds for a number (or for every element of a list of numbers).
 
@@ -96,8 +96,10 @@ def _convert(ctx: _Ctx, key: str, tp: Any, value: Any, meta: typing.Mapping[str,
         length = meta.get("length")
         if isinstance(length, int) and len(value) != length:
             ctx.fail(key, f"a list of {length} values", value)
-        items = [_convert(ctx, f"{key}[{i}]", item_tp, v, {k: m for k, m in meta.items() if k != "length"})
-                 for i, v in enumerate(value)]
+        items = [
+            _convert(ctx, f"{key}[{i}]", item_tp, v, {k: m for k, m in meta.items() if k != "length"})
+            for i, v in enumerate(value)
+        ]
         return tuple(items) if origin is tuple else items
     if origin is dict:
         key_tp, val_tp = get_args(tp)
@@ -145,13 +147,6 @@ def _build(ctx: _Ctx, cls: type[T], data: dict[str, Any], prefix: str = "") -> T
                 ctx.fail(key, "this key (it is required)")
             continue
         kwargs[name] = _convert(ctx, key, hints[name], data[name], field.metadata)
-    for name, field in fields.items():
-        ref = field.metadata.get("length")
-        if isinstance(ref, str) and name in kwargs:
-            other = kwargs.get(ref, getattr(cls, ref, None))
-            if other is not None and len(kwargs[name]) != len(other):
-                ctx.fail(prefix + name, f"a list of {len(other)} values (one per entry of {prefix}{ref})",
-                         kwargs[name])
     try:
         return cls(**kwargs)
     except ConfigError as exc:

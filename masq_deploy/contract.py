@@ -51,16 +51,16 @@ WTW_COMMANDS = (
 #: None means the term is not available for that kind. Per-leg terms cover the agent's own leg
 #: (multi_agent) or all legs in leg order (single_agent).
 OBS_TERMS: dict[str, tuple[int | None, int | None]] = {
-    "dof_pos": (3, 12),           # q - default pose (rad)
-    "dof_vel": (3, 12),           # dq (rad/s)
-    "last_action": (3, 12),       # the action the policy produced at the previous step
+    "dof_pos": (3, 12),  # q - default pose (rad)
+    "dof_vel": (3, 12),  # dq (rad/s)
+    "last_action": (3, 12),  # the action the policy produced at the previous step
     "last_last_action": (3, 12),  # the one before it
-    "director": (1, 4),           # temporal director sin(2 pi (g + Delta_i))
+    "director": (1, 4),  # temporal director sin(2 pi (g + Delta_i))
     "projected_gravity": (3, 3),  # gravity direction in the body frame (unit vector)
-    "base_ang_vel": (3, 3),       # body angular velocity (rad/s), body frame
-    "base_lin_vel": (3, 3),       # estimated body linear velocity (m/s), body frame
+    "base_ang_vel": (3, 3),  # body angular velocity (rad/s), body frame
+    "base_lin_vel": (3, 3),  # estimated body linear velocity (m/s), body frame
     "commands": (len(WTW_COMMANDS), len(WTW_COMMANDS)),  # a prefix of the command vector, scaled
-    "agent_id": (1, None),        # the agent's id value
+    "agent_id": (1, None),  # the agent's id value
 }
 
 #: The paper's per-leg layout, 35 dims.
@@ -110,8 +110,9 @@ class PolicySection:
     description: str = ""
 
     def __post_init__(self) -> None:
-        check(sorted(self.leg_order) == sorted(LEGS), "leg_order",
-              f"a permutation of {list(LEGS)}, got {self.leg_order}")
+        check(
+            sorted(self.leg_order) == sorted(LEGS), "leg_order", f"a permutation of {list(LEGS)}, got {self.leg_order}"
+        )
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -148,12 +149,21 @@ class ActionSection:
     #: Damping (N m s/rad): one value, or [hip, thigh, calf].
     kd: float | list[float] = 0.5
     #: Default joint angles (rad) the actions are offsets from, per leg: [hip, thigh, calf].
-    default_pos: dict[str, list[float]] = dataclasses.field(default_factory=lambda: {
-        "FL": [0.1, 0.8, -1.5], "FR": [-0.1, 0.8, -1.5], "RL": [0.1, 1.0, -1.5], "RR": [-0.1, 1.0, -1.5]})
+    default_pos: dict[str, list[float]] = dataclasses.field(
+        default_factory=lambda: {
+            "FL": [0.1, 0.8, -1.5],
+            "FR": [-0.1, 0.8, -1.5],
+            "RL": [0.1, 1.0, -1.5],
+            "RR": [-0.1, 1.0, -1.5],
+        }
+    )
 
     def __post_init__(self) -> None:
-        check(sorted(self.default_pos) == sorted(LEGS), "default_pos",
-              f"one entry per leg {list(LEGS)}, got {sorted(self.default_pos)}")
+        check(
+            sorted(self.default_pos) == sorted(LEGS),
+            "default_pos",
+            f"one entry per leg {list(LEGS)}, got {sorted(self.default_pos)}",
+        )
         for leg, v in self.default_pos.items():
             check(len(v) == 3, f"default_pos.{leg}", f"3 values [hip, thigh, calf], got {len(v)}")
         for key in ("kp", "kd"):
@@ -221,18 +231,17 @@ class CommandsSection:
     """The command vector: names in observation order, defaults, observation scales and clips."""
 
     names: list[str] = dataclasses.field(default_factory=lambda: [c[0] for c in WTW_COMMANDS])
-    scales: list[float] = dataclasses.field(default_factory=lambda: [c[1] for c in WTW_COMMANDS],
-                                            metadata={"length": "names"})
-    defaults: list[float] = dataclasses.field(default_factory=lambda: [c[2] for c in WTW_COMMANDS],
-                                              metadata={"length": "names"})
-    min: list[float] = dataclasses.field(default_factory=lambda: [c[3] for c in WTW_COMMANDS],
-                                         metadata={"length": "names"})
-    max: list[float] = dataclasses.field(default_factory=lambda: [c[4] for c in WTW_COMMANDS],
-                                         metadata={"length": "names"})
+    scales: list[float] = dataclasses.field(default_factory=lambda: [c[1] for c in WTW_COMMANDS])
+    defaults: list[float] = dataclasses.field(default_factory=lambda: [c[2] for c in WTW_COMMANDS])
+    min: list[float] = dataclasses.field(default_factory=lambda: [c[3] for c in WTW_COMMANDS])
+    max: list[float] = dataclasses.field(default_factory=lambda: [c[4] for c in WTW_COMMANDS])
 
     def __post_init__(self) -> None:
         check(len(set(self.names)) == len(self.names), "names", "distinct names")
-        for i, (lo, hi, d) in enumerate(zip(self.min, self.max, self.defaults)):
+        for key in ("scales", "defaults", "min", "max"):
+            n = len(getattr(self, key))
+            check(n == len(self.names), key, f"a list of {len(self.names)} values (one per entry of names), got {n}")
+        for i, (lo, hi, d) in enumerate(zip(self.min, self.max, self.defaults, strict=True)):
             check(lo <= hi, f"min[{i}]", f"min <= max for {self.names[i]}, got {lo} > {hi}")
             check(lo <= d <= hi, f"defaults[{i}]", f"a value inside [{lo}, {hi}] for {self.names[i]}, got {d}")
 
@@ -275,7 +284,11 @@ class PolicyContract:
         for i, term in enumerate(self.observation):
             key = f"observation[{i}]"
             natural = OBS_TERMS[term.term][0 if multi else 1]
-            check(natural is not None, f"{key}.term", f"a term available to a {self.policy.kind} policy, got {term.term!r}")
+            check(
+                natural is not None,
+                f"{key}.term",
+                f"a term available to a {self.policy.kind} policy, got {term.term!r}",
+            )
             check(term.term not in seen, f"{key}.term", f"each term once, got {term.term!r} twice")
             seen.add(term.term)
             if term.term == "commands":
@@ -284,15 +297,25 @@ class PolicyContract:
                 check(term.size <= natural, f"{key}.size", f"at most {natural} commands, got {term.size}")
             else:
                 term.size = term.size or natural
-                check(term.size == natural, f"{key}.size", f"{natural} for {term.term!r} ({self.policy.kind}), got {term.size}")
+                check(
+                    term.size == natural,
+                    f"{key}.size",
+                    f"{natural} for {term.term!r} ({self.policy.kind}), got {term.size}",
+                )
             if isinstance(term.scale, list):
                 check(len(term.scale) == term.size, f"{key}.scale", f"one number or {term.size} values")
         check(self.version == CONTRACT_VERSION, "version", f"{CONTRACT_VERSION}, got {self.version}")
         if self.network is not None:
-            check(self.network.obs_dim == self.obs_dim, "network.obs_dim",
-                  f"the observation layout's size {self.obs_dim}, got {self.network.obs_dim}")
-            check(self.network.act_dim == self.act_dim, "network.act_dim",
-                  f"{self.act_dim} for a {self.policy.kind} policy, got {self.network.act_dim}")
+            check(
+                self.network.obs_dim == self.obs_dim,
+                "network.obs_dim",
+                f"the observation layout's size {self.obs_dim}, got {self.network.obs_dim}",
+            )
+            check(
+                self.network.act_dim == self.act_dim,
+                "network.act_dim",
+                f"{self.act_dim} for a {self.policy.kind} policy, got {self.network.act_dim}",
+            )
 
     # ---- derived shapes -------------------------------------------------------------------------------
     @property

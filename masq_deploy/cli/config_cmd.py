@@ -30,7 +30,6 @@ def run(args: argparse.Namespace) -> int:
         print()
     print("# policy joint -> SDK motor")
     names = cfg.robot.joint_names
-    for i, (pname, sdk) in enumerate(zip(cfg.joint_map.policy_joint_names, cfg.joint_map.policy_to_sdk)):
+    for i, (pname, sdk) in enumerate(zip(cfg.joint_map.policy_joint_names, cfg.joint_map.policy_to_sdk, strict=True)):
         print(f"#   policy[{i:2d}] {pname:16s} -> motor[{sdk:2d}] {names[sdk]}")
     return 0
-
