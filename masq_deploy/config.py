@@ -138,6 +138,28 @@ class DdsSection:
 
 
 @dataclasses.dataclass(kw_only=True, frozen=True)
+class SafetySection:
+    """Safety limits and watchdogs applied by the supervisor every tick."""
+
+    #: Margin inside the joint limits for targets (rad).
+    joint_margin: float = dataclasses.field(metadata={"min": 0.0, "max": 0.5})
+    #: Largest target change per command tick (rad).
+    max_target_step: float = dataclasses.field(metadata={"min": 0.0})
+    #: Roll/pitch limit (rad) that latches DAMPING.
+    tilt_limit: float = dataclasses.field(metadata={"min": 0.0, "max": 3.2})
+    #: Fraction of vel_max that latches DAMPING.
+    velocity_limit_factor: float = dataclasses.field(metadata={"min": 0.0})
+    #: Longest silence of the state stream (s) before DAMPING.
+    state_timeout_s: float = dataclasses.field(metadata={"min": 0.0})
+    #: Longest silence of the operator (s) before the velocity command goes to zero.
+    operator_timeout_s: float = dataclasses.field(metadata={"min": 0.0})
+    #: STAND interpolation time (s).
+    stand_duration_s: float = dataclasses.field(metadata={"min": 0.0})
+    #: SIT interpolation time (s).
+    sit_duration_s: float = dataclasses.field(metadata={"min": 0.0})
+
+
+@dataclasses.dataclass(kw_only=True, frozen=True)
 class RobotConfig:
     """A whole firmware config file."""
 
@@ -147,6 +169,7 @@ class RobotConfig:
     gains: GainsSection
     rates: RatesSection
     dds: DdsSection
+    safety: SafetySection
 
     def __post_init__(self) -> None:
         names = self.robot.joint_names

@@ -1,0 +1,278 @@
+"""The supervisor: one explicit state machine between the policy and the motors.
+
+Modes::
+
+    PASSIVE --stand--> STAND --policy--> POLICY
+       ^                 ^  \\             |  \\
+       |                 |   \\--sit--> SIT <-sit
+       |                 +----stand-------+
+       +-- (SIT finished)                         any --fault/e-stop/damping--> DAMPING (latched)
+       +---------------------- reset (operator) ------------------------------------+
+
+Every tick, whatever the mode: a non-finite or stale state latches DAMPING. In STAND, POLICY and SIT,
+tilt past the limit or a joint faster than its limit latches DAMPING, and targets are clamped to the
+joint limits, rate-limited and torque-limited. Every transition and every event carries a timestamp
+and a reason, is counted, and goes to the ``on_event`` callback (the log and telemetry).
+
+Operator requests and e-stops may come from any thread; they are queued and applied at the start of the
+next tick, so an e-stop reaches the motors on the next tick.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import enum
+import logging
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from masq_deploy.config import RobotConfig
+from masq_deploy.drivers.base import JointCommand, RobotState
+from masq_deploy.safety.limits import TargetLimiter, roll_pitch
+
+log = logging.getLogger(__name__)
+
+
+class Mode(enum.Enum):
+    """Supervisor modes."""
+
+    PASSIVE = "PASSIVE"
+    STAND = "STAND"
+    POLICY = "POLICY"
+    SIT = "SIT"
+    DAMPING = "DAMPING"
+
+
+#: Operator requests and the modes they are allowed from.
+_ALLOWED = {
+    "stand": {Mode.PASSIVE, Mode.POLICY, Mode.SIT},
+    "policy": {Mode.STAND},
+    "sit": {Mode.STAND, Mode.POLICY},
+    "damping": {Mode.PASSIVE, Mode.STAND, Mode.POLICY, Mode.SIT},
+    "reset": {Mode.DAMPING},
+}
+_TARGET = {"stand": Mode.STAND, "policy": Mode.POLICY, "sit": Mode.SIT, "damping": Mode.DAMPING, "reset": Mode.PASSIVE}
+
+#: Repeated limit events (clamps) are counted every tick but logged at most this often (s).
+_EVENT_LOG_PERIOD = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyEvent:
+    """Something the supervisor did and why.
+
+    Attributes:
+        t: Time (s, the loop's monotonic clock).
+        kind: A short name, e.g. ``transition``, ``tilt``, ``joint_limit``.
+        reason: A human-readable reason.
+        mode: The mode after the event.
+    """
+
+    t: float
+    kind: str
+    reason: str
+    mode: Mode
+
+
+def _smooth(alpha: float) -> float:
+    """A cosine ramp from 0 to 1 with zero slope at both ends."""
+    a = min(max(alpha, 0.0), 1.0)
+    return 0.5 - 0.5 * math.cos(math.pi * a)
+
+
+class Supervisor:
+    """Turns the policy's targets into the command actually sent, according to the mode and the limits.
+
+    Args:
+        robot: Limits, gains, poses and safety thresholds.
+        policy_kp: (12,) stiffness while in POLICY, SDK order (from the policy contract).
+        policy_kd: (12,) damping while in POLICY, SDK order.
+        on_event: Called with every :class:`SafetyEvent` (from the control thread; keep it cheap).
+    """
+
+    def __init__(
+        self,
+        robot: RobotConfig,
+        *,
+        policy_kp: np.ndarray | None = None,
+        policy_kd: np.ndarray | None = None,
+        on_event: Callable[[SafetyEvent], None] | None = None,
+    ) -> None:
+        self.robot = robot
+        self.limits = TargetLimiter(robot)
+        self.safety = robot.safety
+        g = robot.gains
+        self.policy_kp = np.full(12, g.kp) if policy_kp is None else np.asarray(policy_kp, dtype=np.float64)
+        self.policy_kd = np.full(12, g.kd) if policy_kd is None else np.asarray(policy_kd, dtype=np.float64)
+        self.stand_kp, self.stand_kd = np.full(12, g.stand_kp), np.full(12, g.stand_kd)
+        self.default_pos = np.array(robot.joints.default_pos)
+        self.lying_pos = np.array(robot.joints.lying_pos)
+        self.mode = Mode.PASSIVE
+        self.on_event = on_event
+        #: Count of every event kind since start.
+        self.counts: collections.Counter[str] = collections.Counter()
+        #: The most recent events (bounded).
+        self.events: collections.deque[SafetyEvent] = collections.deque(maxlen=1000)
+        #: Incremented on every entry into POLICY: the loop resets the policy's hidden state when it changes.
+        self.policy_epoch = 0
+        self._requests: collections.deque[tuple[str, str]] = collections.deque()
+        self._last_logged: dict[str, float] = {}
+        self._cmd = JointCommand()
+        self._q_prev = np.zeros(12)
+        self._have_prev = False
+        self._interp_from = np.zeros(12)
+        self._interp_to = np.zeros(12)
+        self._interp_t0 = 0.0
+        self._interp_T = 1.0
+        self._now = 0.0
+
+    # ---- inputs from other threads ----------------------------------------------------------------
+    def request(self, action: str, reason: str = "operator") -> None:
+        """Queue an operator request: stand, policy, sit, damping or reset."""
+        if action not in _ALLOWED:
+            raise ValueError(f"unknown supervisor request {action!r}; known: {sorted(_ALLOWED)}")
+        self._requests.append((action, reason))
+
+    def estop(self, reason: str = "e-stop") -> None:
+        """Latch DAMPING on the next tick."""
+        self._requests.append(("estop", reason))
+
+    # ---- events -----------------------------------------------------------------------------------
+    def _event(self, kind: str, reason: str, *, throttle: bool = False) -> None:
+        self.counts[kind] += 1
+        if throttle:
+            last = self._last_logged.get(kind)
+            if last is not None and self._now - last < _EVENT_LOG_PERIOD:
+                return
+            self._last_logged[kind] = self._now
+        ev = SafetyEvent(self._now, kind, reason, self.mode)
+        self.events.append(ev)
+        log.log(logging.INFO if kind == "transition" else logging.WARNING, "[%s] %s: %s", self.mode.value, kind, reason)
+        if self.on_event is not None:
+            self.on_event(ev)
+
+    def _enter(self, mode: Mode, reason: str, q: np.ndarray) -> None:
+        old = self.mode
+        self.mode = mode
+        if mode is Mode.STAND:
+            self._start_interp(q, self.default_pos, self.safety.stand_duration_s)
+        elif mode is Mode.SIT:
+            self._start_interp(q, self.lying_pos, self.safety.sit_duration_s)
+        elif mode is Mode.POLICY:
+            self.policy_epoch += 1
+        self._q_prev[:] = q
+        self._have_prev = True
+        self._event("transition", f"{old.value} -> {mode.value}: {reason}")
+
+    def fault(self, kind: str, reason: str, q: np.ndarray) -> None:
+        """Latch DAMPING because of a fault (also callable by the loop, e.g. for a failed policy step)."""
+        if self.mode is not Mode.DAMPING:
+            self._enter(Mode.DAMPING, f"{kind}: {reason}", q)
+        self._event(kind, reason)
+
+    def _start_interp(self, q_from: np.ndarray, q_to: np.ndarray, duration: float) -> None:
+        self._interp_from[:] = q_from
+        self._interp_to[:] = q_to
+        self._interp_t0 = self._now
+        self._interp_T = max(duration, 1e-6)
+
+    def interpolation_done(self) -> bool:
+        """True once STAND or SIT has reached its pose."""
+        return self._now - self._interp_t0 >= self._interp_T
+
+    # ---- the tick ---------------------------------------------------------------------------------
+    def tick(
+        self,
+        now: float,
+        state: RobotState,
+        *,
+        state_age: float,
+        q_policy: np.ndarray | None = None,
+        policy_ok: bool = True,
+    ) -> JointCommand:
+        """One command tick.
+
+        Args:
+            now: Loop time (s, monotonic).
+            state: The latest state.
+            state_age: Seconds since that state was received.
+            q_policy: (12,) the policy's joint targets (SDK order), in POLICY.
+            policy_ok: False when the observation or action held NaN/Inf this tick.
+
+        Returns:
+            The command to send (reused between ticks).
+        """
+        self._now = now
+        q, dq = state.q, state.dq
+        while self._requests:
+            action, reason = self._requests.popleft()
+            if action == "estop":
+                self.fault("estop", reason, q)
+            elif self.mode in _ALLOWED[action]:
+                if action == "policy" and not self.interpolation_done():
+                    self._event("refused", f"policy requested before STAND reached the default pose ({reason})")
+                else:
+                    self._enter(_TARGET[action], reason, q)
+            elif self.mode is not _TARGET[action]:
+                self._event("refused", f"{action} is not allowed from {self.mode.value} ({reason})")
+
+        if self.mode is not Mode.DAMPING:
+            if not (np.isfinite(q).all() and np.isfinite(dq).all() and np.isfinite(state.quat).all()):
+                self.fault("bad_state", "state holds NaN or Inf", np.nan_to_num(q))
+            elif state_age > self.safety.state_timeout_s:
+                self.fault(
+                    "state_timeout",
+                    f"no fresh LowState for {state_age * 1e3:.1f} ms "
+                    f"(limit {self.safety.state_timeout_s * 1e3:.0f} ms)",
+                    q,
+                )
+        if self.mode in (Mode.STAND, Mode.POLICY, Mode.SIT):
+            roll, pitch = roll_pitch(state.quat)
+            over = self.limits.velocity_exceeded(dq)
+            if max(abs(roll), abs(pitch)) > self.safety.tilt_limit:
+                self.fault("tilt", f"roll {roll:+.2f} pitch {pitch:+.2f} rad beyond {self.safety.tilt_limit} rad", q)
+            elif over.any():
+                names = [self.robot.robot.joint_names[i] for i in np.flatnonzero(over)]
+                self.fault("joint_velocity", f"{', '.join(names)} faster than the limit", q)
+            elif self.mode is Mode.POLICY and (not policy_ok or q_policy is None or not np.isfinite(q_policy).all()):
+                self.fault(
+                    "policy_nan",
+                    "observation or action holds NaN or Inf"
+                    if not policy_ok or q_policy is not None
+                    else "no policy target",
+                    q,
+                )
+        return self._command(q, dq, q_policy)
+
+    def _command(self, q: np.ndarray, dq: np.ndarray, q_policy: np.ndarray | None) -> JointCommand:
+        cmd = self._cmd
+        g = self.robot.gains
+        if self.mode is Mode.PASSIVE:
+            return cmd.set_damping(q, g.passive_kd)
+        if self.mode is Mode.DAMPING:
+            return cmd.set_damping(q, g.damping_kd)
+        if self.mode is Mode.POLICY:
+            cmd.q[:] = q_policy
+            cmd.kp[:], cmd.kd[:] = self.policy_kp, self.policy_kd
+        else:
+            a = _smooth((self._now - self._interp_t0) / self._interp_T)
+            np.multiply(self._interp_to - self._interp_from, a, out=cmd.q)
+            cmd.q += self._interp_from
+            cmd.kp[:], cmd.kd[:] = self.stand_kp, self.stand_kd
+            if self.mode is Mode.SIT and a >= 1.0:
+                self._enter(Mode.PASSIVE, "sit finished", q)
+                return cmd.set_damping(q, g.passive_kd)
+        cmd.dq[:] = 0.0
+        cmd.tau[:] = 0.0
+        if self.limits.clamp_position(cmd.q).any():
+            self._event("joint_limit", "target clamped to the joint limits", throttle=True)
+        if self._have_prev and self.limits.rate_limit(cmd.q, self._q_prev).any():
+            self._event("rate_limit", "target change limited per tick", throttle=True)
+        if self.limits.clamp_torque(cmd.q, q, dq, cmd.kp, cmd.kd).any():
+            self._event("torque_limit", "predicted torque clamped", throttle=True)
+        self._q_prev[:] = cmd.q
+        self._have_prev = True
+        return cmd

@@ -1,0 +1,195 @@
+"""The supervisor state machine and its per-tick limits, driven tick by tick with synthetic states."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from masq_deploy.config import load_robot_config
+from masq_deploy.drivers.base import RobotState
+from masq_deploy.safety import Mode, Supervisor
+from masq_deploy.safety.limits import roll_pitch
+
+ROBOT = load_robot_config("go2")
+DT = 0.002
+
+
+def _state(q: np.ndarray | None = None) -> RobotState:
+    s = RobotState()
+    s.q[:] = ROBOT.joints.lying_pos if q is None else q
+    return s
+
+
+class Rig:
+    """A supervisor and a fake clock; the measured joints follow the command exactly."""
+
+    def __init__(self) -> None:
+        self.events = []
+        self.sup = Supervisor(ROBOT, on_event=self.events.append)
+        self.t = 0.0
+        self.state = _state()
+
+    def tick(self, n: int = 1, **kw):
+        cmd = None
+        for _ in range(n):
+            self.t += DT
+            cmd = self.sup.tick(
+                self.t,
+                self.state,
+                state_age=kw.get("state_age", 0.001),
+                q_policy=kw.get("q_policy"),
+                policy_ok=kw.get("policy_ok", True),
+            )
+            if cmd.kp.any():
+                self.state.q[:] = cmd.q
+        return cmd
+
+    def stand(self) -> None:
+        self.sup.request("stand")
+        self.tick(int(ROBOT.safety.stand_duration_s / DT) + 5)
+
+
+def test_starts_passive_with_zero_stiffness() -> None:
+    rig = Rig()
+    cmd = rig.tick()
+    assert rig.sup.mode is Mode.PASSIVE and not cmd.kp.any() and np.allclose(cmd.kd, ROBOT.gains.passive_kd)
+
+
+def test_stand_interpolates_from_measured_pose_to_default() -> None:
+    rig = Rig()
+    rig.sup.request("stand")
+    first = rig.tick().q.copy()
+    assert np.allclose(first, ROBOT.joints.lying_pos, atol=1e-3)  # starts where the robot is
+    rig.tick(int(ROBOT.safety.stand_duration_s / DT) + 5)
+    assert np.allclose(rig.state.q, ROBOT.joints.default_pos)
+    assert rig.sup.mode is Mode.STAND
+    assert [e.reason.split(":")[0] for e in rig.events if e.kind == "transition"] == ["PASSIVE -> STAND"]
+
+
+def test_policy_only_after_stand_and_resets_the_policy_epoch() -> None:
+    rig = Rig()
+    rig.sup.request("policy")
+    rig.tick()
+    assert rig.sup.mode is Mode.PASSIVE and rig.sup.counts["refused"] == 1
+    rig.sup.request("stand")
+    rig.tick(10)
+    rig.sup.request("policy")
+    rig.tick()
+    assert rig.sup.mode is Mode.STAND and rig.sup.counts["refused"] == 2  # stand not finished yet
+    rig.tick(int(ROBOT.safety.stand_duration_s / DT))
+    rig.sup.request("policy")
+    q = np.array(ROBOT.joints.default_pos)
+    cmd = rig.tick(q_policy=q)
+    assert rig.sup.mode is Mode.POLICY and rig.sup.policy_epoch == 1
+    assert np.allclose(cmd.kp, ROBOT.gains.kp) and np.allclose(cmd.q, q)
+    rig.sup.request("stand")  # POLICY -> STAND is always available
+    rig.tick()
+    assert rig.sup.mode is Mode.STAND
+
+
+def test_sit_goes_down_then_passive() -> None:
+    rig = Rig()
+    rig.stand()
+    rig.sup.request("sit")
+    rig.tick(int(ROBOT.safety.sit_duration_s / DT) + 5)
+    assert rig.sup.mode is Mode.PASSIVE
+    assert np.allclose(rig.state.q, ROBOT.joints.lying_pos, atol=1e-6)
+
+
+def test_nan_action_latches_damping_on_that_tick_until_reset() -> None:
+    rig = Rig()
+    rig.stand()
+    rig.sup.request("policy")
+    rig.tick(q_policy=np.array(ROBOT.joints.default_pos))
+    bad = np.array(ROBOT.joints.default_pos)
+    bad[4] = np.nan
+    cmd = rig.tick(q_policy=bad)
+    assert rig.sup.mode is Mode.DAMPING and not cmd.kp.any() and np.allclose(cmd.kd, ROBOT.gains.damping_kd)
+    assert rig.sup.counts["policy_nan"] == 1
+    rig.sup.request("stand")
+    rig.tick()
+    assert rig.sup.mode is Mode.DAMPING  # latched
+    rig.sup.request("reset")
+    rig.tick()
+    assert rig.sup.mode is Mode.PASSIVE
+
+
+def test_stale_state_latches_damping() -> None:
+    rig = Rig()
+    rig.stand()
+    rig.tick(state_age=0.019)
+    assert rig.sup.mode is Mode.STAND
+    rig.tick(state_age=0.021)
+    assert rig.sup.mode is Mode.DAMPING and rig.sup.counts["state_timeout"] == 1
+    assert "21.0 ms" in rig.sup.events[-1].reason
+
+
+def test_estop_from_another_thread_acts_on_next_tick() -> None:
+    rig = Rig()
+    rig.stand()
+    rig.sup.estop("remote e-stop")
+    cmd = rig.tick()
+    assert rig.sup.mode is Mode.DAMPING and not cmd.kp.any() and rig.sup.counts["estop"] == 1
+
+
+def test_tilt_latches_damping() -> None:
+    rig = Rig()
+    rig.stand()
+    a = 0.9  # rad of roll, past the 0.8 limit
+    rig.state.quat[:] = [math.cos(a / 2), math.sin(a / 2), 0.0, 0.0]
+    rig.tick()
+    assert rig.sup.mode is Mode.DAMPING and rig.sup.counts["tilt"] == 1
+
+
+def test_joint_velocity_limit_latches_damping() -> None:
+    rig = Rig()
+    rig.stand()
+    rig.state.dq[2] = 16.0  # calf limit 15.7 rad/s
+    rig.tick()
+    assert rig.sup.mode is Mode.DAMPING and "FR_calf_joint" in rig.sup.events[-1].reason
+
+
+def test_target_beyond_joint_limit_is_clamped_and_counted() -> None:
+    rig = Rig()
+    rig.stand()
+    rig.sup.request("policy")
+    target = np.array(ROBOT.joints.default_pos)
+    rig.tick(q_policy=target)
+    target[0] = 3.0  # hip limit 1.0472
+    for _ in range(200):
+        cmd = rig.tick(q_policy=target)
+    assert cmd.q[0] == pytest.approx(ROBOT.joints.pos_max[0] - ROBOT.safety.joint_margin)
+    assert rig.sup.counts["joint_limit"] > 0 and rig.sup.mode is Mode.POLICY
+
+
+def test_rate_limit_and_torque_clamp() -> None:
+    rig = Rig()
+    rig.stand()
+    rig.sup.request("policy")
+    target = np.array(ROBOT.joints.default_pos)
+    rig.tick(q_policy=target)
+    rig.state.q[:] = target
+    jump = target.copy()
+    jump[1] += 0.5
+    cmd = rig.sup.tick(rig.t + DT, rig.state, state_age=0.0, q_policy=jump)
+    step = cmd.q[1] - target[1]
+    assert step == pytest.approx(ROBOT.safety.max_target_step) and rig.sup.counts["rate_limit"] == 1
+    # a target that would need more than the torque limit is pulled in
+    rig.sup.policy_kp[:] = 1000.0
+    cmd = rig.sup.tick(rig.t + 2 * DT, rig.state, state_age=0.0, q_policy=jump)
+    tau = cmd.kp * (cmd.q - rig.state.q) - cmd.kd * rig.state.dq
+    assert np.all(np.abs(tau) <= np.array(ROBOT.joints.tau_max) + 1e-9) and rig.sup.counts["torque_limit"] >= 1
+
+
+def test_roll_pitch_of_known_quaternions() -> None:
+    assert roll_pitch(np.array([1.0, 0, 0, 0])) == (0.0, 0.0)
+    a = 0.3
+    r, p = roll_pitch(np.array([math.cos(a / 2), 0.0, math.sin(a / 2), 0.0]))
+    assert r == pytest.approx(0.0, abs=1e-12) and p == pytest.approx(a)
+
+
+def test_unknown_request_is_rejected() -> None:
+    with pytest.raises(ValueError, match="unknown supervisor request 'jump'"):
+        Supervisor(ROBOT).request("jump")
