@@ -122,7 +122,8 @@ class RpcClient:
                 )
             self._waitset.wait(duration(seconds=min(left, 0.05)))
             for resp in self._reader.take(N=16, condition=self._cond):
-                if resp.header.identity.id == req_id:
+                # Dispose/unregister notifications arrive as samples without data.
+                if isinstance(resp, Response_) and resp.header.identity.id == req_id:
                     return RpcResult(code=resp.header.status.code, data=resp.data)
 
 
@@ -135,6 +136,8 @@ class RpcServer:
 
     #: Status code for an API number the service does not know.
     UNKNOWN_API = 3104
+    #: Status code for a request whose handler raised.
+    HANDLER_ERROR = 3102
 
     def __init__(self, participant: DomainParticipant, service: str, handlers: dict[int, Handler]) -> None:
         self.service = service
@@ -153,9 +156,14 @@ class RpcServer:
         while not self._stop.is_set():
             self._waitset.wait(duration(milliseconds=50))
             for req in self._reader.take(N=16, condition=self._cond):
+                if not isinstance(req, Request_):
+                    continue
                 identity = req.header.identity
                 handler = self.handlers.get(identity.api_id)
-                code, data = handler(req.parameter) if handler else (self.UNKNOWN_API, "")
+                try:
+                    code, data = handler(req.parameter) if handler else (self.UNKNOWN_API, "")
+                except Exception as exc:  # a bad request must not stop the service
+                    code, data = self.HANDLER_ERROR, json.dumps({"error": str(exc)})
                 self.calls.append(identity.api_id)
                 if not req.header.policy.noreply:
                     resp = Response_()

@@ -1,0 +1,141 @@
+"""The seam between the Go2 driver and the network: raw LowState frames in, raw LowCmd frames out.
+
+:class:`DdsTransport` is the real one (CycloneDDS on a named interface and domain). Unit tests pass a
+fake with the same methods; the end-to-end tests use the real one against the fake robot.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from typing import Protocol
+
+from masq_deploy.drivers.go2.dds_config import cyclonedds_xml
+
+#: Guards the process-wide CycloneDDS configuration (it is read once, at the first participant).
+_CONFIG_LOCK = threading.Lock()
+_configured: str | None = None
+
+
+def configure_cyclonedds(interface: str, peers: list[str] | None = None) -> str:
+    """Bind this process's CycloneDDS to ``interface`` (before any participant exists).
+
+    Returns:
+        The XML in force. A second call with another interface raises: CycloneDDS reads its
+        configuration once per process.
+    """
+    global _configured
+    xml = cyclonedds_xml(interface, peers)
+    with _CONFIG_LOCK:
+        if _configured is None:
+            os.environ["CYCLONEDDS_URI"] = xml
+            _configured = xml
+        elif _configured != xml:
+            raise RuntimeError(
+                f"CycloneDDS in this process is already bound to another configuration; cannot switch to {interface!r}"
+            )
+    return xml
+
+
+class Transport(Protocol):
+    """What the Go2 driver needs from the network."""
+
+    #: Human-readable description for error messages: interface, domain, topics.
+    description: str
+
+    def open(self) -> None:
+        """Create the participant, the LowState reader and the LowCmd writer."""
+
+    def take_lowstate(self) -> list[bytes]:
+        """Serialized LowState samples received since the last call, oldest first; never blocks."""
+
+    def write_lowcmd(self, frame: memoryview | bytes) -> None:
+        """Publish one serialized LowCmd."""
+
+    def foreign_lowcmds(self, window_s: float) -> int:
+        """How many LowCmd samples other processes published during the next ``window_s`` seconds."""
+
+    def release_sport_mode(self, timeout_s: float) -> list[str]:
+        """Make sure no sport mode owns the motors; returns the modes that were released."""
+
+    def close(self) -> None:
+        """Delete every DDS entity; idempotent."""
+
+
+class DdsTransport:
+    """CycloneDDS on one interface and domain, with the Go2's topics.
+
+    Args:
+        interface: Network interface name (``eth0``, ``lo``...).
+        domain: DDS domain id.
+        lowstate_topic, lowcmd_topic: Topic names.
+        motion_switcher: RPC service name of the motion switcher.
+        rpc_timeout_s: Seconds to wait for one RPC answer.
+    """
+
+    def __init__(self, *, interface: str, domain: int, lowstate_topic: str = "rt/lowstate",
+                 lowcmd_topic: str = "rt/lowcmd", motion_switcher: str = "motion_switcher",
+                 rpc_timeout_s: float = 1.0) -> None:
+        self.interface, self.domain = interface, domain
+        self.lowstate_topic, self.lowcmd_topic = lowstate_topic, lowcmd_topic
+        self.motion_switcher, self.rpc_timeout_s = motion_switcher, rpc_timeout_s
+        self.description = f"interface {interface}, domain {domain}, topic {lowstate_topic}"
+        self._dp = None
+
+    def open(self) -> None:
+        """Create the participant and endpoints (the interface is checked first)."""
+        configure_cyclonedds(self.interface)
+        from cyclonedds.domain import DomainParticipant
+        from cyclonedds.pub import DataWriter
+        from cyclonedds.sub import DataReader
+        from cyclonedds.topic import Topic
+
+        from masq_deploy.drivers.go2.msgs import LowCmd_, LowState_
+        from masq_deploy.drivers.go2.rpc import READER_QOS, WRITER_QOS
+
+        self._dp = DomainParticipant(self.domain)
+        self._state_reader = DataReader(self._dp, Topic(self._dp, self.lowstate_topic, LowState_), qos=READER_QOS)
+        cmd_topic = Topic(self._dp, self.lowcmd_topic, LowCmd_)
+        self._cmd_writer = DataWriter(self._dp, cmd_topic, qos=WRITER_QOS)
+        # A reader of our own command topic (blind to this participant's samples) reveals other
+        # processes that also command the motors.
+        from cyclonedds.core import Qos
+        from cyclonedds.qos import Policy
+
+        blind = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(64), Policy.IgnoreLocal.Participant)
+        self._cmd_reader = DataReader(self._dp, cmd_topic, qos=blind)
+
+    def take_lowstate(self) -> list[bytes]:
+        """Raw LowState frames since the last call."""
+        from masq_deploy.drivers.go2.codec import take_raw
+
+        return take_raw(self._state_reader, 32)
+
+    def write_lowcmd(self, frame: memoryview | bytes) -> None:
+        """Publish one raw LowCmd frame."""
+        from masq_deploy.drivers.go2.codec import write_raw
+
+        write_raw(self._cmd_writer, frame)
+
+    def foreign_lowcmds(self, window_s: float) -> int:
+        """LowCmd samples from other participants seen in a short listening window."""
+        from masq_deploy.drivers.go2.codec import take_raw
+
+        count = len(take_raw(self._cmd_reader, 64))
+        deadline = time.monotonic() + window_s
+        while time.monotonic() < deadline:
+            time.sleep(0.01)
+            count += len(take_raw(self._cmd_reader, 64))
+        return count
+
+    def release_sport_mode(self, timeout_s: float) -> list[str]:
+        """Release sport mode through the motion_switcher RPC."""
+        from masq_deploy.drivers.go2.rpc import MotionSwitcherClient
+
+        client = MotionSwitcherClient(self._dp, timeout_s=self.rpc_timeout_s, service=self.motion_switcher)
+        return client.ensure_released(timeout_s=timeout_s)
+
+    def close(self) -> None:
+        """Drop the participant (which deletes its endpoints)."""
+        self._dp = None
