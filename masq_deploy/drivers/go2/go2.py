@@ -37,9 +37,16 @@ class Go2Driver(Driver):
 
     name = "go2"
 
-    def __init__(self, robot: RobotConfig, *, interface: str | None = None, domain: int | None = None,
-                 transport: Transport | None = None, release_sport_mode: bool = True,
-                 clock=time.monotonic) -> None:
+    def __init__(
+        self,
+        robot: RobotConfig,
+        *,
+        interface: str | None = None,
+        domain: int | None = None,
+        transport: Transport | None = None,
+        release_sport_mode: bool = True,
+        clock=time.monotonic,
+    ) -> None:
         super().__init__()
         self.robot = robot
         self.joint_names = tuple(robot.robot.joint_names)
@@ -47,9 +54,13 @@ class Go2Driver(Driver):
         self.interface = interface or dds.interface
         self.domain = dds.domain if domain is None else domain
         self.transport = transport or DdsTransport(
-            interface=self.interface, domain=self.domain, lowstate_topic=dds.lowstate_topic,
-            lowcmd_topic=dds.lowcmd_topic, motion_switcher=dds.motion_switcher_service,
-            rpc_timeout_s=dds.rpc_timeout_s)
+            interface=self.interface,
+            domain=self.domain,
+            lowstate_topic=dds.lowstate_topic,
+            lowcmd_topic=dds.lowcmd_topic,
+            motion_switcher=dds.motion_switcher_service,
+            rpc_timeout_s=dds.rpc_timeout_s,
+        )
         self.release_sport_mode = release_sport_mode
         self.clock = clock
         #: Counts: states received/valid, crc_errors, frame_errors, commands sent.

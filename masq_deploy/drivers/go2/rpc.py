@@ -72,6 +72,9 @@ def response_topic(service: str) -> str:
 class RpcClient:
     """Calls one service. Not thread-safe: use one client per thread."""
 
+    #: Seconds between repeats of an unanswered request.
+    RESEND_S = 0.2
+
     def __init__(self, participant: DomainParticipant, service: str, *, timeout_s: float = 1.0) -> None:
         self.service = service
         self.timeout_s = timeout_s
@@ -110,16 +113,21 @@ class RpcClient:
             )
         req_id = next(_ids)
         text = parameter if isinstance(parameter, str) else json.dumps(parameter)
-        self._writer.write(
-            Request_(header=RequestHeader_(identity=RequestIdentity_(id=req_id, api_id=api_id)), parameter=text)
-        )
+        request = Request_(header=RequestHeader_(identity=RequestIdentity_(id=req_id, api_id=api_id)), parameter=text)
+        resend_at = 0.0
         while True:
-            left = deadline - time.monotonic()
+            now = time.monotonic()
+            left = deadline - now
             if left <= 0:
                 raise RpcError(
                     f"RPC {self.service} api {api_id}: no answer within {timeout_s:.1f} s on "
                     f"{response_topic(self.service)}"
                 )
+            if now >= resend_at:
+                # Responses travel best-effort (to match any server's writer): ask again rather than wait
+                # out the whole timeout for one lost sample. The same id makes a repeat harmless.
+                self._writer.write(request)
+                resend_at = now + self.RESEND_S
             self._waitset.wait(duration(seconds=min(left, 0.05)))
             for resp in self._reader.take(N=16, condition=self._cond):
                 # Dispose/unregister notifications arrive as samples without data.

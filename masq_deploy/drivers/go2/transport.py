@@ -74,9 +74,16 @@ class DdsTransport:
         rpc_timeout_s: Seconds to wait for one RPC answer.
     """
 
-    def __init__(self, *, interface: str, domain: int, lowstate_topic: str = "rt/lowstate",
-                 lowcmd_topic: str = "rt/lowcmd", motion_switcher: str = "motion_switcher",
-                 rpc_timeout_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        *,
+        interface: str,
+        domain: int,
+        lowstate_topic: str = "rt/lowstate",
+        lowcmd_topic: str = "rt/lowcmd",
+        motion_switcher: str = "motion_switcher",
+        rpc_timeout_s: float = 1.0,
+    ) -> None:
         self.interface, self.domain = interface, domain
         self.lowstate_topic, self.lowcmd_topic = lowstate_topic, lowcmd_topic
         self.motion_switcher, self.rpc_timeout_s = motion_switcher, rpc_timeout_s

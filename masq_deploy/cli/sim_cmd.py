@@ -1,0 +1,87 @@
+"""``masq-deploy sim``: run the MuJoCo fake Go2 as a DDS peer on the robot's own topics."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+
+from masq_deploy.cli import command
+
+
+def _add(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", default="go2", help="robot config name or .toml path")
+    p.add_argument("--iface", default="lo", help="network interface for DDS (default lo)")
+    p.add_argument("--domain", type=int, default=1, help="DDS domain id (default 1, as Unitree's simulators)")
+    p.add_argument("--model", default=None, help="another Go2 MJCF (joints are mapped by name)")
+    p.add_argument("--pose", choices=["lying", "standing"], default="lying", help="start pose")
+    p.add_argument(
+        "--no-sport-mode",
+        action="store_true",
+        help="start with sport mode already released (by default it owns the motors, as after boot)",
+    )
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="T:KIND[:ARGS][:DUR]",
+        help="schedule a fault, e.g. 3.0:push:0,60,0:0.2, 5:stop_state, 2:dead_motor:2 (repeatable)",
+    )
+    p.add_argument("--noise", type=float, default=0.0, help="sensor noise std (see SimFaults)")
+    p.add_argument("--drop-rate", type=float, default=0.0, help="fraction of LowState messages dropped")
+    p.add_argument("--latency", type=float, default=0.0, help="added LowState latency (s)")
+    p.add_argument("--seed", type=int, default=0, help="seed for noise and drops")
+    p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
+    p.add_argument("--quiet", action="store_true", help="print only the ready line and the summary")
+
+
+@command("sim", help="run the MuJoCo fake Go2 over DDS (the HIL peer)", add_arguments=_add)
+def run(args: argparse.Namespace) -> int:
+    """Serve until SIGINT/SIGTERM or --duration, then print the counters as JSON."""
+    from masq_deploy.config import load_robot_config
+    from masq_deploy.drivers.mujoco_sim.physics import SimFaults
+    from masq_deploy.drivers.mujoco_sim.server import ScheduledFault, SimServer
+    from masq_deploy.errors import ConfigError
+
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="sim: %(message)s")
+    robot = load_robot_config(args.robot)
+    schedule = [ScheduledFault.parse(f) for f in args.fault]
+    try:
+        faults = SimFaults(sensor_noise_std=args.noise, state_drop_rate=args.drop_rate, latency_s=args.latency)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    server = SimServer(
+        robot,
+        domain=args.domain,
+        interface=args.iface,
+        model_path=args.model,
+        faults=faults,
+        schedule=schedule,
+        sport_mode_active=not args.no_sport_mode,
+        pose=args.pose,
+        seed=args.seed,
+    )
+    if args.viewer:
+        server.sim.open_viewer()
+
+    def _stop(signum: int, frame: object) -> None:
+        server.stop()
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    server.open()
+    try:
+        print(
+            f"masq-deploy sim: ready on {args.iface} domain {args.domain} "
+            f"({robot.dds.lowstate_topic} at {robot.rates.command_hz} Hz)",
+            flush=True,
+        )
+        server.run(args.duration)
+    finally:
+        server.close()
+    print("masq-deploy sim: stopped " + json.dumps(dict(sorted(server.stats.items()))), flush=True)
+    sys.stdout.flush()
+    return 0

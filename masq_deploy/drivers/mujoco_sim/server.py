@@ -1,0 +1,368 @@
+"""``masq-deploy sim``: the fake Go2 as a DDS peer, in real time, on the robot's own topics.
+
+Every 2 ms: take the LowCmd frames that arrived (CRC checked; bad frames are ignored and counted, as the
+robot does), hand the newest valid one to the motors, advance the physics, publish rt/lowstate (with CRC
+and tick) and, more slowly, rt/sportmodestate with ground truth (for evaluation only). The
+motion_switcher service is answered as on the robot: sport mode is active after boot, low-level commands
+are ignored until it is released.
+
+Faults can be scheduled at given times (``--fault``) or injected through :class:`SimServer`'s methods.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import json
+import logging
+import random
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from masq_deploy.config import RobotConfig
+from masq_deploy.drivers.go2.codec import FrameError, LowCmdBuffer, LowStateBuffer, SportModeStateBuffer
+from masq_deploy.drivers.mujoco_sim.physics import Go2Sim, SimFaults
+from masq_deploy.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+NUM_JOINTS = 12
+MODE_FOC = 0x01
+
+
+@dataclasses.dataclass(frozen=True)
+class ScheduledFault:
+    """A fault that starts at a given simulation time.
+
+    Kinds and their arguments:
+
+    - ``stop_state``: stop publishing rt/lowstate (for ``duration`` s, or for good when 0).
+    - ``push``: force (fx, fy, fz) in N on the trunk, world frame, for ``duration`` s.
+    - ``dead_motor``: motor index that stops responding (for ``duration`` s, or for good when 0).
+    - ``drop``: drop this fraction of LowStates (for ``duration`` s, or for good when 0).
+    - ``latency``: add this many seconds of delay to every LowState.
+    - ``noise``: sensor noise std (see SimFaults).
+    """
+
+    t: float
+    kind: str
+    args: tuple[float, ...] = ()
+    duration: float = 0.0
+
+    KINDS = {"stop_state": 0, "push": 3, "dead_motor": 1, "drop": 1, "latency": 1, "noise": 1}
+
+    @classmethod
+    def parse(cls, text: str) -> ScheduledFault:
+        """Parse ``T:KIND[:A,B,C][:DURATION]``, e.g. ``3.0:push:0,60,0:0.2`` or ``5:stop_state``."""
+        parts = text.split(":")
+        try:
+            t = float(parts[0])
+            kind = parts[1]
+        except (ValueError, IndexError):
+            raise ConfigError(
+                f"--fault {text!r}: expected T:KIND[:ARGS][:DURATION], e.g. 3.0:push:0,60,0:0.2"
+            ) from None
+        if kind not in cls.KINDS:
+            raise ConfigError(f"--fault {text!r}: unknown kind {kind!r}; known: {', '.join(cls.KINDS)}")
+        n = cls.KINDS[kind]
+        rest = parts[2:]
+        try:
+            args = tuple(float(v) for v in rest[0].split(",")) if n else ()
+            duration = float(rest[1 if n else 0]) if len(rest) > (1 if n else 0) else 0.0
+        except (ValueError, IndexError):
+            raise ConfigError(f"--fault {text!r}: {kind} takes {n} number(s) then an optional duration") from None
+        if len(args) != n:
+            raise ConfigError(f"--fault {text!r}: {kind} takes {n} number(s), got {len(args)}")
+        return cls(t=t, kind=kind, args=args, duration=duration)
+
+
+class SimServer:
+    """The fake robot: physics, DDS endpoints and the motion_switcher service.
+
+    Args:
+        robot: Robot config (topics, joint names, limits).
+        domain: DDS domain id.
+        interface: Network interface for DDS.
+        model_path: Another Go2 MJCF, or None for the bundled one.
+        faults: Faults active from the start.
+        schedule: Faults that start later.
+        sport_mode_active: Start with sport mode owning the motors (as a robot after boot).
+        pose: Start pose, "lying" or "standing".
+        seed: Seed for noise and drops.
+        sportstate_hz: Rate of rt/sportmodestate (Hz).
+    """
+
+    def __init__(
+        self,
+        robot: RobotConfig,
+        *,
+        domain: int,
+        interface: str = "lo",
+        model_path: str | Path | None = None,
+        faults: SimFaults | None = None,
+        schedule: list[ScheduledFault] | None = None,
+        sport_mode_active: bool = True,
+        pose: str = "lying",
+        seed: int = 0,
+        sportstate_hz: float = 100.0,
+    ) -> None:
+        self.robot = robot
+        self.sim = Go2Sim(robot, model_path, faults=faults, seed=seed)
+        self.sim.reset(pose)
+        self.domain, self.interface = domain, interface
+        self.schedule = sorted(schedule or [], key=lambda f: f.t)
+        self.sport_mode = "normal" if sport_mode_active else ""
+        self.period = 1.0 / robot.rates.command_hz
+        self.substeps = max(1, round(self.period / self.sim.physics_dt))
+        self.sport_every = max(1, round(robot.rates.command_hz / sportstate_hz))
+        self.stats: collections.Counter[str] = collections.Counter()
+        self._rng = random.Random(seed)
+        self._stop = threading.Event()
+        self._state_stopped_until: float | None = None
+        self._dead_until: float | None = None
+        self._drop_until: float | None = None
+        self._delayed: collections.deque[tuple[float, bytes]] = collections.deque()
+        self._rx = LowCmdBuffer()
+        self._tx = LowStateBuffer()
+        self._sport = SportModeStateBuffer()
+        self._tx.head[:] = (0xFE, 0xEF)
+        self._tx.level_flag = 0xFF
+        self._tx.power_v = 28.8
+        self._tx.bms_soc = 100
+        self._q = np.zeros(NUM_JOINTS)
+        self._zeros = np.zeros(NUM_JOINTS)
+        self._on_step: list[Callable[[SimServer], None]] = []
+
+    # ---- DDS --------------------------------------------------------------------------------------
+    def open(self) -> None:
+        """Create the participant, endpoints and RPC services."""
+        from cyclonedds.domain import DomainParticipant
+        from cyclonedds.pub import DataWriter
+        from cyclonedds.sub import DataReader
+        from cyclonedds.topic import Topic
+
+        from masq_deploy.drivers.go2 import rpc
+        from masq_deploy.drivers.go2.msgs import LowCmd_, LowState_, SportModeState_
+        from masq_deploy.drivers.go2.transport import configure_cyclonedds
+
+        configure_cyclonedds(self.interface)
+        dds = self.robot.dds
+        self._dp = dp = DomainParticipant(self.domain)
+        self._cmd_reader = DataReader(dp, Topic(dp, dds.lowcmd_topic, LowCmd_), qos=rpc.READER_QOS)
+        self._state_writer = DataWriter(dp, Topic(dp, dds.lowstate_topic, LowState_), qos=rpc.WRITER_QOS)
+        self._sport_writer = DataWriter(dp, Topic(dp, dds.sportstate_topic, SportModeState_), qos=rpc.WRITER_QOS)
+        self._servers = [
+            rpc.RpcServer(
+                dp,
+                dds.motion_switcher_service,
+                {
+                    rpc.API_CHECK_MODE: self._check_mode,
+                    rpc.API_SELECT_MODE: self._select_mode,
+                    rpc.API_RELEASE_MODE: self._release_mode,
+                },
+            ),
+            rpc.RpcServer(
+                dp,
+                rpc.SPORT,
+                {
+                    rpc.API_SPORT_DAMP: lambda p: (0, ""),
+                    rpc.API_SPORT_STAND_DOWN: lambda p: (0, ""),
+                    rpc.API_SPORT_STAND_UP: lambda p: (0, ""),
+                },
+            ),
+        ]
+
+    def _check_mode(self, parameter: str) -> tuple[int, str]:
+        return 0, json.dumps({"form": "0", "name": self.sport_mode})
+
+    def _select_mode(self, parameter: str) -> tuple[int, str]:
+        try:
+            self.sport_mode = str(json.loads(parameter or "{}").get("name", "normal"))
+        except (ValueError, AttributeError):
+            return 3102, ""
+        return 0, ""
+
+    def _release_mode(self, parameter: str) -> tuple[int, str]:
+        if self.sport_mode:
+            log.info("sport mode %r released", self.sport_mode)
+        self.sport_mode = ""
+        self.sim.clear_command()
+        return 0, ""
+
+    # ---- faults -----------------------------------------------------------------------------------
+    def stop_state(self, duration: float = 0.0) -> None:
+        """Stop publishing LowState, for ``duration`` s (0: for good)."""
+        self._state_stopped_until = float("inf") if duration <= 0 else self.sim.time + duration
+
+    def kill_motor(self, index: int, duration: float = 0.0) -> None:
+        """Make one motor stop responding."""
+        self.sim.faults.dead_motor = int(index)
+        self._dead_until = float("inf") if duration <= 0 else self.sim.time + duration
+
+    def _apply_fault(self, f: ScheduledFault) -> None:
+        log.warning("fault at %.3f s: %s %s for %s s", self.sim.time, f.kind, f.args, f.duration or "ever")
+        self.stats[f"fault_{f.kind}"] += 1
+        if f.kind == "stop_state":
+            self.stop_state(f.duration)
+        elif f.kind == "push":
+            self.sim.push(f.args, f.duration or 0.1)
+        elif f.kind == "dead_motor":
+            self.kill_motor(int(f.args[0]), f.duration)
+        elif f.kind == "drop":
+            self.sim.faults.state_drop_rate = f.args[0]
+            self._drop_until = float("inf") if f.duration <= 0 else self.sim.time + f.duration
+        elif f.kind == "latency":
+            self.sim.faults.latency_s = f.args[0]
+        elif f.kind == "noise":
+            self.sim.faults.sensor_noise_std = f.args[0]
+
+    # ---- one tick ---------------------------------------------------------------------------------
+    def _take_commands(self) -> None:
+        from masq_deploy.drivers.go2.codec import take_raw
+
+        newest = None
+        for frame in take_raw(self._cmd_reader, 32):
+            self.stats["lowcmd_received"] += 1
+            try:
+                self._rx.update(frame)
+            except FrameError:
+                self.stats["lowcmd_bad_frame"] += 1
+                continue
+            if not self._rx.crc_ok():
+                self.stats["lowcmd_bad_crc"] += 1
+                continue
+            newest = True
+        if newest is None:
+            return
+        if self.sport_mode:
+            # The sport service owns the motors: low-level commands are not followed.
+            self.stats["lowcmd_ignored_sport_mode"] += 1
+            return
+        rx = self._rx
+        active = rx.mode[:NUM_JOINTS] == MODE_FOC
+        z = self._zeros
+        self.sim.set_command(
+            np.where(active, rx.q[:NUM_JOINTS], z),
+            np.where(active, rx.dq[:NUM_JOINTS], z),
+            np.where(active, rx.kp[:NUM_JOINTS], z),
+            np.where(active, rx.kd[:NUM_JOINTS], z),
+            np.where(active, rx.tau[:NUM_JOINTS], z),
+        )
+        self.stats["lowcmd_applied"] += 1
+
+    def _publish_state(self, now: float) -> None:
+        from masq_deploy.drivers.go2.codec import write_raw
+
+        s = self.sim.state()
+        tx = self._tx
+        tx.q[:NUM_JOINTS] = s.q
+        tx.dq[:NUM_JOINTS] = s.dq
+        tx.ddq[:NUM_JOINTS] = s.ddq
+        tx.tau_est[:NUM_JOINTS] = s.tau_est
+        tx.mode[:NUM_JOINTS] = MODE_FOC
+        tx.temperature[:NUM_JOINTS] = 35
+        tx.quaternion[:] = s.imu_quat
+        tx.gyroscope[:] = s.gyro
+        tx.accelerometer[:] = s.acc
+        tx.rpy[:] = s.rpy
+        np.clip(np.rint(s.foot_force), -32768, 32767, out=s.foot_force)
+        tx.foot_force[:] = s.foot_force
+        tx.foot_force_est[:] = s.foot_force
+        tx.tick = s.tick_ms & 0xFFFFFFFF
+        frame = tx.encode()
+        t = self.sim.time
+        if self._state_stopped_until is not None:
+            if t < self._state_stopped_until:
+                self.stats["lowstate_withheld"] += 1
+                return
+            self._state_stopped_until = None
+        faults = self.sim.faults
+        if faults.state_drop_rate and self._rng.random() < faults.state_drop_rate:
+            self.stats["lowstate_dropped"] += 1
+            return
+        if faults.latency_s > 0 or self._delayed:
+            self._delayed.append((now + faults.latency_s, bytes(frame)))
+            while self._delayed and self._delayed[0][0] <= now:
+                write_raw(self._state_writer, self._delayed.popleft()[1])
+                self.stats["lowstate_sent"] += 1
+            return
+        write_raw(self._state_writer, frame)
+        self.stats["lowstate_sent"] += 1
+
+    def _publish_sport(self) -> None:
+        from masq_deploy.drivers.go2.codec import write_raw
+
+        gt = self.sim.ground_truth()
+        sp = self._sport
+        t = self.sim.time
+        sp.stamp_sec = int(t)
+        sp.stamp_nanosec = int((t % 1.0) * 1e9)
+        sp.position[:] = gt.base_pos
+        sp.velocity[:] = gt.lin_vel_world
+        sp.yaw_speed = float(gt.ang_vel_body[2])
+        sp.body_height = float(gt.base_pos[2])
+        sp.quaternion[:] = gt.base_quat
+        sp.gyroscope[:] = gt.ang_vel_body
+        write_raw(self._sport_writer, sp.encode())
+
+    def _expire_faults(self) -> None:
+        t = self.sim.time
+        if self._dead_until is not None and t >= self._dead_until:
+            self.sim.faults.dead_motor = None
+            self._dead_until = None
+        if self._drop_until is not None and t >= self._drop_until:
+            self.sim.faults.state_drop_rate = 0.0
+            self._drop_until = None
+
+    def step(self, now: float, k: int) -> None:
+        """One 2 ms tick: commands in, physics, state out."""
+        while self.schedule and self.schedule[0].t <= self.sim.time:
+            self._apply_fault(self.schedule.pop(0))
+        self._expire_faults()
+        self._take_commands()
+        self.sim.step(self.substeps)
+        self._publish_state(now)
+        if k % self.sport_every == 0:
+            self._publish_sport()
+        for fn in self._on_step:
+            fn(self)
+
+    # ---- real-time loop ---------------------------------------------------------------------------
+    def run(self, duration: float | None = None) -> None:
+        """Serve in real time until :meth:`stop` (or for ``duration`` s of wall time)."""
+        period = self.period
+        start = time.monotonic()
+        k = 0
+        late = 0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if duration is not None and now - start >= duration:
+                break
+            self.step(now, k)
+            k += 1
+            deadline = start + k * period
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.1:
+                # Far behind (a stall): skip ahead instead of bursting to catch up.
+                late += 1
+                start += -delay
+        self.stats["ticks"] += k
+        self.stats["resyncs"] += late
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return (thread- and signal-safe)."""
+        self._stop.set()
+
+    def close(self) -> None:
+        """Stop RPC services and drop DDS entities."""
+        for s in getattr(self, "_servers", []):
+            s.close()
+        self._servers = []
+        self._dp = None
+        self.sim.close()
