@@ -36,8 +36,20 @@ class FakeRobotProcess:
 
     def __init__(self, domain: int, *, duration: float = 30.0, extra: list[str] | None = None) -> None:
         self.domain = domain
-        cmd = [sys.executable, "-m", "masq_deploy.cli", "sim", "--iface", "lo", "--domain", str(domain), "--quiet",
-               "--duration", str(duration), *(extra or [])]
+        cmd = [
+            sys.executable,
+            "-m",
+            "masq_deploy.cli",
+            "sim",
+            "--iface",
+            "lo",
+            "--domain",
+            str(domain),
+            "--quiet",
+            "--duration",
+            str(duration),
+            *(extra or []),
+        ]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT)
         self.ready_line = self.proc.stdout.readline().strip()
         if "ready" not in self.ready_line:

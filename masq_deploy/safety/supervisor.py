@@ -154,6 +154,10 @@ class Supervisor:
         if self.on_event is not None:
             self.on_event(ev)
 
+    def note(self, kind: str, reason: str, *, throttle: bool = False) -> None:
+        """Record an event that changes no mode (an overrun, a lost operator), counted and logged."""
+        self._event(kind, reason, throttle=throttle)
+
     def _enter(self, mode: Mode, reason: str, q: np.ndarray) -> None:
         old = self.mode
         self.mode = mode

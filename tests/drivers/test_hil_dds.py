@@ -7,8 +7,8 @@ import time
 
 import numpy as np
 import pytest
-
 from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
+
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.go2.codec import LowCmdBuffer, LowStateBuffer, SportModeStateBuffer, take_raw, write_raw
 from masq_deploy.drivers.go2.go2 import Go2Driver
