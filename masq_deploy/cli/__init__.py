@@ -22,6 +22,7 @@ _VERB_MODULES = (
     "masq_deploy.cli.config_cmd",
     "masq_deploy.cli.export_cmd",
     "masq_deploy.cli.sim_cmd",
+    "masq_deploy.cli.run_cmd",
 )
 
 #: Exit codes.

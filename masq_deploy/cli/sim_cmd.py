@@ -36,6 +36,7 @@ def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed for noise and drops")
     p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
     p.add_argument("--quiet", action="store_true", help="print only the ready line and the summary")
+    p.add_argument("--parent-pid", type=int, default=None, help="exit when this process is gone")
 
 
 @command("sim", help="run the MuJoCo fake Go2 over DDS (the HIL peer)", add_arguments=_add)
@@ -72,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
+    if args.parent_pid is not None:
+        server.watch_parent(args.parent_pid)
     server.open()
     try:
         print(

@@ -188,6 +188,26 @@ class Supervisor:
         return self._now - self._interp_t0 >= self._interp_T
 
     # ---- the tick ---------------------------------------------------------------------------------
+    def apply_requests(self, now: float, state: RobotState) -> None:
+        """Apply queued operator requests and e-stops (also done at the start of :meth:`tick`).
+
+        The control loop calls this before its policy section, so a tick that enters POLICY also runs
+        the policy's first step.
+        """
+        self._now = now
+        q = state.q
+        while self._requests:
+            action, reason = self._requests.popleft()
+            if action == "estop":
+                self.fault("estop", reason, q)
+            elif self.mode in _ALLOWED[action]:
+                if action == "policy" and not self.interpolation_done():
+                    self._event("refused", f"policy requested before STAND reached the default pose ({reason})")
+                else:
+                    self._enter(_TARGET[action], reason, q)
+            elif self.mode is not _TARGET[action]:
+                self._event("refused", f"{action} is not allowed from {self.mode.value} ({reason})")
+
     def tick(
         self,
         now: float,
@@ -209,19 +229,8 @@ class Supervisor:
         Returns:
             The command to send (reused between ticks).
         """
-        self._now = now
+        self.apply_requests(now, state)
         q, dq = state.q, state.dq
-        while self._requests:
-            action, reason = self._requests.popleft()
-            if action == "estop":
-                self.fault("estop", reason, q)
-            elif self.mode in _ALLOWED[action]:
-                if action == "policy" and not self.interpolation_done():
-                    self._event("refused", f"policy requested before STAND reached the default pose ({reason})")
-                else:
-                    self._enter(_TARGET[action], reason, q)
-            elif self.mode is not _TARGET[action]:
-                self._event("refused", f"{action} is not allowed from {self.mode.value} ({reason})")
 
         if self.mode is not Mode.DAMPING:
             if not (np.isfinite(q).all() and np.isfinite(dq).all() and np.isfinite(state.quat).all()):

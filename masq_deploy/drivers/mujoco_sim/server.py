@@ -15,6 +15,7 @@ import collections
 import dataclasses
 import json
 import logging
+import os
 import random
 import threading
 import time
@@ -358,6 +359,21 @@ class SimServer:
     def stop(self) -> None:
         """Ask :meth:`run` to return (thread- and signal-safe)."""
         self._stop.set()
+
+    def watch_parent(self, pid: int, period_s: float = 0.5) -> None:
+        """Stop when process ``pid`` is gone, so a fake robot never outlives the run that started it."""
+
+        def watch() -> None:
+            while not self._stop.wait(period_s):
+                try:
+                    os.kill(pid, 0)
+                except ProcessLookupError:
+                    log.warning("parent process %d is gone: stopping", pid)
+                    self.stop()
+                except PermissionError:
+                    pass
+
+        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
     def close(self) -> None:
         """Stop RPC services and drop DDS entities."""

@@ -1,0 +1,154 @@
+"""``masq-deploy run`` (the robot) and ``masq-deploy dry-run`` (the same path against the fake robot)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import random
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from masq_deploy.cli import command
+from masq_deploy.errors import DriverError
+
+
+def _velocity(text: str) -> tuple[float, float, float]:
+    try:
+        vx, vy, wz = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected VX,VY,WZ (m/s, m/s, rad/s), got {text!r}") from None
+    return vx, vy, wz
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", default="go2", help="robot config name or .toml path")
+    p.add_argument("--policy", type=Path, default=None, help="exported policy (.onnx); default: the bundled one")
+    p.add_argument("--domain", type=int, default=None, help="DDS domain id")
+    p.add_argument("--auto", action="store_true", help="stand up and enter POLICY without operator input")
+    p.add_argument("--gait", default=None, help="gait to walk with: trot, pace, bound, pronk (the policy's table)")
+    p.add_argument(
+        "--command",
+        type=_velocity,
+        default=(0.0, 0.0, 0.0),
+        metavar="VX,VY,WZ",
+        help="constant velocity command (m/s, m/s, rad/s)",
+    )
+    p.add_argument("--duration", type=float, default=None, help="run this long (s), then SIT and exit 0")
+    p.add_argument(
+        "--commands",
+        type=Path,
+        default=None,
+        dest="profile",
+        metavar="PROFILE",
+        help="a TOML file of timed command and gait segments",
+    )
+    p.add_argument("--runs", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
+    p.add_argument("--no-rt", action="store_true", help="do not ask for real-time priority")
+    p.add_argument("--cpu", type=int, default=None, help="pin the control thread to this CPU")
+    p.add_argument("-v", "--verbose", action="store_true", help="log every event")
+
+
+def _add_run(p: argparse.ArgumentParser) -> None:
+    _common(p)
+    p.add_argument("--iface", default=None, help="network interface to the robot (default: the config's)")
+
+
+def _add_dry(p: argparse.ArgumentParser) -> None:
+    _common(p)
+    p.add_argument("--iface", default="lo", help="interface for the fake robot link (default lo)")
+    p.add_argument(
+        "--sim-arg",
+        action="append",
+        default=[],
+        metavar="ARG",
+        help="extra argument for 'masq-deploy sim' (repeatable), e.g. --sim-arg=--fault=3:push:0,60,0:0.2",
+    )
+
+
+def _session(args: argparse.Namespace, *, interface: str | None, domain: int | None) -> int:
+    from masq_deploy.runtime.session import RunOptions, run_session
+
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
+    opts = RunOptions(
+        robot=args.robot,
+        policy=args.policy,
+        interface=interface,
+        domain=domain,
+        auto=args.auto,
+        gait=args.gait,
+        command=args.command,
+        duration=args.duration,
+        profile=args.profile,
+        run_root=args.runs,
+        realtime=not args.no_rt,
+        cpu=args.cpu,
+    )
+    result = run_session(opts)
+    from masq_deploy.runtime.timing import LoopTiming
+
+    print(f"run directory: {result.run_dir}")
+    print("timing summary:")
+    print(LoopTiming.format_dict(result.timing))
+    events = ", ".join(f"{k} {v}" for k, v in sorted(result.counts.items())) or "none"
+    print(f"events: {events}")
+    print(f"ended: {result.reason} (mode {result.final_mode})")
+    return result.exit_code
+
+
+@command("run", help="run a policy on the robot over DDS", add_arguments=_add_run)
+def run(args: argparse.Namespace) -> int:
+    """The robot."""
+    return _session(args, interface=args.iface, domain=args.domain)
+
+
+@command(
+    "dry-run", help="the run path against the fake robot, started here over DDS on loopback", add_arguments=_add_dry
+)
+def dry_run(args: argparse.Namespace) -> int:
+    """Start ``masq-deploy sim`` as a separate process, run against it, and stop it on every exit path."""
+    domain = args.domain if args.domain is not None else random.Random(os.getpid() ^ time.time_ns()).randrange(100, 230)
+    cmd = [
+        sys.executable,
+        "-m",
+        "masq_deploy.cli",
+        "sim",
+        "--robot",
+        str(args.robot),
+        "--iface",
+        args.iface,
+        "--domain",
+        str(domain),
+        "--quiet",
+        "--parent-pid",
+        str(os.getpid()),
+        *args.sim_arg,
+    ]
+    sim = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )  # the sim gets no Ctrl-C of its own: we stop it ourselves
+    try:
+        line = sim.stdout.readline().strip()
+        if "ready" not in line:
+            sim.wait(timeout=10)
+            err = sim.stderr.read().strip().splitlines()
+            raise DriverError(f"the fake robot did not start: {err[-1] if err else line or 'no output'}")
+        print(line, flush=True)
+        return _session(args, interface=args.iface, domain=domain)
+    finally:
+        if sim.poll() is None:
+            sim.terminate()
+        try:
+            out, err = sim.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+            out, err = sim.communicate()
+        for text in out.splitlines():
+            if text.startswith("masq-deploy sim: stopped"):
+                print(text)
+        if sim.returncode not in (0, -15) and err.strip():
+            print(f"fake robot: {err.strip().splitlines()[-1]}", file=sys.stderr)

@@ -1,0 +1,92 @@
+"""Clocks for the control loop: the real monotonic clock with sleep-then-spin deadlines, and a fake one.
+
+Deadlines are absolute (t0 + k * period), so a late tick never shifts the ones after it: no drift.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from typing import Protocol
+
+log = logging.getLogger(__name__)
+
+
+class Clock(Protocol):
+    """Time for the control loop (s, monotonic)."""
+
+    def now(self) -> float:
+        """Current time (s)."""
+
+    def sleep_until(self, deadline: float) -> None:
+        """Return at ``deadline`` (or at once if it has passed)."""
+
+
+class MonotonicClock:
+    """``time.monotonic`` with a sleep to just before the deadline, then a short spin.
+
+    Args:
+        spin_s: How long before the deadline to stop sleeping and spin (s). The kernel's sleep overshoots
+            by tens of microseconds; spinning the last part hits the deadline within a few.
+    """
+
+    def __init__(self, spin_s: float = 0.0003) -> None:
+        self.spin_s = spin_s
+
+    def now(self) -> float:
+        """``time.monotonic()``."""
+        return time.monotonic()
+
+    def sleep_until(self, deadline: float) -> None:
+        """Sleep, then spin, until ``deadline``."""
+        left = deadline - time.monotonic()
+        if left > self.spin_s:
+            time.sleep(left - self.spin_s)
+        while time.monotonic() < deadline:
+            pass
+
+
+class FakeClock:
+    """A clock that only moves when told to; ``sleep_until`` jumps to the deadline."""
+
+    def __init__(self, t: float = 0.0) -> None:
+        self.t = t
+
+    def now(self) -> float:
+        """The fake time."""
+        return self.t
+
+    def sleep_until(self, deadline: float) -> None:
+        """Jump forward to ``deadline``."""
+        self.t = max(self.t, deadline)
+
+    def advance(self, dt: float) -> None:
+        """Move time forward by ``dt``."""
+        self.t += dt
+
+
+def set_realtime(priority: int | None = 50, cpu: int | None = None) -> list[str]:
+    """Ask for SCHED_FIFO and CPU affinity for the calling thread.
+
+    Args:
+        priority: SCHED_FIFO priority (1-99), or None to keep the normal scheduler.
+        cpu: CPU to pin to, or None to leave affinity alone.
+
+    Returns:
+        One-line warnings for what was not permitted (also logged).
+    """
+    warnings = []
+    if priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (AttributeError, PermissionError, OSError) as exc:
+            warnings.append(f"real-time priority not permitted ({exc.__class__.__name__}: {exc}); timing may jitter")
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except (AttributeError, PermissionError, OSError) as exc:
+            warnings.append(f"CPU affinity to core {cpu} not permitted ({exc}); continuing unpinned")
+    for w in warnings:
+        log.warning(w)
+    return warnings

@@ -1,0 +1,254 @@
+"""The fixed-rate control loop: one object owns timing, from LowState in to LowCmd out.
+
+Per tick (500 Hz on absolute deadlines): read -> estimate -> policy (every ``decimation`` ticks, in
+POLICY) -> safety -> write -> telemetry. Each section is timed; a summary is printed on exit.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from masq_deploy.config import RobotConfig
+from masq_deploy.drivers.base import Driver, RobotState
+from masq_deploy.errors import DriverError
+from masq_deploy.runtime.clock import Clock, MonotonicClock
+from masq_deploy.runtime.gait import Commands, GaitClock
+from masq_deploy.runtime.observation import ActionDecoder, ObservationBuilder, ObsInputs
+from masq_deploy.runtime.operator import OperatorInput, RemoteMapper
+from masq_deploy.runtime.timing import LoopTiming
+from masq_deploy.safety.supervisor import Mode, Supervisor
+
+log = logging.getLogger(__name__)
+
+
+class ControlLoop:
+    """Runs a policy on a robot through the supervisor.
+
+    Args:
+        driver: A configured and activated driver.
+        robot: The robot config.
+        supervisor: The safety state machine (its policy gains should come from the contract).
+        estimator: ``update(state) -> estimate`` with projected_gravity, base_ang_vel, base_lin_vel.
+        policy: An OnnxPolicy (``contract``, ``reset()``, ``step(obs)``), or None to only stand and sit.
+        operator: Operator input shared with input threads.
+        clock: Time source; a :class:`MonotonicClock` when None.
+        telemetry: Called with a dict per tick; must not block (a bounded queue's put_nowait).
+        use_remote: Decode the Go2's wireless remote from LowState into operator input.
+        on_tick: Called after each tick with the loop (for the autopilot and tests).
+    """
+
+    def __init__(
+        self,
+        driver: Driver,
+        robot: RobotConfig,
+        supervisor: Supervisor,
+        estimator: Any,
+        *,
+        policy: Any = None,
+        operator: OperatorInput | None = None,
+        clock: Clock | None = None,
+        telemetry: Callable[[dict], None] | None = None,
+        use_remote: bool = False,
+        on_tick: Callable[[ControlLoop], None] | None = None,
+    ) -> None:
+        self.driver, self.robot, self.sup, self.estimator = driver, robot, supervisor, estimator
+        self.policy = policy
+        self.operator = operator or OperatorInput()
+        self.clock = clock or MonotonicClock()
+        self.telemetry = telemetry
+        self.on_tick = on_tick
+        self.remote = RemoteMapper(self.operator) if use_remote else None
+        self.period = 1.0 / robot.rates.command_hz
+        self.timing = LoopTiming(self.period)
+        self.tick_count = 0
+        self.stop_event = threading.Event()
+        self.state: RobotState | None = None
+        self.estimate: Any = None
+        self.q_policy: np.ndarray | None = None
+        self.operator_lost = False
+        if policy is not None:
+            c = policy.contract
+            self.contract = c
+            self.decimation = max(1, round(c.policy.dt / self.period))
+            self.builder = ObservationBuilder(c, robot)
+            self.decoder = ActionDecoder(c, robot)
+            self.inputs = ObsInputs.zeros(c)
+            self.gait = GaitClock(c)
+            self.commands = Commands(c)
+            self.commands.apply_gait(self.gait.gait)
+            self._actions = np.zeros((c.num_agents, c.act_dim), dtype=np.float32)
+        self._epoch = 0
+        self._policy_phase = 0
+        self._last_seq = -1
+        self._policy_ok = True
+
+    # ---- policy -----------------------------------------------------------------------------------
+    def _enter_policy(self, tick: int) -> None:
+        """Fresh hidden state, zero action history, gait clock at 0, first step on this tick."""
+        self.policy.reset()
+        self.inputs.last_action[:] = 0.0
+        self.inputs.last_last_action[:] = 0.0
+        self.gait.reset()
+        self._policy_phase = tick % self.decimation
+        self.q_policy = None
+        log.info("policy started (hidden state reset)")
+
+    def _policy_step(self) -> None:
+        x, est, st = self.inputs, self.estimate, self.state
+        snap = self.operator.snapshot()
+        if snap.gait and snap.gait != self.gait.gait:
+            try:
+                self.gait.set_gait(snap.gait)
+                self.commands.apply_gait(snap.gait)
+            except ValueError as exc:
+                log.warning("%s", exc)
+                self.operator.set_gait(self.gait.gait)
+        if self.operator_lost:
+            self.commands.set_velocity(0.0, 0.0, 0.0)
+        else:
+            self.commands.set_velocity(snap.vx, snap.vy, snap.wz)
+        x.q[:] = st.q
+        x.dq[:] = st.dq
+        x.projected_gravity[:] = est.projected_gravity
+        x.base_ang_vel[:] = est.base_ang_vel
+        x.base_lin_vel[:] = est.base_lin_vel
+        x.commands[:] = self.commands.values
+        x.director[:] = self.gait.director()
+        obs = self.builder.build(x)
+        if not np.isfinite(obs).all():
+            self._policy_ok = False
+            return
+        actions = self.policy.step(obs)
+        if not np.isfinite(actions).all():
+            self._policy_ok = False
+            return
+        self._policy_ok = True
+        self._actions[:] = actions
+        self.q_policy = self.decoder.decode(self._actions)
+        x.last_last_action[:] = x.last_action
+        x.last_action[:] = self._actions
+        self.gait.advance()
+
+    # ---- one tick ---------------------------------------------------------------------------------
+    def tick(self, deadline: float) -> None:
+        """Run one tick whose nominal start is ``deadline``."""
+        clk, tm = self.clock, self.timing
+        start = clk.now()
+        tm.begin(deadline, start)
+        k = self.tick_count
+
+        self.state = st = self.driver.read()
+        t1 = clk.now()
+        tm.section("read", t1 - start)
+
+        if st.seq != self._last_seq:
+            self.estimate = self.estimator.update(st)
+            self._last_seq = st.seq
+            if self.remote is not None:
+                self.remote.update(st.wireless_remote, start)
+        t2 = clk.now()
+        tm.section("estimate", t2 - t1)
+
+        for reason in self.operator.pop_estops():
+            self.sup.estop(reason)
+        for action, reason in self.operator.pop_requests():
+            self.sup.request(action, reason)
+        self.sup.apply_requests(start, st)
+        self._check_operator(start)
+
+        if self.policy is not None:
+            if self.sup.policy_epoch != self._epoch:
+                self._epoch = self.sup.policy_epoch
+                self._enter_policy(k)
+            if self.sup.mode is Mode.POLICY and (k - self._policy_phase) % self.decimation == 0:
+                self._policy_step()
+        t3 = clk.now()
+        tm.section("policy", t3 - t2)
+
+        cmd = self.sup.tick(start, st, state_age=start - st.stamp, q_policy=self.q_policy, policy_ok=self._policy_ok)
+        if self.sup.mode is not Mode.POLICY:
+            self._policy_ok = True
+        t4 = clk.now()
+        tm.section("safety", t4 - t3)
+
+        sent = self.driver.write(cmd)
+        t5 = clk.now()
+        tm.section("write", t5 - t4)
+
+        if self.telemetry is not None:
+            self.telemetry(self._record(start, sent))
+        if self.on_tick is not None:
+            self.on_tick(self)
+        end = clk.now()
+        tm.section("telemetry", end - t5)
+        if tm.end(deadline, start, end):
+            self.sup.note("overrun", f"tick {k} took {(end - start) * 1e3:.2f} ms", throttle=True)
+        self.tick_count += 1
+
+    def _check_operator(self, now: float) -> None:
+        if not self.operator.streaming:
+            return
+        heard = self.operator.snapshot().last_heard
+        lost = heard is None or now - heard > self.robot.safety.operator_timeout_s
+        if lost and not self.operator_lost and self.sup.mode is Mode.POLICY:
+            self.sup.note(
+                "operator_lost",
+                f"no operator input for more than {self.robot.safety.operator_timeout_s} s: "
+                "velocity command set to zero",
+            )
+        self.operator_lost = lost
+
+    def _record(self, now: float, sent: Any) -> dict:
+        rec = {
+            "t": now,
+            "tick": self.tick_count,
+            "mode": self.sup.mode.value,
+            "state": self.state,
+            "estimate": self.estimate,
+            "cmd": sent,
+        }
+        if self.policy is not None:
+            rec["commands"] = self.commands.values
+            rec["expected_stance"] = self.gait.expected_stance()
+            rec["leg_order"] = self.contract.policy.leg_order
+        return rec
+
+    # ---- the loop ---------------------------------------------------------------------------------
+    def run(self, *, duration_s: float | None = None, until: Callable[[], bool] | None = None) -> None:
+        """Tick on absolute deadlines until :meth:`stop`, ``until()`` is true, or ``duration_s`` has passed.
+
+        A driver error damps (through the supervisor's fault path, then the driver's deactivate) and is
+        raised again.
+        """
+        clk = self.clock
+        t0 = clk.now()
+        k = 0
+        try:
+            while not self.stop_event.is_set():
+                deadline = t0 + k * self.period
+                if duration_s is not None and deadline - t0 >= duration_s:
+                    break
+                clk.sleep_until(deadline)
+                self.tick(deadline)
+                k += 1
+                if until is not None and until():
+                    break
+                # After a long stall (a debugger, a swapped-out process), start a new schedule rather
+                # than firing a burst of late ticks.
+                if clk.now() - (t0 + k * self.period) > 50 * self.period:
+                    t0 = clk.now() - k * self.period
+                    self.sup.note("resync", "loop fell more than 50 ticks behind; schedule restarted")
+        except DriverError as exc:
+            log.error("driver failed: %s", exc)
+            q = self.state.q if self.state is not None else np.zeros(12)
+            self.sup.fault("driver_error", str(exc), q)
+            raise
+
+    def stop(self) -> None:
+        """End :meth:`run` after the current tick (any thread, or a signal handler)."""
+        self.stop_event.set()

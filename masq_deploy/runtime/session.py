@@ -1,0 +1,254 @@
+"""One deployment run, start to finish: the path ``masq-deploy run`` and ``masq-deploy dry-run`` share.
+
+Order: load and check the policy and config -> open the run directory -> configure the driver (first
+valid LowState) -> startup checks -> activate (no other commander, sport mode released) -> control loop
+(stand, policy, sit) -> deactivate (damping) -> timing summary and run files. Every exit path ends with
+the driver's damping command.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import signal
+import threading
+from pathlib import Path
+from typing import Any
+
+from masq_deploy.config import RobotConfig, load_robot_config
+from masq_deploy.drivers.base import Driver
+from masq_deploy.errors import PolicyLoadError, SafetyError
+from masq_deploy.runtime.autopilot import AutoPilot, load_profile
+from masq_deploy.runtime.clock import Clock, set_realtime
+from masq_deploy.runtime.loop import ControlLoop
+from masq_deploy.runtime.operator import OperatorInput
+from masq_deploy.runtime.rundir import RunDir
+from masq_deploy.safety import checks
+from masq_deploy.safety.supervisor import Mode, Supervisor
+
+log = logging.getLogger(__name__)
+
+#: The policy ``dry-run`` and ``run`` use without --policy.
+DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "assets" / "policies" / "default.onnx"
+
+
+@dataclasses.dataclass(kw_only=True)
+class RunOptions:
+    """What a run was asked to do (the CLI's flags)."""
+
+    robot: str = "go2"
+    policy: Path | None = None
+    interface: str | None = None
+    domain: int | None = None
+    auto: bool = False
+    gait: str | None = None
+    command: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    duration: float | None = None
+    profile: Path | None = None
+    run_root: Path = Path("runs")
+    realtime: bool = True
+    cpu: int | None = None
+    keyboard: bool = True
+    use_remote: bool = True
+    #: Give up waiting for SIT to finish after Ctrl-C, then damp (s).
+    sit_timeout_s: float = 6.0
+
+
+@dataclasses.dataclass
+class RunResult:
+    """How a run ended."""
+
+    exit_code: int
+    reason: str
+    run_dir: Path
+    timing: dict
+    counts: dict
+    final_mode: str
+
+
+def load_policy(path: Path | None) -> Any:
+    """Load an ONNX policy (the bundled default when ``path`` is None)."""
+    from masq_deploy.runtime.onnx_policy import OnnxPolicy
+
+    path = path or DEFAULT_POLICY
+    if not path.exists() and path == DEFAULT_POLICY:
+        raise PolicyLoadError(f"{path}: the bundled default policy is missing; pass --policy FILE.onnx")
+    return OnnxPolicy.load(path)
+
+
+def run_session(
+    opts: RunOptions,
+    *,
+    driver: Driver | None = None,
+    robot: RobotConfig | None = None,
+    clock: Clock | None = None,
+    estimator: Any = None,
+    operator: OperatorInput | None = None,
+    telemetry: Any = None,
+    install_signals: bool = True,
+    on_tick: Any = None,
+) -> RunResult:
+    """Run one deployment.
+
+    Args:
+        opts: The run's options.
+        driver: The robot link; a :class:`~masq_deploy.drivers.go2.go2.Go2Driver` on the options' interface
+            and domain when None (tests pass a lockstep SimDriver).
+        robot: The robot config; loaded from ``opts.robot`` when None.
+        clock: The loop's clock; the real monotonic clock when None.
+        estimator: The state estimator; the Go2 estimator when None.
+        operator: Operator input; a new one when None (keyboard input feeds it when interactive).
+        telemetry: Telemetry sink with ``offer(record)``, ``close()`` and ``run_dir`` hooks, or None.
+        install_signals: Handle SIGINT/SIGTERM (sit, then exit; twice: damping). Only from the main thread.
+        on_tick: Called with the loop after every tick (tests inject faults here).
+
+    Returns:
+        A :class:`RunResult`; exit code 0 after a clean sit, 1 after a fault, 130 after an interrupt.
+    """
+    from masq_deploy.runtime.estimator import StateEstimator
+
+    robot = robot or load_robot_config(opts.robot)
+    policy = load_policy(opts.policy)
+    checks.check_contract(policy.contract, robot)
+    profile = load_profile(opts.profile) if opts.profile else None
+    gaits = set(policy.contract.gait.table)
+    for g in ([opts.gait] if opts.gait else []) + sorted(profile.gaits() if profile else []):
+        if g not in gaits:
+            raise SafetyError(f"gait {g!r} is not in the policy's gait table ({', '.join(sorted(gaits))})")
+
+    rundir = RunDir(opts.run_root)
+    rundir.write_json("config.json", robot.to_dict())
+    rundir.write_json("contract.json", policy.contract.to_dict())
+    rundir.write_json("options.json", dataclasses.asdict(opts))
+    if driver is None:
+        from masq_deploy.drivers.go2.go2 import Go2Driver
+
+        driver = Go2Driver(robot, interface=opts.interface, domain=opts.domain)
+    op = operator or OperatorInput()
+    op.set_velocity(*opts.command)
+    if opts.gait:
+        op.set_gait(opts.gait)
+    events_seen: list[Any] = []
+
+    def on_event(ev: Any) -> None:
+        rundir.event(ev)
+        events_seen.append(ev)
+        if telemetry is not None:
+            telemetry.event(ev)
+
+    from masq_deploy.runtime.observation import ActionDecoder
+
+    decoder = ActionDecoder(policy.contract, robot)
+    sup = Supervisor(robot, policy_kp=decoder.kp, policy_kd=decoder.kd, on_event=on_event)
+    reason, code = "finished", 0
+    loop: ControlLoop | None = None
+    keyboard = None
+    stop_requests = {"n": 0}
+    try:
+        driver.configure()
+        stats = getattr(driver, "stats", {})
+        checks.check_state(
+            driver.read(), robot, crc_errors=stats.get("crc_errors", 0), states_valid=stats.get("states_valid", 1)
+        )
+        driver.activate()
+        est = estimator or StateEstimator(robot, dt=1.0 / robot.rates.command_hz)
+        loop = ControlLoop(
+            driver,
+            robot,
+            sup,
+            est,
+            policy=policy,
+            operator=op,
+            clock=clock,
+            telemetry=telemetry.offer if telemetry is not None else None,
+            use_remote=opts.use_remote,
+            on_tick=on_tick,
+        )
+        pilot = (
+            AutoPilot(op, sup, duration_s=opts.duration, velocity=opts.command, gait=opts.gait, profile=profile)
+            if opts.auto
+            else None
+        )
+        if opts.keyboard and not opts.auto:
+            from masq_deploy.runtime.keyboard import HELP, KeyboardThread
+
+            if KeyboardThread.available():
+                print("keys:" + HELP, flush=True)
+                keyboard = KeyboardThread(op)
+                keyboard.start()
+        if install_signals and threading.current_thread() is threading.main_thread():
+
+            def _interrupt(signum: int, frame: object) -> None:
+                stop_requests["n"] += 1
+                if stop_requests["n"] == 1 and sup.mode in (Mode.STAND, Mode.POLICY, Mode.SIT):
+                    op.request("sit", "interrupted: sitting down")
+                else:
+                    op.estop("interrupted twice: damping")
+                    loop.stop()
+
+            signal.signal(signal.SIGINT, _interrupt)
+            signal.signal(signal.SIGTERM, _interrupt)
+        if opts.realtime and clock is None:
+            for w in set_realtime(cpu=opts.cpu):
+                print(f"warning: {w}", flush=True)
+        t_sit: list[float] = []
+
+        def until() -> bool:
+            now = loop.clock.now()
+            if pilot is not None:
+                pilot.step(now)
+                if pilot.done:
+                    return True
+            if opts.duration is not None and pilot is None and now - t0[0] >= opts.duration:
+                if sup.mode in (Mode.STAND, Mode.POLICY):
+                    op.request("sit", "duration reached")
+                elif sup.mode in (Mode.PASSIVE, Mode.DAMPING):
+                    return True
+            if stop_requests["n"]:
+                if not t_sit:
+                    t_sit.append(now)
+                if sup.mode in (Mode.PASSIVE, Mode.DAMPING):
+                    return True
+                if now - t_sit[0] > opts.sit_timeout_s:
+                    op.estop("sit did not finish in time")
+            return False
+
+        t0 = [loop.clock.now()]
+        loop.run(until=until)
+        if stop_requests["n"]:
+            reason, code = "interrupted", 130
+        if sup.mode is Mode.DAMPING:
+            last = next((e for e in reversed(sup.events) if e.kind not in ("transition",)), None)
+            reason, code = f"damping: {last.kind}: {last.reason}" if last else "damping", 1
+    except BaseException as exc:
+        reason, code = f"error: {exc.__class__.__name__}: {exc}", 1
+        raise
+    finally:
+        if keyboard is not None:
+            keyboard.stop()
+        driver.shutdown()
+        timing = loop.timing.summary() if loop is not None else {}
+        rundir.write_json("timing.json", timing)
+        counts = dict(sup.counts)
+        driver_stats = dict(getattr(driver, "stats", {}))
+        rundir.write_json(
+            "summary.json",
+            {
+                "reason": reason,
+                "exit_code": code,
+                "final_mode": sup.mode.value,
+                "events": counts,
+                "driver": driver_stats,
+            },
+        )
+        rundir.close()
+        if telemetry is not None:
+            telemetry.close(timing)
+        if install_signals and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    log.info("run %s: %s", rundir.path, json.dumps(counts))
+    return RunResult(
+        exit_code=code, reason=reason, run_dir=rundir.path, timing=timing, counts=counts, final_mode=sup.mode.value
+    )

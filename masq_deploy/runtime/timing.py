@@ -1,0 +1,97 @@
+"""Per-tick timing of the control loop: period error, compute time per section, overruns."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+SECTIONS = ("read", "estimate", "policy", "safety", "write", "telemetry")
+
+
+class LoopTiming:
+    """Preallocated ring buffers of per-tick timings (s).
+
+    Args:
+        period: The nominal tick period (s).
+        capacity: Ticks kept for the percentiles (older ones are overwritten; counts stay exact).
+    """
+
+    def __init__(self, period: float, capacity: int = 1 << 17) -> None:
+        self.period = period
+        self.capacity = capacity
+        self.period_error = np.zeros(capacity)
+        self.compute = np.zeros(capacity)
+        self.sections = {name: np.zeros(capacity) for name in SECTIONS}
+        self.ticks = 0
+        self.overruns = 0
+        self._i = 0
+        self._marks = {name: 0.0 for name in SECTIONS}
+
+    def begin(self, deadline: float, start: float) -> None:
+        """A tick started at ``start`` for ``deadline``."""
+        self._i = self.ticks % self.capacity
+        self.period_error[self._i] = start - deadline
+        for name in SECTIONS:
+            self.sections[name][self._i] = 0.0
+
+    def section(self, name: str, seconds: float) -> None:
+        """Add ``seconds`` of compute to a section of the current tick."""
+        self.sections[name][self._i] += seconds
+
+    def end(self, deadline: float, start: float, end: float) -> bool:
+        """The tick's work is done; returns True when it overran (finished past the next deadline)."""
+        self.compute[self._i] = end - start
+        self.ticks += 1
+        over = end > deadline + self.period
+        if over:
+            self.overruns += 1
+        return over
+
+    def _valid(self, arr: np.ndarray) -> np.ndarray:
+        return arr[: min(self.ticks, self.capacity)]
+
+    def summary(self) -> dict:
+        """p50/p99/max of the period error and of every section (microseconds), and the overrun count."""
+
+        def stats(arr: np.ndarray) -> dict:
+            a = self._valid(arr)
+            if a.size == 0:
+                return {"p50_us": 0.0, "p99_us": 0.0, "max_us": 0.0}
+            p50, p99 = np.percentile(a, [50, 99])
+            return {"p50_us": round(p50 * 1e6, 1), "p99_us": round(p99 * 1e6, 1), "max_us": round(a.max() * 1e6, 1)}
+
+        return {
+            "ticks": self.ticks,
+            "period_us": round(self.period * 1e6, 1),
+            "overruns": self.overruns,
+            "overrun_pct": round(100.0 * self.overruns / max(self.ticks, 1), 3),
+            "period_error": stats(np.abs(self.period_error)),
+            "compute": stats(self.compute),
+            "sections": {name: stats(arr) for name, arr in self.sections.items()},
+        }
+
+    def format_summary(self) -> str:
+        """The summary as a few readable lines."""
+        return self.format_dict(self.summary())
+
+    @staticmethod
+    def format_dict(s: dict) -> str:
+        """A summary dict (from :meth:`summary`) as a few readable lines."""
+        if not s:
+            return "no ticks ran"
+        pe, c = s["period_error"], s["compute"]
+        lines = [
+            f"ticks {s['ticks']} at {1e6 / s['period_us']:.0f} Hz, overruns {s['overruns']} ({s['overrun_pct']} %)",
+            f"period error  p50 {pe['p50_us']:8.1f} us  p99 {pe['p99_us']:8.1f} us  max {pe['max_us']:8.1f} us",
+            f"compute       p50 {c['p50_us']:8.1f} us  p99 {c['p99_us']:8.1f} us  max {c['max_us']:8.1f} us",
+        ]
+        for name, v in s["sections"].items():
+            lines.append(
+                f"  {name:11s} p50 {v['p50_us']:8.1f} us  p99 {v['p99_us']:8.1f} us  max {v['max_us']:8.1f} us"
+            )
+        return "\n".join(lines)
+
+    def to_json(self) -> str:
+        """The summary as JSON."""
+        return json.dumps(self.summary(), indent=2)

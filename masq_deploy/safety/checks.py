@@ -1,0 +1,70 @@
+"""Startup checks: run before anything moves; each failure is one line and a non-zero exit."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from masq_deploy.config import RobotConfig
+from masq_deploy.contract import PolicyContract
+from masq_deploy.drivers.base import RobotState
+from masq_deploy.errors import SafetyError
+
+#: How far outside its limits a measured joint may read at startup (rad): encoders and the lying pose
+#: can sit a hair past the published range.
+STARTUP_JOINT_TOLERANCE = 0.05
+
+
+def check_contract(contract: PolicyContract, robot: RobotConfig) -> None:
+    """The policy's contract fits this robot: joints, rates, gains, gaits."""
+    names = set(robot.robot.joint_names)
+    missing = [n for n in contract.policy_joint_names() if n not in names]
+    if missing:
+        raise SafetyError(f"startup check: policy joints {missing} are not joints of {robot.robot.name}")
+    ticks = contract.policy.dt * robot.rates.command_hz
+    if abs(ticks - round(ticks)) > 1e-6 or round(ticks) < 1:
+        raise SafetyError(
+            f"startup check: policy dt {contract.policy.dt} s is not a whole number of "
+            f"{robot.rates.command_hz} Hz command ticks"
+        )
+    for key in ("kp", "kd"):
+        gains = contract.action.leg_gain(key)
+        if not all(math.isfinite(g) and g >= 0 for g in gains):
+            raise SafetyError(f"startup check: policy {key} {gains} must be finite and >= 0")
+    for leg, pose in contract.action.default_pos.items():
+        for j, q in zip(("hip", "thigh", "calf"), pose, strict=True):
+            i = robot.robot.joint_names.index(f"{leg}_{j}_joint")
+            lo, hi = robot.joints.pos_min[i], robot.joints.pos_max[i]
+            if not lo <= q <= hi:
+                raise SafetyError(f"startup check: policy default pose {leg}_{j} {q} rad is outside [{lo}, {hi}]")
+
+
+def check_state(state: RobotState, robot: RobotConfig, *, crc_errors: int = 0, states_valid: int = 1) -> None:
+    """The state stream is alive and valid, and every joint is inside its limits."""
+    if states_valid < 1:
+        raise SafetyError("startup check: no valid LowState received")
+    if crc_errors > 0.01 * (crc_errors + states_valid):
+        raise SafetyError(
+            f"startup check: {crc_errors} of {crc_errors + states_valid} LowState frames failed the "
+            "CRC (a bad cable, or a peer that computes the CRC wrong)"
+        )
+    if not (np.isfinite(state.q).all() and np.isfinite(state.quat).all()):
+        raise SafetyError("startup check: the state holds NaN or Inf")
+    lo = np.array(robot.joints.pos_min) - STARTUP_JOINT_TOLERANCE
+    hi = np.array(robot.joints.pos_max) + STARTUP_JOINT_TOLERANCE
+    bad = np.flatnonzero((state.q < lo) | (state.q > hi))
+    if bad.size:
+        i = int(bad[0])
+        raise SafetyError(
+            f"startup check: joint {robot.robot.joint_names[i]} reads {state.q[i]:+.3f} rad, outside its limits "
+            f"[{robot.joints.pos_min[i]}, {robot.joints.pos_max[i]}]"
+            + (f" (and {bad.size - 1} more)" if bad.size > 1 else "")
+            + ": move it back by hand with the motors off"
+        )
+
+
+def check_released(modes_after: str) -> None:
+    """Sport mode no longer owns the motors."""
+    if modes_after:
+        raise SafetyError(f"startup check: sport mode {modes_after!r} still owns the motors")
