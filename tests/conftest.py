@@ -26,3 +26,15 @@ def _isolated_home(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest
     base = tmp_path_factory.mktemp("xdg")
     for var in ("XDG_CONFIG_HOME", "XDG_CACHE_HOME", "XDG_DATA_HOME", "XDG_STATE_HOME", "XDG_RUNTIME_DIR"):
         monkeypatch.setenv(var, str(base / var.lower()))
+
+
+@pytest.fixture(scope="session")
+def example_policy_path(tmp_path_factory: pytest.TempPathFactory):
+    """The example MAPPO checkpoint exported to ONNX once per test session."""
+    pytest.importorskip("torch")
+    from masq_deploy.export.onnx_export import export_policy
+
+    out = tmp_path_factory.mktemp("policy") / "example.onnx"
+    ex = REPO_ROOT / "examples" / "masq_example"
+    export_policy(ex / "actor.pt", ex / "spec.toml", out)
+    return out

@@ -88,6 +88,7 @@ def run_session(
     telemetry: Any = None,
     install_signals: bool = True,
     on_tick: Any = None,
+    policy: Any = None,
 ) -> RunResult:
     """Run one deployment.
 
@@ -102,6 +103,7 @@ def run_session(
         telemetry: Telemetry sink with ``offer(record)``, ``close()`` and ``run_dir`` hooks, or None.
         install_signals: Handle SIGINT/SIGTERM (sit, then exit; twice: damping). Only from the main thread.
         on_tick: Called with the loop after every tick (tests inject faults here).
+        policy: A loaded policy, instead of loading ``opts.policy``.
 
     Returns:
         A :class:`RunResult`; exit code 0 after a clean sit, 1 after a fault, 130 after an interrupt.
@@ -109,7 +111,7 @@ def run_session(
     from masq_deploy.runtime.estimator import StateEstimator
 
     robot = robot or load_robot_config(opts.robot)
-    policy = load_policy(opts.policy)
+    policy = policy if policy is not None else load_policy(opts.policy)
     checks.check_contract(policy.contract, robot)
     profile = load_profile(opts.profile) if opts.profile else None
     gaits = set(policy.contract.gait.table)

@@ -1,0 +1,153 @@
+"""The control loop and a whole run in lockstep: the real loop, supervisor, estimator, ONNX policy and
+MuJoCo physics, with a fake clock so each test runs faster than real time and deterministically."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from masq_deploy.config import load_robot_config
+from masq_deploy.drivers.mujoco_sim.driver import SimDriver
+from masq_deploy.runtime.clock import FakeClock
+from masq_deploy.runtime.onnx_policy import OnnxPolicy
+from masq_deploy.runtime.operator import OperatorInput
+from masq_deploy.runtime.session import RunOptions, run_session
+
+ROBOT = load_robot_config("go2")
+PERIOD = 1.0 / ROBOT.rates.command_hz
+
+
+class ProbePolicy:
+    """Wraps a real OnnxPolicy: counts steps and resets, and can turn one step's action into NaN."""
+
+    def __init__(self, inner: OnnxPolicy, nan_at_step: int | None = None, scale: float = 1.0) -> None:
+        self.inner, self.contract = inner, inner.contract
+        self.steps = 0
+        self.resets = 0
+        self.nan_at_step = nan_at_step
+        self.scale = scale
+
+    def reset(self) -> None:
+        self.resets += 1
+        self.inner.reset()
+
+    def step(self, obs: np.ndarray) -> np.ndarray:
+        self.steps += 1
+        act = self.inner.step(obs) * self.scale
+        if self.steps == self.nan_at_step:
+            act = act.copy()
+            act[1, 1] = np.nan
+        return act
+
+
+def _run(policy, tmp_path, *, duration=5.0, operator=None, on_tick=None, auto=True, **kw):
+    clock = FakeClock(100.0)
+    driver = SimDriver(ROBOT, clock=clock.now)
+    opts = RunOptions(auto=auto, duration=duration, run_root=tmp_path, realtime=False, keyboard=False, **kw)
+    result = run_session(
+        opts, driver=driver, clock=clock, install_signals=False, operator=operator, on_tick=on_tick, policy=policy
+    )
+    return result, driver
+
+
+def _transitions(run_dir) -> list[str]:
+    events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
+    return [e["reason"].split(":")[0] for e in events if e["kind"] == "transition"]
+
+
+def test_auto_run_stands_enters_policy_sits_and_exits_clean(example_policy_path, tmp_path) -> None:
+    policy = ProbePolicy(OnnxPolicy.load(example_policy_path))
+    result, driver = _run(policy, tmp_path, duration=4.0)
+    assert result.exit_code == 0 and result.final_mode == "PASSIVE", result.reason
+    assert _transitions(result.run_dir) == ["PASSIVE -> STAND", "STAND -> POLICY", "POLICY -> SIT", "SIT -> PASSIVE"]
+    for name in ("config.json", "contract.json", "events.jsonl", "timing.json", "summary.json"):
+        assert (result.run_dir / name).exists(), name
+    assert result.timing["ticks"] > 2000 and "policy" in result.timing["sections"]
+    # the policy ran at the contract's rate: one step per 10 ticks during the ~2 s in POLICY
+    assert 80 <= policy.steps <= 110 and policy.resets == 1
+    assert driver.lifecycle.value == "finalized"
+
+
+def test_nan_action_damps_on_that_tick(example_policy_path, tmp_path) -> None:
+    policy = ProbePolicy(OnnxPolicy.load(example_policy_path), nan_at_step=5)
+    seen = {}
+
+    def on_tick(loop) -> None:
+        if policy.steps == 5 and "t" not in seen:
+            seen["t"], seen["mode"] = loop.clock.now(), loop.sup.mode.value
+
+    result, _ = _run(policy, tmp_path, on_tick=on_tick)
+    assert result.exit_code == 1 and result.final_mode == "DAMPING"
+    assert seen["mode"] == "DAMPING", "DAMPING must be entered on the tick whose action was NaN"
+    damp = [
+        e
+        for e in map(json.loads, (result.run_dir / "events.jsonl").read_text().splitlines())
+        if e["kind"] == "policy_nan"
+    ]
+    assert len(damp) == 1 and damp[0]["t"] == pytest.approx(seen["t"])
+
+
+def test_estop_acts_on_the_next_tick(tmp_path, example_policy_path) -> None:
+    op = OperatorInput()
+    state = {}
+
+    def on_tick(loop) -> None:
+        if loop.sup.mode.value == "POLICY" and "sent" not in state:
+            op.estop("test e-stop")
+            state["sent"] = loop.tick_count
+        elif "sent" in state and "damped" not in state and loop.sup.mode.value == "DAMPING":
+            state["damped"] = loop.tick_count
+
+    result, _ = _run(OnnxPolicy.load(example_policy_path), tmp_path, operator=op, on_tick=on_tick)
+    assert state["damped"] == state["sent"] + 1 and result.counts["estop"] == 1 and result.exit_code == 1
+
+
+def test_operator_link_lost_zeroes_velocity_within_0_6_s(tmp_path, example_policy_path) -> None:
+    op = OperatorInput(streaming=True)
+    log = {}
+
+    def on_tick(loop) -> None:
+        now = loop.clock.now()
+        if loop.sup.mode.value == "POLICY":
+            log.setdefault("t_policy", now)
+            if now - log["t_policy"] < 0.5:  # the operator streams for half a second, then goes quiet
+                op.set_velocity(0.4, 0.0, 0.0, now=now)
+                log["last_heard"] = now
+            elif "zero_at" not in log and loop.commands.get("lin_vel_x") == 0.0:
+                log["zero_at"] = now
+        else:
+            op.heartbeat(now)
+
+    result, _ = _run(OnnxPolicy.load(example_policy_path), tmp_path, duration=4.0, operator=op, on_tick=on_tick)
+    assert log["zero_at"] - log["last_heard"] <= 0.6
+    assert result.counts.get("operator_lost", 0) >= 1
+
+
+def test_reentering_policy_resets_the_hidden_state(tmp_path, example_policy_path) -> None:
+    policy = ProbePolicy(OnnxPolicy.load(example_policy_path))
+    op = OperatorInput()
+    plan = {"back_to_stand": False, "again": False}
+
+    def on_tick(loop) -> None:
+        if loop.sup.mode.value == "POLICY" and policy.steps == 10 and not plan["back_to_stand"]:
+            op.request("stand", "test")
+            plan["back_to_stand"] = True
+        elif (
+            plan["back_to_stand"]
+            and not plan["again"]
+            and loop.sup.mode.value == "STAND"
+            and loop.sup.interpolation_done()
+        ):
+            op.request("policy", "test")
+            plan["again"] = True
+
+    _run(policy, tmp_path, duration=9.0, operator=op, on_tick=on_tick)
+    assert plan["again"] and policy.resets == 2
+
+
+def test_huge_actions_are_clamped_to_joint_limits_and_counted(tmp_path, example_policy_path) -> None:
+    policy = ProbePolicy(OnnxPolicy.load(example_policy_path), scale=1e4)
+    result, _ = _run(policy, tmp_path, duration=3.0)
+    assert result.counts.get("joint_limit", 0) > 0
