@@ -170,6 +170,8 @@ class RobotConfig:
     rates: RatesSection
     dds: DdsSection
     safety: SafetySection
+    #: State estimator parameters (see :class:`masq_deploy.runtime.estimator.EstimatorConfig`).
+    estimator: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         names = self.robot.joint_names
@@ -178,12 +180,23 @@ class RobotConfig:
             "joint_map.policy_joint_names",
             "the same 12 names as robot.joint_names",
         )
+        self.estimator_config()  # reject a bad [estimator] table at load time
         derived = [names.index(n) for n in self.joint_map.policy_joint_names]
         check(
             derived == list(self.joint_map.policy_to_sdk),
             "joint_map.policy_to_sdk",
             f"{derived} (the SDK index of each policy_joint_names entry), got {self.joint_map.policy_to_sdk}",
         )
+
+    def estimator_config(self):  # noqa: ANN201 - the type lives in runtime.estimator, which imports this module
+        """The [estimator] table as a validated EstimatorConfig."""
+        from masq_deploy.runtime.estimator import EstimatorConfig
+
+        try:
+            return from_dict(EstimatorConfig, self.estimator, "", prefix="estimator.")
+        except ConfigError as exc:
+            # Raised inside RobotConfig's own validation, which names the file: drop the empty source.
+            raise ConfigError(str(exc).removeprefix(": ")) from None
 
     def to_dict(self) -> dict:
         """Plain values, as they would be written back to TOML."""

@@ -154,18 +154,19 @@ def _build(ctx: _Ctx, cls: type[T], data: dict[str, Any], prefix: str = "") -> T
         raise ConfigError(f"{ctx.source}: {prefix}{exc}") from None
 
 
-def from_dict(cls: type[T], data: dict[str, Any], source: str) -> T:
+def from_dict(cls: type[T], data: dict[str, Any], source: str, prefix: str = "") -> T:
     """Build ``cls`` from a parsed TOML document, validating every key.
 
     Args:
         cls: A dataclass type.
         data: The parsed document.
         source: What to name in error messages (normally the file path).
+        prefix: Dotted key prefix for messages about a nested table, e.g. ``"estimator."``.
 
     Returns:
         An instance of ``cls``.
     """
-    return _build(_Ctx(source), cls, data)
+    return _build(_Ctx(source), cls, data, prefix)
 
 
 def to_dict(obj: Any) -> Any:

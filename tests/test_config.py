@@ -55,6 +55,12 @@ def test_go2_config_loads_with_expected_figures() -> None:
         (r"^domain = 0", 'domain = "zero"', r"dds.domain: expected an integer, got str 'zero'"),
         (r"^\[dds\]", "[dds\n", r"go2_bad.toml: not valid TOML"),
         (r"^interface = \"eth0\"\n", "", r"dds.interface: expected this key \(it is required\)"),
+        (
+            r"^contact_on_n = 20.0",
+            "contact_on_n = 5.0",
+            r"estimator.contact_off_n: expected a value below contact_on_n",
+        ),
+        (r"^gravity = 9.81", "gravity = 9.81\ngravty = 1.0", r"estimator.gravty: expected one of the known keys"),
     ],
 )
 def test_bad_config_gives_one_line_naming_file_and_key(tmp_path: Path, old: str, new: str, message: str) -> None:

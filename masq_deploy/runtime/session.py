@@ -154,7 +154,7 @@ def run_session(
             driver.read(), robot, crc_errors=stats.get("crc_errors", 0), states_valid=stats.get("states_valid", 1)
         )
         driver.activate()
-        est = estimator or StateEstimator(robot, dt=1.0 / robot.rates.command_hz)
+        est = estimator or StateEstimator(robot, dt=1.0 / robot.rates.command_hz, config=robot.estimator_config())
         loop = ControlLoop(
             driver,
             robot,

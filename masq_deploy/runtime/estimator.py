@@ -1,0 +1,315 @@
+"""Body state estimation for the policy: gravity direction, angular and linear velocity, foot contacts.
+
+The Go2 does not measure its linear velocity, so what the policy sees is estimated here every command tick
+(500 Hz), on the robot and in the MuJoCo fake alike:
+
+- Contacts: foot force with hysteresis, so a reading hovering near one threshold cannot chatter.
+- Leg odometry: a stance foot does not move on the ground, so each stance leg gives the trunk velocity
+  ``v = -(J dq + omega x p_foot) + omega_calf x (r n)``, where the last term accounts for the foot sphere rolling
+  on its contact point (``r`` the sphere radius, ``n`` the world up direction, ``omega_calf`` the calf's angular
+  velocity). Legs are averaged with a weight that ramps from 0 to 1 after touchdown, because a foot that has
+  just landed is still sliding and ringing.
+- A Kalman filter fuses that with the IMU: the state is the world-frame velocity of the IMU point and the
+  accelerometer bias; the prediction integrates the accelerometer rotated to the world minus gravity, the
+  correction is the leg odometry moved to the IMU point. With no leg in stance the filter only predicts.
+
+Process and measurement noise are isotropic, so the 6-state covariance is a 2x2 block (velocity, bias) times
+the 3x3 identity in any frame: the filter runs on four Python floats and costs no matrix inverse.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from masq_deploy.config import RobotConfig
+from masq_deploy.config_schema import check
+from masq_deploy.drivers.base import RobotState
+from masq_deploy.runtime.kinematics import Go2Kinematics, LegGeometry
+
+
+@dataclasses.dataclass(kw_only=True)
+class EstimatorConfig:
+    """Estimator parameters. Force thresholds are in the unit of ``RobotState.foot_force``: N in the MuJoCo
+    fake; the real Go2 reports raw sensor counts, so calibrate them per robot (standing load per foot is about a
+    quarter of the robot's weight, ~37 N)."""
+
+    #: Foot force above which a foot enters contact (N or sensor units).
+    contact_on_n: float = 20.0
+    #: Foot force below which a foot leaves contact (N or sensor units); below contact_on_n (hysteresis).
+    contact_off_n: float = 10.0
+    #: Time after touchdown during which a stance leg is not trusted at all (s): impact and slide.
+    touchdown_delay_s: float = 0.006
+    #: Time over which a stance leg's weight then ramps from 0 to 1 (s).
+    touchdown_ramp_s: float = 0.02
+    #: Std of one fully weighted stance leg's velocity reading (m/s): joint velocity noise, foot slip.
+    leg_vel_std: float = 0.1
+    #: Std of each accelerometer sample (m/s^2) at the update rate, including vibration and model error.
+    acc_noise_std: float = 1.0
+    #: Random-walk density of the accelerometer bias (m/s^2 per sqrt(s)).
+    acc_bias_walk: float = 0.02
+    #: Bound on the bias estimate (m/s^2), so a run of bad leg readings cannot teach the filter a large bias.
+    acc_bias_max: float = 0.5
+    #: Initial velocity std (m/s), so the first stance readings are taken nearly as they are.
+    init_vel_std: float = 1.0
+    #: Initial bias std (m/s^2).
+    init_bias_std: float = 0.1
+    #: IMU position in the trunk frame (m): the accelerometer measures that point, not the trunk origin.
+    imu_pos: tuple[float, float, float] = (-0.02557, 0.0, 0.04232)
+    #: Gravitational acceleration (m/s^2).
+    gravity: float = 9.81
+
+    def __post_init__(self) -> None:
+        check(
+            self.contact_off_n < self.contact_on_n,
+            "contact_off_n",
+            f"a value below contact_on_n ({self.contact_on_n}), got {self.contact_off_n}",
+        )
+        for name in ("touchdown_delay_s", "touchdown_ramp_s", "acc_bias_walk", "acc_bias_max", "init_bias_std"):
+            check(getattr(self, name) >= 0.0, name, f"a value >= 0, got {getattr(self, name)}")
+        for name in ("leg_vel_std", "acc_noise_std", "init_vel_std", "gravity"):
+            check(getattr(self, name) > 0.0, name, f"a value > 0, got {getattr(self, name)}")
+        check(len(self.imu_pos) == 3, "imu_pos", f"(x, y, z) in m, got {self.imu_pos}")
+
+
+@dataclasses.dataclass
+class BodyEstimate:
+    """What the estimator knows after one update. Every array is owned by the estimator and overwritten in place
+    by the next :meth:`StateEstimator.update`: copy what must outlive a tick.
+
+    Attributes:
+        projected_gravity: (3,) unit gravity direction in the body frame ((0, 0, -1) when level).
+        base_ang_vel: (3,) body angular velocity (rad/s), body frame (the gyro).
+        base_lin_vel: (3,) trunk origin velocity (m/s), body frame: leg odometry fused with the IMU.
+        contacts: (4,) bool, SDK leg order: foot force with hysteresis.
+        foot_pos: (4, 3) foot sphere centres (m), body frame, SDK leg order.
+        stance_weight: (4,) weight of each leg in the odometry, 0..1 (0 in swing and right after touchdown).
+        leg_lin_vel: (3,) weighted leg-odometry velocity of the trunk origin (m/s), body frame, before fusion;
+            holds its last value while no leg is weighted.
+        acc_bias: (3,) estimated accelerometer bias (m/s^2), body frame.
+        lin_vel_std: Std of the velocity estimate per axis (m/s).
+    """
+
+    projected_gravity: np.ndarray = dataclasses.field(default_factory=lambda: np.array([0.0, 0.0, -1.0]))
+    base_ang_vel: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    base_lin_vel: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    contacts: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4, dtype=bool))
+    foot_pos: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((4, 3)))
+    stance_weight: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
+    leg_lin_vel: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    acc_bias: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    lin_vel_std: float = 0.0
+
+
+def projected_gravity(quat: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Gravity's direction in the body frame: ``R(quat)^T (0, 0, -1)``.
+
+    Args:
+        quat: (4,) body orientation (w, x, y, z); need not be exactly unit.
+        out: Optional (3,) destination.
+
+    Returns:
+        (3,) unit vector; (0, 0, -1) when level.
+    """
+    w, x, y, z = (float(v) for v in quat)
+    n = w * w + x * x + y * y + z * z
+    s = 2.0 / n if n > 0.0 else 0.0
+    if out is None:
+        out = np.empty(3)
+    # The third row of the rotation matrix, negated.
+    out[0] = -s * (x * z - w * y)
+    out[1] = -s * (y * z + w * x)
+    out[2] = -(1.0 - s * (x * x + y * y))
+    return out
+
+
+class StateEstimator:
+    """Estimates what the policy observes about the trunk, once per command tick.
+
+    Call :meth:`update` once per command tick with the newest state; the filter assumes a fixed period ``dt``
+    (a late tick integrates the IMU over ``dt`` all the same). A state whose IMU values are not finite is skipped
+    (counted in :attr:`skipped`); one with non-finite joints or forces is not used to correct the velocity.
+
+    Args:
+        robot: The robot config; its leg names give the legs' order and sides.
+        dt: Update period (s): the command tick.
+        config: Filter parameters; defaults when omitted.
+        geometry: Leg dimensions; the Go2's when omitted.
+    """
+
+    def __init__(
+        self,
+        robot: RobotConfig,
+        *,
+        dt: float = 0.002,
+        config: EstimatorConfig | None = None,
+        geometry: LegGeometry | None = None,
+    ) -> None:
+        if not dt > 0.0:
+            raise ValueError(f"StateEstimator: dt must be > 0 s, got {dt}")
+        self.config = config if config is not None else EstimatorConfig()
+        self.dt = float(dt)
+        #: Leg kinematics of the latest update (positions, foot velocities, Jacobians).
+        self.kin = Go2Kinematics(geometry, robot.robot.legs)
+        cfg = self.config
+        self._r_foot = self.kin.geometry.foot_radius
+        self._imu = tuple(float(v) for v in cfg.imu_pos)
+        self._delay_ticks = cfg.touchdown_delay_s / self.dt
+        self._inv_ramp = 1.0 / max(cfg.touchdown_ramp_s / self.dt, 1.0)
+        # Discrete process noise per tick: velocity from accelerometer noise, bias from its random walk.
+        self._qv = (cfg.acc_noise_std * self.dt) ** 2
+        self._qb = cfg.acc_bias_walk**2 * self.dt
+        self._r_leg = cfg.leg_vel_std**2
+        #: The estimate, overwritten by every update; foot_pos is a view of the kinematics' foot positions.
+        self.estimate = BodyEstimate(foot_pos=self.kin.pos)
+        self._above_on = np.zeros(4, dtype=bool)
+        self._above_off = np.zeros(4, dtype=bool)
+        self._stance_ticks = np.zeros(4)
+        self._sums = np.zeros(9)
+        #: Ticks skipped because the IMU sample was not finite (since construction).
+        self.skipped = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything: zero velocity and bias, no contacts, initial uncertainty."""
+        cfg = self.config
+        e = self.estimate
+        e.projected_gravity[:] = (0.0, 0.0, -1.0)
+        e.base_ang_vel[:] = 0.0
+        e.base_lin_vel[:] = 0.0
+        e.contacts[:] = False
+        e.foot_pos[:] = 0.0
+        e.stance_weight[:] = 0.0
+        e.leg_lin_vel[:] = 0.0
+        e.acc_bias[:] = 0.0
+        self._stance_ticks[:] = 0.0
+        # World-frame velocity of the IMU point (m/s) and body-frame accelerometer bias (m/s^2).
+        self._v = [0.0, 0.0, 0.0]
+        self._b = [0.0, 0.0, 0.0]
+        # Per-axis covariance of (velocity, bias): [[pvv, pvb], [pvb, pbb]].
+        self._pvv = cfg.init_vel_std**2
+        self._pvb = 0.0
+        self._pbb = cfg.init_bias_std**2
+        e.lin_vel_std = math.sqrt(self._pvv)
+
+    def update(self, state: RobotState) -> BodyEstimate:
+        """Advance the estimate by one tick.
+
+        Args:
+            state: The latest robot state (SDK order, SI units; foot force in the unit of the thresholds).
+
+        Returns:
+            :attr:`estimate`, updated in place.
+        """
+        cfg = self.config
+        e = self.estimate
+        dt = self.dt
+
+        # 3-vectors are cheaper as Python floats than through numpy calls.
+        w, x, y, z = state.quat.tolist()
+        wx, wy, wz = state.gyro.tolist()
+        ax, ay, az = state.acc.tolist()
+        if not math.isfinite(w + x + y + z + wx + wy + wz + ax + ay + az):
+            # A corrupt IMU sample would stay in the integrated velocity for good: skip the tick instead.
+            self.skipped += 1
+            return e
+        # Body -> world rotation from the quaternion (normalised on the way: the wire carries float32).
+        n = w * w + x * x + y * y + z * z
+        s = 2.0 / n if n > 0.0 else 0.0
+        r00, r01, r02 = 1.0 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y)
+        r10, r11, r12 = s * (x * y + w * z), 1.0 - s * (x * x + z * z), s * (y * z - w * x)
+        r20, r21, r22 = s * (x * z - w * y), s * (y * z + w * x), 1.0 - s * (x * x + y * y)
+        e.projected_gravity[:] = (-r20, -r21, -r22)
+        e.base_ang_vel[:] = (wx, wy, wz)
+        ix, iy, iz = self._imu
+        # omega x p_imu: the IMU point's velocity relative to the trunk origin.
+        ox, oy, oz = wy * iz - wz * iy, wz * ix - wx * iz, wx * iy - wy * ix
+
+        # Contacts with hysteresis: in above the on threshold, out below the off threshold.
+        f = state.foot_force
+        np.greater(f, cfg.contact_on_n, out=self._above_on)
+        np.greater_equal(f, cfg.contact_off_n, out=self._above_off)
+        np.logical_and(self._above_off, e.contacts, out=self._above_off)
+        np.logical_or(self._above_on, self._above_off, out=e.contacts)
+        ticks = self._stance_ticks
+        ticks += 1.0
+        ticks *= e.contacts
+        wgt = e.stance_weight
+        np.subtract(ticks, self._delay_ticks, out=wgt)
+        wgt *= self._inv_ramp
+        np.minimum(wgt, 1.0, out=wgt)
+        np.maximum(wgt, 0.0, out=wgt)
+
+        # Prediction: v += (R (acc - bias) - g) dt at the IMU point.
+        b = self._b
+        ax -= b[0]
+        ay -= b[1]
+        az -= b[2]
+        v = self._v
+        v[0] += (r00 * ax + r01 * ay + r02 * az) * dt
+        v[1] += (r10 * ax + r11 * ay + r12 * az) * dt
+        v[2] += (r20 * ax + r21 * ay + r22 * az - cfg.gravity) * dt
+        pvv, pvb, pbb = self._pvv, self._pvb, self._pbb
+        pvv += dt * (dt * pbb - 2.0 * pvb) + self._qv
+        pvb -= dt * pbb
+        pbb += self._qb
+
+        kin = self.kin
+        kin.update(state.q, state.dq)
+        w_sum = float(wgt.sum())
+        if w_sum > 0.0:
+            # The leg reading is linear in per-leg terms, so weight-sum positions, foot velocities and calf rates
+            # across the legs first (one product) and finish on 3-vectors:
+            #   v_origin = -(sum w J dq + omega x sum w p - (sum w omega_c) x (r n)) / sum w,
+            # omega_c = omega + calf rate relative to the trunk, n = the world's up in the body frame.
+            np.matmul(wgt, kin.leg_state, out=self._sums)
+            px, py, pz, fx, fy, fz, cx, cy, cz = sums = self._sums.tolist()
+            # A corrupt joint sample (NaN) must not reach the filter state either.
+            finite = math.isfinite(sum(sums))
+        else:
+            finite = False
+        if finite:
+            cx += w_sum * wx
+            cy += w_sum * wy
+            cz += w_sum * wz
+            r = self._r_foot
+            nx, ny, nz = r * r20, r * r21, r * r22
+            inv = 1.0 / w_sum
+            lx = -(fx + wy * pz - wz * py - (cy * nz - cz * ny)) * inv
+            ly = -(fy + wz * px - wx * pz - (cz * nx - cx * nz)) * inv
+            lz = -(fz + wx * py - wy * px - (cx * ny - cy * nx)) * inv
+            e.leg_lin_vel[:] = (lx, ly, lz)
+            # Correction with the leg reading moved to the IMU point and turned into the world frame.
+            lx += ox
+            ly += oy
+            lz += oz
+            dx = r00 * lx + r01 * ly + r02 * lz - v[0]
+            dy = r10 * lx + r11 * ly + r12 * lz - v[1]
+            dz = r20 * lx + r21 * ly + r22 * lz - v[2]
+            s_inn = pvv + self._r_leg * inv
+            kv = pvv / s_inn
+            kb = pvb / s_inn
+            v[0] += kv * dx
+            v[1] += kv * dy
+            v[2] += kv * dz
+            # The bias lives in the body frame: turn the world innovation back.
+            lim = cfg.acc_bias_max
+            b[0] = min(lim, max(-lim, b[0] + kb * (r00 * dx + r10 * dy + r20 * dz)))
+            b[1] = min(lim, max(-lim, b[1] + kb * (r01 * dx + r11 * dy + r21 * dz)))
+            b[2] = min(lim, max(-lim, b[2] + kb * (r02 * dx + r12 * dy + r22 * dz)))
+            pbb -= kb * pvb
+            pvb *= 1.0 - kv
+            pvv *= 1.0 - kv
+        self._pvv, self._pvb, self._pbb = pvv, pvb, pbb
+        e.lin_vel_std = math.sqrt(pvv)
+        e.acc_bias[:] = b
+
+        # Output: the trunk origin's body-frame velocity, R^T v_imu - omega x p_imu.
+        e.base_lin_vel[:] = (
+            r00 * v[0] + r10 * v[1] + r20 * v[2] - ox,
+            r01 * v[0] + r11 * v[1] + r21 * v[2] - oy,
+            r02 * v[0] + r12 * v[1] + r22 * v[2] - oz,
+        )
+        return e
