@@ -36,8 +36,12 @@ def run_export(args: argparse.Namespace) -> int:
     print(f"layout      {r.actor.describe()}")
     print(f"spec        {args.spec}: {c.policy.name}, {c.policy.kind}, {c.policy.activation}, dt {c.policy.dt:g} s")
     segments = ", ".join(f"{name} {err:.2g}" for name, err in p.segments.items())
-    print(f"parity      max abs error {r.max_abs_err:.3g} <= tol {r.tol:g} over {p.steps} steps, GRU reset at step "
-          f"{p.reset_step} (actions {p.action_err:.3g}, state {p.hidden_err:.3g}; {segments})")
+    if r.actor.recurrent:
+        detail = (f", GRU reset at step {p.reset_step} (actions {p.action_err:.3g}, state {p.hidden_err:.3g}; "
+                  f"{segments})")
+    else:
+        detail = f" ({segments})"
+    print(f"parity      max abs error {r.max_abs_err:.3g} <= tol {r.tol:g} over {p.steps} steps{detail}")
     print(f"wrote       {r.path} ({r.file_bytes} bytes, {r.num_params} parameters, sha256 {r.onnx_sha256[:16]}...)")
     return 0
 
