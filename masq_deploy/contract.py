@@ -99,7 +99,8 @@ class PolicySection:
     #: ``multi_agent`` (MASQ: one actor shared by the legs) or ``single_agent`` (whole body).
     kind: str = dataclasses.field(default="multi_agent", metadata={"choices": ("multi_agent", "single_agent")})
     #: Hidden-layer activation; not visible in a state_dict.
-    activation: str = dataclasses.field(default="relu", metadata={"choices": ("relu", "tanh", "elu")})
+    #: Defaults to relu for multi_agent (MAPPO's default) and elu for single_agent (rsl_rl's default).
+    activation: str | None = dataclasses.field(default=None, metadata={"choices": ("relu", "tanh", "elu")})
     #: Policy period (s): one action per dt; the command loop runs faster and holds the target.
     dt: float = dataclasses.field(default=0.02, metadata={"min": 0.001, "max": 1.0})
     #: Leg order of the agents (multi_agent) or of the action vector (single_agent).
@@ -110,6 +111,8 @@ class PolicySection:
     description: str = ""
 
     def __post_init__(self) -> None:
+        if self.activation is None:
+            self.activation = "relu" if self.kind == "multi_agent" else "elu"
         check(
             sorted(self.leg_order) == sorted(LEGS), "leg_order", f"a permutation of {list(LEGS)}, got {self.leg_order}"
         )
@@ -362,7 +365,7 @@ class PolicyContract:
 
     def to_json(self) -> str:
         """The contract as compact JSON, as stored in the ONNX metadata."""
-        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return json.dumps(self.to_dict(), separators=(",", ":"))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str) -> PolicyContract:

@@ -34,6 +34,13 @@ def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--drop-rate", type=float, default=0.0, help="fraction of LowState messages dropped")
     p.add_argument("--latency", type=float, default=0.0, help="added LowState latency (s)")
     p.add_argument("--seed", type=int, default=0, help="seed for noise and drops")
+    p.add_argument(
+        "--encoder-offset",
+        action="append",
+        default=[],
+        metavar="MOTOR:RAD",
+        help="add a constant error to one motor's reported position (repeatable)",
+    )
     p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
     p.add_argument("--quiet", action="store_true", help="print only the ready line and the summary")
     p.add_argument("--parent-pid", type=int, default=None, help="exit when this process is gone")
@@ -50,6 +57,15 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="sim: %(message)s")
     robot = load_robot_config(args.robot)
     schedule = [ScheduledFault.parse(f) for f in args.fault]
+    offsets = {}
+    for text in args.encoder_offset:
+        try:
+            motor, rad = text.split(":")
+            offsets[int(motor)] = float(rad)
+        except ValueError:
+            raise ConfigError(f"--encoder-offset {text!r}: expected MOTOR:RAD, e.g. 0:1.5") from None
+        if not 0 <= int(motor) < 12:
+            raise ConfigError(f"--encoder-offset {text!r}: motor must be 0..11")
     try:
         faults = SimFaults(sensor_noise_std=args.noise, state_drop_rate=args.drop_rate, latency_s=args.latency)
     except ValueError as exc:
@@ -61,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
         model_path=args.model,
         faults=faults,
         schedule=schedule,
+        encoder_offset=offsets,
         sport_mode_active=not args.no_sport_mode,
         pose=args.pose,
         seed=args.seed,

@@ -95,6 +95,8 @@ class SimServer:
         pose: Start pose, "lying" or "standing".
         seed: Seed for noise and drops.
         sportstate_hz: Rate of rt/sportmodestate (Hz).
+        encoder_offset: Constant error added to some motors' reported q (rad), SDK index -> offset: a
+            miscalibrated encoder, or a joint that reads outside its limits.
     """
 
     def __init__(
@@ -110,6 +112,7 @@ class SimServer:
         pose: str = "lying",
         seed: int = 0,
         sportstate_hz: float = 100.0,
+        encoder_offset: dict[int, float] | None = None,
     ) -> None:
         self.robot = robot
         self.sim = Go2Sim(robot, model_path, faults=faults, seed=seed)
@@ -120,6 +123,9 @@ class SimServer:
         self.period = 1.0 / robot.rates.command_hz
         self.substeps = max(1, round(self.period / self.sim.physics_dt))
         self.sport_every = max(1, round(robot.rates.command_hz / sportstate_hz))
+        self.encoder_offset = np.zeros(NUM_JOINTS)
+        for i, off in (encoder_offset or {}).items():
+            self.encoder_offset[i] = off
         self.stats: collections.Counter[str] = collections.Counter()
         self._rng = random.Random(seed)
         self._stop = threading.Event()
@@ -260,7 +266,7 @@ class SimServer:
 
         s = self.sim.state()
         tx = self._tx
-        tx.q[:NUM_JOINTS] = s.q
+        tx.q[:NUM_JOINTS] = s.q + self.encoder_offset
         tx.dq[:NUM_JOINTS] = s.dq
         tx.ddq[:NUM_JOINTS] = s.ddq
         tx.tau_est[:NUM_JOINTS] = s.tau_est

@@ -1,0 +1,168 @@
+"""Fault reactions in HIL: the real run path over CycloneDDS against ``masq-deploy sim`` in another process.
+
+Each test asserts the reaction and how fast it came. The fake robot's own clock starts when its process
+does, so scheduled faults fire a few seconds in, while the robot stands or walks.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+
+import pytest
+from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
+
+from masq_deploy.cli import main
+from masq_deploy.runtime.onnx_policy import OnnxPolicy
+from masq_deploy.runtime.operator import OperatorInput
+from masq_deploy.runtime.session import RunOptions, run_session
+
+pytestmark = pytest.mark.slow
+
+
+def _events(run_dir) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
+
+
+def _hil(tmp_path, policy_path, *, sim_args=(), duration=8.0, **kw):
+    loopback_dds()
+    domain = free_domain()
+    with FakeRobotProcess(domain, duration=40, extra=list(sim_args)) as robot:
+        opts = RunOptions(
+            interface="lo",
+            domain=domain,
+            auto=True,
+            duration=duration,
+            run_root=tmp_path,
+            realtime=False,
+            keyboard=False,
+            policy=policy_path,
+        )
+        result = run_session(opts, install_signals=False, **kw)
+        stats = robot.stop()
+    return result, stats
+
+
+def test_state_stream_stop_damps_within_25_ms(tmp_path, example_policy_path) -> None:
+    result, stats = _hil(tmp_path, example_policy_path, sim_args=["--fault", "4.5:stop_state"])
+    assert result.final_mode == "DAMPING" and result.exit_code == 1
+    ev = next(e for e in _events(result.run_dir) if e["kind"] == "state_timeout")
+    silence_ms = float(re.search(r"for ([0-9.]+) ms", ev["reason"]).group(1))
+    assert 20.0 < silence_ms <= 25.0, ev
+    assert stats["lowstate_withheld"] > 0
+
+
+def test_push_past_the_tilt_limit_damps(tmp_path, example_policy_path) -> None:
+    result, _ = _hil(tmp_path, example_policy_path, sim_args=["--fault", "4.5:push:0,500,0:0.3"])
+    kinds = [e["kind"] for e in _events(result.run_dir)]
+    assert "tilt" in kinds and result.final_mode == "DAMPING", _events(result.run_dir)
+
+
+def test_nan_action_damps_on_that_tick_over_dds(tmp_path, example_policy_path) -> None:
+    inner = OnnxPolicy.load(example_policy_path)
+
+    class NanAt20:
+        contract = inner.contract
+        steps = 0
+
+        def reset(self) -> None:
+            inner.reset()
+
+        def step(self, obs):
+            self.steps += 1
+            act = inner.step(obs)
+            if self.steps == 20:
+                act = act.copy()
+                act[0, 0] = float("nan")
+            return act
+
+    probe = NanAt20()
+    seen = {}
+
+    def on_tick(loop) -> None:
+        if probe.steps == 20 and "mode" not in seen:
+            seen["mode"], seen["t"] = loop.sup.mode.value, loop.clock.now()
+
+    result, stats = _hil(tmp_path, None, policy=probe, on_tick=on_tick)
+    assert seen["mode"] == "DAMPING"
+    ev = next(e for e in _events(result.run_dir) if e["kind"] == "policy_nan")
+    assert ev["t"] == pytest.approx(seen["t"])
+    assert stats.get("lowcmd_bad_crc", 0) == 0
+
+
+def test_estop_damps_on_the_next_tick_over_dds(tmp_path, example_policy_path) -> None:
+    op = OperatorInput()
+    seen = {}
+
+    def on_tick(loop) -> None:
+        if loop.sup.mode.value == "POLICY" and "at" not in seen:
+            seen["at"] = loop.tick_count
+            op.estop("test e-stop")
+        elif "at" in seen and "damped" not in seen and loop.sup.mode.value == "DAMPING":
+            seen["damped"] = loop.tick_count
+
+    result, _ = _hil(tmp_path, example_policy_path, operator=op, on_tick=on_tick)
+    assert seen["damped"] == seen["at"] + 1 and result.final_mode == "DAMPING"
+
+
+def test_target_beyond_joint_limit_is_clamped_and_counted_over_dds(tmp_path, example_policy_path) -> None:
+    inner = OnnxPolicy.load(example_policy_path)
+
+    class Huge:
+        contract = inner.contract
+
+        def reset(self) -> None:
+            inner.reset()
+
+        def step(self, obs):
+            act = inner.step(obs).copy()
+            act[:, 1] = 40.0  # thigh targets ~10 rad past the default pose
+            return act
+
+    result, _ = _hil(tmp_path, None, policy=Huge(), duration=6.0)
+    assert result.counts.get("joint_limit", 0) > 0
+
+
+def test_operator_link_lost_zeroes_velocity_within_0_6_s_over_dds(tmp_path, example_policy_path) -> None:
+    op = OperatorInput(streaming=True)
+    log = {}
+
+    def on_tick(loop) -> None:
+        now = loop.clock.now()
+        if loop.sup.mode.value != "POLICY":
+            op.heartbeat(now)
+            return
+        log.setdefault("t0", now)
+        if now - log["t0"] < 0.5:
+            op.set_velocity(0.3, 0.0, 0.0, now=now)
+            log["last"] = now
+        elif "zero" not in log and loop.commands.get("lin_vel_x") == 0.0:
+            log["zero"] = now
+
+    result, _ = _hil(tmp_path, example_policy_path, operator=op, on_tick=on_tick)
+    assert log["zero"] - log["last"] <= 0.6
+    assert result.counts.get("operator_lost", 0) >= 1
+
+
+def test_joint_out_of_limits_at_startup_is_refused(tmp_path, example_policy_path, capsys) -> None:
+    loopback_dds()
+    t0 = time.monotonic()
+    code = main(
+        [
+            "dry-run",
+            "--policy",
+            str(example_policy_path),
+            "--auto",
+            "--duration",
+            "5",
+            "--runs",
+            str(tmp_path),
+            "--no-rt",
+            "--sim-arg=--encoder-offset=0:1.5",
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "startup check: joint FR_hip_joint reads" in err and "outside its limits" in err
+    assert time.monotonic() - t0 < 15
