@@ -44,6 +44,7 @@ def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
     p.add_argument("--quiet", action="store_true", help="print only the ready line and the summary")
     p.add_argument("--parent-pid", type=int, default=None, help="exit when this process is gone")
+    p.add_argument("--no-rt", action="store_true", help="do not ask for real-time priority")
 
 
 @command("sim", help="run the MuJoCo fake Go2 over DDS (the HIL peer)", add_arguments=_add)
@@ -93,6 +94,12 @@ def run(args: argparse.Namespace) -> int:
     if args.parent_pid is not None:
         server.watch_parent(args.parent_pid)
     server.open()
+    from masq_deploy.runtime.clock import quiet_gc, set_realtime
+
+    if not args.no_rt:
+        for w in set_realtime():
+            print(f"masq-deploy sim: warning: {w}", file=sys.stderr, flush=True)
+    quiet_gc()
     try:
         print(
             f"masq-deploy sim: ready on {args.iface} domain {args.domain} "

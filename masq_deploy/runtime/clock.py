@@ -66,6 +66,18 @@ class FakeClock:
         self.t += dt
 
 
+def quiet_gc() -> None:
+    """Collect once, then move every object that exists now out of the collector's view.
+
+    What the set-up allocated (modules, models, buffers) is never garbage; freezing it keeps the periodic
+    collections that a long run still triggers short, so none of them stalls a 2 ms tick.
+    """
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
 def set_realtime(priority: int | None = 50, cpu: int | None = None) -> list[str]:
     """Ask for SCHED_FIFO and CPU affinity for the calling thread.
 

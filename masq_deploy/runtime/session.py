@@ -20,7 +20,7 @@ from masq_deploy.config import RobotConfig, load_robot_config
 from masq_deploy.drivers.base import Driver
 from masq_deploy.errors import PolicyLoadError, SafetyError
 from masq_deploy.runtime.autopilot import AutoPilot, load_profile
-from masq_deploy.runtime.clock import Clock, set_realtime
+from masq_deploy.runtime.clock import Clock, quiet_gc, set_realtime
 from masq_deploy.runtime.loop import ControlLoop
 from masq_deploy.runtime.operator import OperatorInput
 from masq_deploy.runtime.rundir import RunDir
@@ -216,6 +216,7 @@ def run_session(
                     op.estop("sit did not finish in time")
             return False
 
+        quiet_gc()
         t0 = [loop.clock.now()]
         loop.run(until=until)
         if stop_requests["n"]:

@@ -1,0 +1,352 @@
+"""A model-based gait controller for the Go2 that acts through exactly the interface a MASQ policy has.
+
+Every policy step (50 Hz) it turns what a deployed policy observes (joint q/dq, projected gravity, body angular
+velocity, the estimated body linear velocity, the velocity command and the gait clock's leg phases) into 12 joint
+position targets. The motors then run PD at fixed gains with no torque feed-forward, as they will under the
+distilled policy, so a student network can imitate this controller action for action.
+
+Per leg, from its phase (stance while phase < duration):
+
+- Stance: the foot, planted at touchdown, moves backward under the body at the hip's reference velocity
+  ``-(v_ref + w_ref x p)``, which carries the body at the command. The reference is the command plus a bounded
+  proportional-integral correction on the measured velocity and yaw-rate errors: position-held legs lag their
+  targets, so sweeping at exactly the command would walk slower than commanded.
+- Swing: the foot travels from its lift-off point to a Raibert landing target
+  ``p_land = p_hip + v_hip T_stance / 2 + k (v_est - v_cmd)`` along a smooth-step in x/y, raised by a bump that
+  starts and ends with zero vertical velocity.
+
+Feet are planned in a yaw-aligned, gravity-levelled frame at the body height, then turned into the body frame
+through a rotation that over-corrects the measured tilt, so the stance legs push the trunk level. Analytic IK gives
+joint angles. Because the motors only run a PD law, the stance legs' share of the weight and the joint velocity of
+the plan are folded into the position target as ``q_des = q_ik + (-J^T f + kd dq_ref) / kp``: the target at which
+the PD law produces the wanted torque.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from masq_deploy.config import RobotConfig
+from masq_deploy.contract import PolicyContract
+from masq_deploy.joints import JointMap
+from masq_deploy.runtime.kinematics import Go2Kinematics
+
+#: Gravitational acceleration (m/s^2).
+G = 9.81
+
+
+@dataclasses.dataclass(kw_only=True)
+class GaitControllerConfig:
+    """Gains and geometry of the expert. Lengths in m, velocities in m/s, angles in rad."""
+
+    #: Motor stiffness (N m/rad) per joint of a leg: hip, thigh, calf. They become the contract's action.kp.
+    kp: tuple[float, float, float] = (40.0, 40.0, 40.0)
+    #: Motor damping (N m s/rad) per joint of a leg: hip, thigh, calf. They become the contract's action.kd.
+    kd: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    #: Trunk origin height above the floor that the stance legs hold.
+    body_height: float = 0.30
+    #: Peak foot rise during swing, above the straight line from lift-off to landing.
+    swing_height: float = 0.08
+    #: Lateral distance of each nominal foot from the body's centre line (hip y + thigh offset = 0.142).
+    stance_width: float = 0.142
+    #: Forward shift of every nominal foot from under its hip.
+    stance_x_shift: float = 0.0
+    #: Fraction of the way the stance plan jumps to the measured foot at touchdown (0 keeps the plan). A swing
+    #: foot lags its target and lands short; holding it to the plan would drag the body back.
+    touchdown_blend: float = 0.5
+    #: Raibert gain k on the velocity error (s); sqrt(h / g) = 0.175 is the classic value.
+    raibert_gain: float = 0.3
+    #: Bound on the Raibert correction per axis, so a bad estimate cannot throw a foot out of reach.
+    raibert_max: float = 0.08
+    #: Proportional gain on the velocity error in the stance sweep (1).
+    vel_gain: float = 2.0
+    #: Integral gain on the velocity error in the stance sweep (1/s): removes the steady lag.
+    vel_int: float = 2.0
+    #: Bound on the sweep's velocity correction per axis (m/s), so a start from rest or a push cannot ask for a
+    #: runaway sweep.
+    vel_max: float = 0.2
+    #: Proportional gain on the yaw-rate error in the stance sweep (1).
+    yaw_gain: float = 1.0
+    #: Integral gain on the yaw-rate error (1/s): holds the heading against a steady turning bias.
+    yaw_int: float = 3.0
+    #: Bound on the sweep's yaw-rate correction (rad/s).
+    yaw_max: float = 0.6
+    #: Levelling gain (1): the level plan is turned by -(gain * tilt + rate_gain * rate) into the tilted body
+    #: frame. 0 holds any tilt, 1 holds the plan fixed in the body frame, above 1 over-corrects.
+    tilt_gain: float = 1.5
+    #: Gain on the roll/pitch rate in the levelling (s).
+    tilt_rate_gain: float = 0.05
+    #: Robot mass carried by the stance legs (kg).
+    mass: float = 15.2
+    #: Fraction of the stance legs' weight share folded into the position target (1 = full compensation).
+    weight_ff: float = 1.0
+    #: Fraction of the planned stance joint velocity folded into the target, cancelling the kd drag.
+    vel_ff: float = 1.0
+    #: Fraction of stance at each end over which a leg's weight share ramps in and out.
+    load_ramp: float = 0.15
+    #: Lead of the plan (policy steps): a target held for a step is right at the middle of its interval.
+    lead_steps: float = 0.5
+
+    def __post_init__(self) -> None:
+        if len(self.kp) != 3 or len(self.kd) != 3:
+            raise ValueError("GaitControllerConfig.kp and .kd need 3 values [hip, thigh, calf]")
+        if not all(k > 0.0 for k in self.kp) or not all(k >= 0.0 for k in self.kd):
+            raise ValueError(f"GaitControllerConfig: kp must be > 0 and kd >= 0, got kp {self.kp}, kd {self.kd}")
+        if not 0.15 <= self.body_height <= 0.40:
+            raise ValueError(f"GaitControllerConfig.body_height must be in [0.15, 0.40] m, got {self.body_height}")
+        if not 0.0 <= self.load_ramp < 0.5:
+            raise ValueError(f"GaitControllerConfig.load_ramp must be in [0, 0.5), got {self.load_ramp}")
+        if not 0.0 <= self.touchdown_blend <= 1.0:
+            raise ValueError(f"GaitControllerConfig.touchdown_blend must be in [0, 1], got {self.touchdown_blend}")
+
+
+def _smoothstep(s: np.ndarray) -> np.ndarray:
+    """3 s^2 - 2 s^3 on [0, 1]: zero slope at both ends."""
+    return s * s * (3.0 - 2.0 * s)
+
+
+def _bump(s: np.ndarray) -> np.ndarray:
+    """16 s^2 (1 - s)^2 on [0, 1]: 1 at the middle, zero value and slope at both ends."""
+    u = s * (1.0 - s)
+    return 16.0 * u * u
+
+
+def roll_pitch(gravity: np.ndarray) -> tuple[float, float]:
+    """Roll and pitch (rad) from projected gravity, as the IMU's ZYX angles (yaw aside).
+
+    Args:
+        gravity: (3,) gravity direction in the body frame ((0, 0, -1) when level); need not be unit.
+
+    Returns:
+        (roll, pitch): positive roll lifts the left side, positive pitch lowers the nose.
+    """
+    g = np.asarray(gravity, dtype=np.float64)
+    g = g / max(float(np.linalg.norm(g)), 1e-9)
+    return math.atan2(-g[1], -g[2]), math.asin(max(-1.0, min(1.0, float(g[0]))))
+
+
+def tilt_rotation(roll: float, pitch: float) -> np.ndarray:
+    """The rotation ``Ry(pitch) Rx(roll)`` taking body vectors into the yaw-aligned level frame.
+
+    Args:
+        roll: Roll (rad).
+        pitch: Pitch (rad).
+
+    Returns:
+        (3, 3) rotation matrix.
+    """
+    cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+    return np.array([[cp, sp * sr, sp * cr], [0.0, cr, -sr], [-sp, cp * sr, cp * cr]])
+
+
+class GaitController:
+    """The expert: observation in, 12 joint position targets out, once per policy step.
+
+    The controller keeps a small plan between steps (each foot's planned position, where each swing began, and the
+    integrals of the velocity errors); :meth:`reset` clears it and the next :meth:`act` seeds it from the measured
+    feet.
+
+    Args:
+        robot: Robot config (joint names, legs and limits in SDK order).
+        contract: The policy contract (leg order of the phases, action scaling and default pose, policy dt).
+        config: Gains and geometry; the tuned defaults when omitted.
+    """
+
+    def __init__(self, robot: RobotConfig, contract: PolicyContract, config: GaitControllerConfig | None = None) -> None:
+        self.robot = robot
+        self.contract = contract
+        self.config = config if config is not None else GaitControllerConfig()
+        cfg = self.config
+        self.joints = JointMap.build(robot, contract)
+        #: Leg kinematics in SDK leg order.
+        self.kin = Go2Kinematics(legs=robot.robot.legs)
+        #: Policy period (s): the time between two act() calls.
+        self.dt = float(contract.policy.dt)
+        #: (12,) motor stiffness (N m/rad), SDK order.
+        self.kp = np.tile(np.asarray(cfg.kp, dtype=np.float64), 4)
+        #: (12,) motor damping (N m s/rad), SDK order.
+        self.kd = np.tile(np.asarray(cfg.kd, dtype=np.float64), 4)
+        # SDK leg index of each contract leg: phases arrive in the contract's leg order.
+        self._leg_sdk = self.joints.leg_policy_to_sdk
+        act = contract.action
+        default_pol = np.array([v for leg in contract.policy.leg_order for v in act.default_pos[leg]], dtype=np.float64)
+        #: (12,) the contract's default pose (rad), SDK order: actions are offsets from it.
+        self.default_pos = self.joints.to_sdk(default_pol)
+        #: (12,) rad per unit action, SDK order (the hip's reduced scale included).
+        self.action_scale = self.joints.to_sdk(np.tile(np.asarray(act.joint_scale(), dtype=np.float64), 4))
+        hip = self.kin.hip_pos
+        foot_z = -(cfg.body_height - self.kin.geometry.foot_radius)
+        #: (4, 3) nominal foot centres in the level frame (m), SDK leg order.
+        self.nominal = np.stack([hip[:, 0] + cfg.stance_x_shift, self.kin.side * cfg.stance_width, np.full(4, foot_z)],
+                                axis=1)
+        # The hip's tangential direction for a yaw rate: w x p = w (-y, x, 0).
+        self._nominal_tangent = np.stack([-self.nominal[:, 1], self.nominal[:, 0], np.zeros(4)], axis=1)
+        # Targets stay a little inside the joint ranges, so the PD law never pushes a joint into its stop.
+        self._pos_min = np.asarray(robot.joints.pos_min, dtype=np.float64) + 0.02
+        self._pos_max = np.asarray(robot.joints.pos_max, dtype=np.float64) - 0.02
+        self._up = np.array([0.0, 0.0, cfg.mass * G])
+        #: (12,) the last joint targets (rad), SDK order; the array act() returns.
+        self.q_des = np.zeros(12)
+        #: (4, 3) the last planned foot centres in the body frame (m), SDK leg order, before the torque terms.
+        self.foot_target = np.zeros((4, 3))
+        self.reset()
+
+    # ---- state ------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the plan; the next :meth:`act` seeds it from the measured feet."""
+        self._seeded = False
+        self._stance = np.zeros(4, dtype=bool)
+        # Planned foot centres, level frame (m), SDK leg order.
+        self._foot = np.zeros((4, 3))
+        # Where each swing began, level frame (m).
+        self._liftoff = np.zeros((4, 3))
+        # Integrals of the velocity error (m/s, level frame) and of the yaw-rate error (rad/s).
+        self._v_int = np.zeros(3)
+        self._wz_int = 0.0
+
+    def contract_gains(self) -> dict[str, list[float]]:
+        """The gains this controller is tuned for, as the contract's ``action.kp`` / ``action.kd`` values."""
+        return {"kp": [float(k) for k in self.config.kp], "kd": [float(k) for k in self.config.kd]}
+
+    # ---- the step -----------------------------------------------------------------------------------
+    def act(self, q: np.ndarray, dq: np.ndarray, projected_gravity: np.ndarray, base_ang_vel: np.ndarray,
+            base_lin_vel: np.ndarray, command: tuple[float, float, float] | np.ndarray, phases: np.ndarray,
+            duration: float, frequency: float) -> np.ndarray:
+        """One policy step: joint position targets from the observation.
+
+        Args:
+            q: (12,) joint positions (rad), SDK order.
+            dq: (12,) joint velocities (rad/s), SDK order. Not needed by the plan; taken so the signature is the
+                whole of what a policy observes.
+            projected_gravity: (3,) unit gravity direction, body frame.
+            base_ang_vel: (3,) body angular velocity (rad/s), body frame.
+            base_lin_vel: (3,) estimated body linear velocity (m/s), body frame.
+            command: (vx, vy, wz) in m/s, m/s, rad/s, body frame.
+            phases: (4,) leg phases (cycles), the contract's leg order.
+            duration: Stance fraction of the cycle, in (0, 1).
+            frequency: Gait frequency (Hz).
+
+        Returns:
+            (12,) joint position targets (rad), SDK order; the array is reused by the next call.
+        """
+        cfg = self.config
+        dt = self.dt
+        q = np.asarray(q, dtype=np.float64)
+        omega = np.asarray(base_ang_vel, dtype=np.float64)
+        vx, vy, wz_cmd = (float(c) for c in command)
+        v_cmd = np.array([vx, vy, 0.0])
+        phase = np.empty(4)
+        phase[self._leg_sdk] = np.asarray(phases, dtype=np.float64) % 1.0
+        duration = min(max(float(duration), 0.05), 0.95)
+        freq = max(float(frequency), 1e-3)
+        t_stance = duration / freq
+        stance = phase < duration
+
+        roll, pitch = roll_pitch(projected_gravity)
+        r_level = tilt_rotation(roll, pitch)
+        # Measured foot centres in the level frame: rows p^T R^T = (R p)^T.
+        feet = self.kin.forward(q) @ r_level.T
+        if not self._seeded:
+            self._foot[:] = feet
+            self._liftoff[:] = feet
+            self._stance[:] = stance
+            self._seeded = True
+
+        # Velocity errors: ground-plane velocity in the level frame, and yaw rate (the gyro's z is close enough
+        # to the vertical at the tilts this controller allows).
+        v_err = r_level @ np.asarray(base_lin_vel, dtype=np.float64) - v_cmd
+        v_err[2] = 0.0
+        wz_err = float(omega[2]) - wz_cmd
+        lim, wlim = cfg.vel_max, cfg.yaw_max
+        self._v_int = np.clip(self._v_int - cfg.vel_int * dt * v_err, -lim, lim)
+        self._wz_int = min(wlim, max(-wlim, self._wz_int - cfg.yaw_int * dt * wz_err))
+        v_ref = v_cmd + np.clip(self._v_int - cfg.vel_gain * v_err, -lim, lim)
+        wz_ref = wz_cmd + min(wlim, max(-wlim, self._wz_int - cfg.yaw_gain * wz_err))
+
+        foot = self._foot
+        # Stance: a planted foot moves at -(v + w x p) in the body frame.
+        touchdown = stance & ~self._stance
+        foot[touchdown, :2] += cfg.touchdown_blend * (feet[touchdown, :2] - foot[touchdown, :2])
+        sweep = v_ref + wz_ref * np.stack([-foot[:, 1], foot[:, 0], np.zeros(4)], axis=1)
+        foot[stance, :2] -= sweep[stance, :2] * dt
+        foot[stance, 2] = self.nominal[stance, 2]
+
+        # Swing: from lift-off to the Raibert target, raised by the bump.
+        swing = ~stance
+        liftoff = swing & self._stance
+        self._liftoff[liftoff] = foot[liftoff]
+        v_hip = v_cmd + wz_cmd * self._nominal_tangent
+        raibert = np.clip(cfg.raibert_gain * v_err, -cfg.raibert_max, cfg.raibert_max)
+        land = self.nominal + v_hip * (0.5 * t_stance) + raibert
+        land[:, 2] = self.nominal[:, 2]
+        lead = cfg.lead_steps * dt * freq
+        s = np.clip((phase - duration + lead) / (1.0 - duration), 0.0, 1.0)[:, None]
+        path = self._liftoff + _smoothstep(s) * (land - self._liftoff)
+        path[:, 2] += cfg.swing_height * _bump(s[:, 0])
+        foot[swing] = path[swing]
+        self._stance[:] = stance
+
+        # The held target leads the stance plan by part of a step, so it is right mid-interval.
+        target = foot.copy()
+        target[stance, :2] -= sweep[stance, :2] * (cfg.lead_steps * dt)
+
+        # The plan is level; R^T takes it into the body frame as tilted now, which alone would hold any tilt
+        # (the feet stay in a level plane). Turning by less than the tilt makes the legs push the trunk level.
+        k, kr = cfg.tilt_gain, cfg.tilt_rate_gain
+        r_ctrl = tilt_rotation(roll - (k * roll + kr * omega[0]), pitch - (k * pitch + kr * omega[1]))
+        body = target @ r_ctrl
+        self.foot_target[:] = body
+        q_ik = self.kin.inverse(body)
+
+        # Fold the wanted torque into the target: kp (q_des - q) - kd dq = kp (q_ik - q) + tau + kd (dq_ref - dq).
+        jac = self.kin.jacobian(q_ik)
+        extra = np.zeros((4, 3))
+        share = self._load_share(phase, duration)
+        total = float(share.sum())
+        if total > 1e-6 and cfg.weight_ff > 0.0:
+            # The ground pushes each stance foot up with its share f of the weight; the joints hold it with
+            # tau = -J^T f.
+            f_body = (r_level.T @ self._up) * cfg.weight_ff
+            forces = (share / total)[:, None] * f_body
+            extra -= np.einsum("lij,li->lj", jac, forces)
+        if cfg.vel_ff > 0.0 and stance.any():
+            v_body = -sweep @ r_ctrl
+            for leg in np.flatnonzero(stance):
+                try:
+                    dq_ref = np.linalg.solve(jac[leg], v_body[leg])
+                except np.linalg.LinAlgError:
+                    continue
+                extra[leg] += cfg.vel_ff * self.kd[3 * leg:3 * leg + 3] * dq_ref
+        np.clip(q_ik.reshape(12) + extra.reshape(12) / self.kp, self._pos_min, self._pos_max, out=self.q_des)
+        return self.q_des
+
+    def _load_share(self, phase: np.ndarray, duration: float) -> np.ndarray:
+        """(4,) each leg's weight in carrying the body: 1 mid-stance, ramping at touchdown and lift-off, 0 in swing."""
+        ramp = self.config.load_ramp
+        share = (phase < duration).astype(np.float64)
+        if ramp > 0.0:
+            s = phase / duration
+            share *= np.clip(s / ramp, 0.0, 1.0) * np.clip((1.0 - s) / ramp, 0.0, 1.0)
+        return share
+
+    # ---- the contract's action form -----------------------------------------------------------------
+    def to_action(self, q_des: np.ndarray) -> np.ndarray:
+        """Joint targets as the contract's normalized action, ``a = (q_des - default) / scale``.
+
+        The inverse of :class:`~masq_deploy.runtime.observation.ActionDecoder` (before its clip).
+
+        Args:
+            q_des: (12,) joint targets (rad), SDK order.
+
+        Returns:
+            (4, 3) actions in the policy layout: legs in the contract's leg order, each hip, thigh, calf.
+        """
+        a_sdk = (np.asarray(q_des, dtype=np.float64) - self.default_pos) / self.action_scale
+        return self.joints.to_policy(a_sdk).reshape(4, 3)
+
+    def act_normalized(self, *args: object, **kwargs: object) -> np.ndarray:
+        """:meth:`act`, returned as the contract's normalized action (4, 3); see :meth:`to_action`."""
+        return self.to_action(self.act(*args, **kwargs))
