@@ -213,9 +213,10 @@ class ControlLoop:
             "cmd": sent,
         }
         if self.policy is not None:
-            rec["commands"] = self.commands.values
+            rec["velocity"] = self.commands.velocity()
+            rec["gait"] = self.gait.gait
             rec["expected_stance"] = self.gait.expected_stance()
-            rec["leg_order"] = self.contract.policy.leg_order
+            rec["phases"] = self.gait.phases()
         return rec
 
     # ---- the loop ---------------------------------------------------------------------------------

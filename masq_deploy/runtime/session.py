@@ -85,7 +85,7 @@ def run_session(
     clock: Clock | None = None,
     estimator: Any = None,
     operator: OperatorInput | None = None,
-    telemetry: Any = None,
+    sinks: list[Any] | None = None,
     install_signals: bool = True,
     on_tick: Any = None,
     policy: Any = None,
@@ -100,7 +100,9 @@ def run_session(
         clock: The loop's clock; the real monotonic clock when None.
         estimator: The state estimator; the Go2 estimator when None.
         operator: Operator input; a new one when None (keyboard input feeds it when interactive).
-        telemetry: Telemetry sink with ``offer(record)``, ``close()`` and ``run_dir`` hooks, or None.
+        sinks: Telemetry sink factories, each called as ``factory(run_dir, robot, contract)`` and returning a
+            :class:`~masq_deploy.telemetry.tap.Sink`; they run on the telemetry thread behind a
+            :class:`~masq_deploy.telemetry.tap.TelemetryTap`.
         install_signals: Handle SIGINT/SIGTERM (sit, then exit; twice: damping). Only from the main thread.
         on_tick: Called with the loop after every tick (tests inject faults here).
         policy: A loaded policy, instead of loading ``opts.policy``.
@@ -123,6 +125,13 @@ def run_session(
     rundir.write_json("config.json", robot.to_dict())
     rundir.write_json("contract.json", policy.contract.to_dict())
     rundir.write_json("options.json", dataclasses.asdict(opts))
+    telemetry = None
+    if sinks:
+        from masq_deploy.joints import JointMap
+        from masq_deploy.telemetry.tap import TelemetryTap
+
+        built = [make(rundir.path, robot, policy.contract) for make in sinks]
+        telemetry = TelemetryTap(built, leg_policy_to_sdk=JointMap.build(robot, policy.contract).leg_policy_to_sdk)
     if driver is None:
         from masq_deploy.drivers.go2.go2 import Go2Driver
 
@@ -247,7 +256,8 @@ def run_session(
         )
         rundir.close()
         if telemetry is not None:
-            telemetry.close(timing)
+            tel = telemetry.close({**timing, "events": dict(sup.counts)}).get("telemetry", {})
+            rundir.write_json("telemetry.json", tel)
         if install_signals and threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, signal.default_int_handler)
             signal.signal(signal.SIGTERM, signal.SIG_DFL)

@@ -1,0 +1,1 @@
+"""Telemetry: what the robot did, recorded and live, off the control thread."""

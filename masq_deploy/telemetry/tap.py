@@ -1,0 +1,197 @@
+"""The telemetry tap: the control thread hands over a copy of each tick, a telemetry thread does the rest.
+
+The control thread never blocks on telemetry. :meth:`TelemetryTap.offer` copies the tick's numbers into a
+preallocated slot of a ring and returns; when the telemetry thread falls behind, the newest ticks are
+dropped and counted. Sinks (the rerun recording, the zenoh link) run on the telemetry thread.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from collections import deque
+from typing import Any, Protocol
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class TickSnapshot:
+    """One control tick, copied. Joint arrays are SDK order, leg arrays SDK leg order (FR, FL, RR, RL).
+
+    Attributes:
+        t: Loop time (s, monotonic).
+        tick: Tick index since the loop started.
+        mode: Supervisor mode name.
+        q, dq, tau_est: (12,) measured joints (rad, rad/s, N m).
+        q_des, kp, kd: (12,) the command sent (rad, N m/rad, N m s/rad).
+        tau_pred: (12,) the torque the command asks for: kp (q_des - q) - kd dq (N m).
+        quat: (4,) IMU orientation (w, x, y, z).
+        gyro: (3,) body angular velocity (rad/s).
+        lin_vel: (3,) estimated body linear velocity (m/s, body frame).
+        projected_gravity: (3,).
+        foot_force: (4,) foot force readings.
+        contact: (4,) measured contact (estimator's hysteresis), as 0/1.
+        expected_stance: (4,) the gait schedule's stance, as 0/1 (zeros when no policy runs).
+        phases: (4,) leg phases of the gait clock (cycles), SDK leg order.
+        commands: (3,) velocity command vx, vy, wz.
+        gait: Gait name.
+    """
+
+    t: float = 0.0
+    tick: int = 0
+    mode: str = ""
+    q: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
+    dq: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
+    tau_est: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
+    q_des: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
+    kp: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
+    kd: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
+    tau_pred: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
+    quat: np.ndarray = dataclasses.field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    gyro: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    lin_vel: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    projected_gravity: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    foot_force: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
+    contact: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
+    expected_stance: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
+    phases: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
+    commands: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    gait: str = ""
+
+
+class Sink(Protocol):
+    """Something that consumes telemetry on the telemetry thread."""
+
+    def handle(self, snap: TickSnapshot) -> None:
+        """One tick."""
+
+    def event(self, ev: Any) -> None:
+        """One supervisor event (:class:`~masq_deploy.safety.supervisor.SafetyEvent`)."""
+
+    def close(self, summary: dict) -> None:
+        """The run is over; ``summary`` is the loop's timing summary plus the tap's counters."""
+
+
+class TelemetryTap:
+    """Bounded hand-over from the control thread to the sinks.
+
+    Args:
+        sinks: Consumers, called in order on the telemetry thread.
+        every: Keep one tick in ``every`` (1 keeps all 500 per second).
+        capacity: Slots in the ring; when all are full, new ticks are dropped and counted.
+        leg_policy_to_sdk: SDK leg index of each policy leg, to put the gait schedule in SDK leg order.
+    """
+
+    def __init__(self, sinks: list[Sink], *, every: int = 1, capacity: int = 1024,
+                 leg_policy_to_sdk: np.ndarray | None = None) -> None:
+        self.sinks = sinks
+        self.every = max(1, every)
+        self._slots = [TickSnapshot() for _ in range(capacity)]
+        self._free: deque[TickSnapshot] = deque(self._slots)
+        self._ready: deque[TickSnapshot | tuple[str, Any]] = deque()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._leg_map = leg_policy_to_sdk
+        #: Ticks offered, ticks handed to the sinks, ticks dropped because the ring was full.
+        self.offered = 0
+        self.delivered = 0
+        self.dropped = 0
+        #: Exceptions raised by sinks (each sink failure is logged once and counted).
+        self.sink_errors = 0
+        self._thread = threading.Thread(target=self._run, name="telemetry", daemon=True)
+        self._thread.start()
+
+    # ---- control thread ---------------------------------------------------------------------------
+    def offer(self, rec: dict) -> None:
+        """Copy one tick (the loop's record dict) into a free slot; never blocks."""
+        self.offered += 1
+        if (rec["tick"] % self.every) != 0:
+            return
+        try:
+            s = self._free.popleft()
+        except IndexError:
+            self.dropped += 1
+            return
+        st, est, cmd = rec["state"], rec["estimate"], rec["cmd"]
+        s.t, s.tick, s.mode = rec["t"], rec["tick"], rec["mode"]
+        s.q[:], s.dq[:], s.tau_est[:] = st.q, st.dq, st.tau_est
+        s.q_des[:], s.kp[:], s.kd[:] = cmd.q, cmd.kp, cmd.kd
+        np.subtract(cmd.q, st.q, out=s.tau_pred)
+        s.tau_pred *= cmd.kp
+        s.tau_pred -= cmd.kd * st.dq
+        s.quat[:], s.gyro[:], s.foot_force[:] = st.quat, st.gyro, st.foot_force
+        if est is not None:
+            s.lin_vel[:], s.projected_gravity[:] = est.base_lin_vel, est.projected_gravity
+            s.contact[:] = est.contacts
+        stance = rec.get("expected_stance")
+        if stance is not None and self._leg_map is not None:
+            s.expected_stance[self._leg_map] = stance
+            s.phases[self._leg_map] = rec["phases"]
+        else:
+            s.expected_stance[:] = 0.0
+        s.commands[:] = rec.get("velocity", (0.0, 0.0, 0.0))
+        s.gait = rec.get("gait", "")
+        self._ready.append(s)
+        self._wake.set()
+
+    def event(self, ev: Any) -> None:
+        """Hand over one supervisor event."""
+        self._ready.append(("event", ev))
+        self._wake.set()
+
+    # ---- telemetry thread -------------------------------------------------------------------------
+    def _run(self) -> None:
+        while True:
+            self._wake.wait(0.05)
+            self._wake.clear()
+            while self._ready:
+                item = self._ready.popleft()
+                if isinstance(item, tuple):
+                    self._call("event", item[1])
+                    continue
+                self._call("handle", item)
+                self.delivered += 1
+                self._free.append(item)
+            if self._stop.is_set() and not self._ready:
+                return
+
+    def _call(self, method: str, arg: Any) -> None:
+        for sink in self.sinks:
+            try:
+                getattr(sink, method)(arg)
+            except Exception:  # a broken sink must not stop the others, nor the robot
+                self.sink_errors += 1
+                if self.sink_errors == 1:
+                    log.exception("telemetry sink %s failed; continuing without it for this item", sink)
+
+    def close(self, summary: dict, timeout_s: float = 5.0) -> dict:
+        """Drain, stop the thread, close the sinks; returns the summary with the tap's counters added."""
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=timeout_s)
+        if self._thread.is_alive():
+            log.warning("telemetry thread did not finish within %.0f s", timeout_s)
+        full = dict(summary)
+        full["telemetry"] = {"offered": self.offered, "delivered": self.delivered, "dropped": self.dropped,
+                             "sink_errors": self.sink_errors}
+        for sink in self.sinks:
+            try:
+                sink.close(full)
+            except Exception:
+                log.exception("closing telemetry sink %s failed", sink)
+        return full
+
+
+def wait_until(predicate, timeout_s: float, period_s: float = 0.01) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout_s`` passes (for tests and shutdown)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period_s)
+    return bool(predicate())
