@@ -29,14 +29,13 @@ from dds_helpers import free_domain, loopback_dds  # noqa: E402
 
 
 def _endpoints(domain: int, reader_type, writer_type, read_topic: str, write_topic: str):
+    from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet
     from cyclonedds.domain import DomainParticipant
     from cyclonedds.pub import DataWriter
     from cyclonedds.sub import DataReader
     from cyclonedds.topic import Topic
 
     from masq_deploy.drivers.go2.rpc import READER_QOS, WRITER_QOS
-
-    from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet
 
     dp = DomainParticipant(domain)
     reader = DataReader(dp, Topic(dp, read_topic, reader_type), qos=READER_QOS)

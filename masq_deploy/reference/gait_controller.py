@@ -77,6 +77,11 @@ class GaitControllerConfig:
     #: Levelling gain (1): the level plan is turned by -(gain * tilt + rate_gain * rate) into the tilted body
     #: frame. 0 holds any tilt, 1 holds the plan fixed in the body frame, above 1 over-corrects.
     tilt_gain: float = 1.5
+    start_ramp_s: float = 0.0
+    roll_mode: str = "rotate"
+    swing_level: str = "full"
+    level_ramp: float = 0.0
+    roll_length_gain: float = 1.0
     #: Gain on the roll/pitch rate in the levelling (s).
     tilt_rate_gain: float = 0.05
     #: Robot mass carried by the stance legs (kg).
@@ -90,7 +95,19 @@ class GaitControllerConfig:
     #: Lead of the plan (policy steps): a target held for a step is right at the middle of its interval.
     lead_steps: float = 0.5
 
+    #: Per-gait changes of the fields above, keyed by the name :func:`classify_gait` gives the phases. The motor
+    #: gains cannot change per gait: they are the contract's.
+    gait_overrides: dict[str, dict[str, float]] = dataclasses.field(default_factory=lambda: {
+        "pronk": {"swing_height": 0.05},
+        "pace": {"stance_width": 0.05},
+    })
+
     def __post_init__(self) -> None:
+        for gait, fields in self.gait_overrides.items():
+            bad = sorted(set(fields) - _TUNABLE)
+            if bad:
+                raise ValueError(f"GaitControllerConfig.gait_overrides[{gait!r}]: cannot override {bad}; "
+                                 f"these can be: {sorted(_TUNABLE)}")
         if len(self.kp) != 3 or len(self.kd) != 3:
             raise ValueError("GaitControllerConfig.kp and .kd need 3 values [hip, thigh, calf]")
         if not all(k > 0.0 for k in self.kp) or not all(k >= 0.0 for k in self.kd):
@@ -101,6 +118,41 @@ class GaitControllerConfig:
             raise ValueError(f"GaitControllerConfig.load_ramp must be in [0, 0.5), got {self.load_ramp}")
         if not 0.0 <= self.touchdown_blend <= 1.0:
             raise ValueError(f"GaitControllerConfig.touchdown_blend must be in [0, 1], got {self.touchdown_blend}")
+
+
+#: Fields a gait may override: everything but the motor gains and the overrides themselves.
+_TUNABLE = {f.name for f in dataclasses.fields(GaitControllerConfig)} - {"kp", "kd", "gait_overrides"}
+
+#: Gaits :func:`classify_gait` knows, as the pairs of legs that move together.
+_GAIT_PAIRS = {
+    "trot": (("FL", "RR"), ("FR", "RL")),
+    "pace": (("FL", "RL"), ("FR", "RR")),
+    "bound": (("FL", "FR"), ("RL", "RR")),
+}
+
+
+def classify_gait(phases: np.ndarray, legs: tuple[str, ...] | list[str], tol: float = 0.05) -> str:
+    """Name the gait that leg phases describe, from which legs move in phase.
+
+    Args:
+        phases: (4,) leg phases (cycles).
+        legs: The legs' names in the order of ``phases``.
+        tol: Largest phase difference (cycles) between legs that count as moving together.
+
+    Returns:
+        "pronk" (all legs together), "trot", "pace" or "bound" (two pairs half a cycle apart), else "other".
+    """
+    ph = {leg: float(p) for leg, p in zip(legs, phases, strict=True)}
+
+    def apart(a: str, b: str) -> float:
+        return abs((ph[a] - ph[b] + 0.5) % 1.0 - 0.5)
+
+    if max(apart("FL", leg) for leg in ("FR", "RL", "RR")) <= tol:
+        return "pronk"
+    for name, ((a, b), (c, d)) in _GAIT_PAIRS.items():
+        if apart(a, b) <= tol and apart(c, d) <= tol and abs(apart(a, c) - 0.5) <= tol:
+            return name
+    return "other"
 
 
 def _smoothstep(s: np.ndarray) -> np.ndarray:
@@ -177,22 +229,37 @@ class GaitController:
         self.default_pos = self.joints.to_sdk(default_pol)
         #: (12,) rad per unit action, SDK order (the hip's reduced scale included).
         self.action_scale = self.joints.to_sdk(np.tile(np.asarray(act.joint_scale(), dtype=np.float64), 4))
-        hip = self.kin.hip_pos
-        foot_z = -(cfg.body_height - self.kin.geometry.foot_radius)
-        #: (4, 3) nominal foot centres in the level frame (m), SDK leg order.
-        self.nominal = np.stack([hip[:, 0] + cfg.stance_x_shift, self.kin.side * cfg.stance_width, np.full(4, foot_z)],
-                                axis=1)
-        # The hip's tangential direction for a yaw rate: w x p = w (-y, x, 0).
-        self._nominal_tangent = np.stack([-self.nominal[:, 1], self.nominal[:, 0], np.zeros(4)], axis=1)
+        # Per-gait parameters, made on first use: (config, nominal feet, their yaw tangents).
+        self._params: dict[str, tuple[GaitControllerConfig, np.ndarray, np.ndarray]] = {}
+        #: The gait the last act() recognised in the phases.
+        self.gait = "other"
+        #: (4, 3) nominal foot centres in the level frame (m), SDK leg order, of the base config.
+        self.nominal = self._gait_params("other")[1]
         # Targets stay a little inside the joint ranges, so the PD law never pushes a joint into its stop.
         self._pos_min = np.asarray(robot.joints.pos_min, dtype=np.float64) + 0.02
         self._pos_max = np.asarray(robot.joints.pos_max, dtype=np.float64) - 0.02
-        self._up = np.array([0.0, 0.0, cfg.mass * G])
         #: (12,) the last joint targets (rad), SDK order; the array act() returns.
         self.q_des = np.zeros(12)
         #: (4, 3) the last planned foot centres in the body frame (m), SDK leg order, before the torque terms.
         self.foot_target = np.zeros((4, 3))
         self.reset()
+
+    def _gait_params(self, gait: str) -> tuple[GaitControllerConfig, np.ndarray, np.ndarray]:
+        """The config for a gait (the base one with the gait's overrides), its nominal feet and their tangents."""
+        got = self._params.get(gait)
+        if got is None:
+            cfg = self.config
+            changes = cfg.gait_overrides.get(gait)
+            if changes:
+                cfg = dataclasses.replace(cfg, **changes)
+            hip = self.kin.hip_pos
+            foot_z = -(cfg.body_height - self.kin.geometry.foot_radius)
+            nominal = np.stack([hip[:, 0] + cfg.stance_x_shift, self.kin.side * cfg.stance_width, np.full(4, foot_z)],
+                               axis=1)
+            # The hip's tangential direction for a yaw rate: w x p = w (-y, x, 0).
+            tangent = np.stack([-nominal[:, 1], nominal[:, 0], np.zeros(4)], axis=1)
+            got = self._params[gait] = (cfg, nominal, tangent)
+        return got
 
     # ---- state ------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -206,6 +273,7 @@ class GaitController:
         # Integrals of the velocity error (m/s, level frame) and of the yaw-rate error (rad/s).
         self._v_int = np.zeros(3)
         self._wz_int = 0.0
+        self._steps = 0
 
     def contract_gains(self) -> dict[str, list[float]]:
         """The gains this controller is tuned for, as the contract's ``action.kp`` / ``action.kd`` values."""
@@ -232,7 +300,8 @@ class GaitController:
         Returns:
             (12,) joint position targets (rad), SDK order; the array is reused by the next call.
         """
-        cfg = self.config
+        self.gait = classify_gait(phases, self.contract.policy.leg_order)
+        cfg, nominal, tangent = self._gait_params(self.gait)
         dt = self.dt
         q = np.asarray(q, dtype=np.float64)
         omega = np.asarray(base_ang_vel, dtype=np.float64)
@@ -272,20 +341,22 @@ class GaitController:
         foot[touchdown, :2] += cfg.touchdown_blend * (feet[touchdown, :2] - foot[touchdown, :2])
         sweep = v_ref + wz_ref * np.stack([-foot[:, 1], foot[:, 0], np.zeros(4)], axis=1)
         foot[stance, :2] -= sweep[stance, :2] * dt
-        foot[stance, 2] = self.nominal[stance, 2]
+        foot[stance, 2] = nominal[stance, 2]
 
         # Swing: from lift-off to the Raibert target, raised by the bump.
         swing = ~stance
         liftoff = swing & self._stance
         self._liftoff[liftoff] = foot[liftoff]
-        v_hip = v_cmd + wz_cmd * self._nominal_tangent
+        v_hip = v_cmd + wz_cmd * tangent
         raibert = np.clip(cfg.raibert_gain * v_err, -cfg.raibert_max, cfg.raibert_max)
-        land = self.nominal + v_hip * (0.5 * t_stance) + raibert
-        land[:, 2] = self.nominal[:, 2]
+        land = nominal + v_hip * (0.5 * t_stance) + raibert
+        land[:, 2] = nominal[:, 2]
         lead = cfg.lead_steps * dt * freq
         s = np.clip((phase - duration + lead) / (1.0 - duration), 0.0, 1.0)[:, None]
         path = self._liftoff + _smoothstep(s) * (land - self._liftoff)
-        path[:, 2] += cfg.swing_height * _bump(s[:, 0])
+        self._steps += 1
+        ramp = 1.0 if cfg.start_ramp_s <= 0.0 else min(1.0, self._steps * dt / cfg.start_ramp_s)
+        path[:, 2] += ramp * cfg.swing_height * _bump(s[:, 0])
         foot[swing] = path[swing]
         self._stance[:] = stance
 
@@ -296,20 +367,31 @@ class GaitController:
         # The plan is level; R^T takes it into the body frame as tilted now, which alone would hold any tilt
         # (the feet stay in a level plane). Turning by less than the tilt makes the legs push the trunk level.
         k, kr = cfg.tilt_gain, cfg.tilt_rate_gain
-        r_ctrl = tilt_rotation(roll - (k * roll + kr * omega[0]), pitch - (k * pitch + kr * omega[1]))
-        body = target @ r_ctrl
+        roll_fix = k * roll + kr * omega[0]
+        pitch_fix = k * pitch + kr * omega[1]
+        if cfg.roll_mode == "length":
+            r_ctrl = tilt_rotation(roll, pitch - pitch_fix)
+            body = target @ r_ctrl
+            body[:, 2] += nominal[:, 1] * roll_fix * cfg.roll_length_gain
+        else:
+            r_ctrl = tilt_rotation(roll - roll_fix, pitch - pitch_fix)
+            body = target @ r_ctrl
+            if cfg.swing_level != "none":
+                w = self._ramp_in(phase, duration, cfg.level_ramp)[:, None]
+                r_swing = r_level if cfg.swing_level == "full" else tilt_rotation(roll, pitch - pitch_fix)
+                body = w * body + (1.0 - w) * (target @ r_swing)
         self.foot_target[:] = body
         q_ik = self.kin.inverse(body)
 
         # Fold the wanted torque into the target: kp (q_des - q) - kd dq = kp (q_ik - q) + tau + kd (dq_ref - dq).
         jac = self.kin.jacobian(q_ik)
         extra = np.zeros((4, 3))
-        share = self._load_share(phase, duration)
+        share = self._load_share(phase, duration, cfg.load_ramp)
         total = float(share.sum())
         if total > 1e-6 and cfg.weight_ff > 0.0:
             # The ground pushes each stance foot up with its share f of the weight; the joints hold it with
             # tau = -J^T f.
-            f_body = (r_level.T @ self._up) * cfg.weight_ff
+            f_body = (r_level.T @ np.array([0.0, 0.0, cfg.mass * G])) * cfg.weight_ff
             forces = (share / total)[:, None] * f_body
             extra -= np.einsum("lij,li->lj", jac, forces)
         if cfg.vel_ff > 0.0 and stance.any():
@@ -323,9 +405,17 @@ class GaitController:
         np.clip(q_ik.reshape(12) + extra.reshape(12) / self.kp, self._pos_min, self._pos_max, out=self.q_des)
         return self.q_des
 
-    def _load_share(self, phase: np.ndarray, duration: float) -> np.ndarray:
+    @staticmethod
+    def _ramp_in(phase: np.ndarray, duration: float, ramp: float) -> np.ndarray:
+        """(4,) 0 in swing, ramping to 1 over the first ``ramp`` of stance."""
+        w = (phase < duration).astype(np.float64)
+        if ramp > 0.0:
+            w *= np.clip(phase / (duration * ramp), 0.0, 1.0)
+        return w
+
+    @staticmethod
+    def _load_share(phase: np.ndarray, duration: float, ramp: float) -> np.ndarray:
         """(4,) each leg's weight in carrying the body: 1 mid-stance, ramping at touchdown and lift-off, 0 in swing."""
-        ramp = self.config.load_ramp
         share = (phase < duration).astype(np.float64)
         if ramp > 0.0:
             s = phase / duration
