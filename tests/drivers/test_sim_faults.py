@@ -1,0 +1,91 @@
+"""The fake robot's fault injection: flags parsed strictly, and drops/latency seen by a real driver over DDS."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
+
+from masq_deploy.config import load_robot_config
+from masq_deploy.drivers.go2.go2 import Go2Driver
+from masq_deploy.drivers.mujoco_sim.server import ScheduledFault
+from masq_deploy.errors import ConfigError
+
+ROBOT = load_robot_config("go2")
+
+
+def test_fault_specs_parse() -> None:
+    f = ScheduledFault.parse("3.0:push:0,60,0:0.2")
+    assert (f.t, f.kind, f.args, f.duration) == (3.0, "push", (0.0, 60.0, 0.0), 0.2)
+    assert ScheduledFault.parse("5:stop_state") == ScheduledFault(t=5.0, kind="stop_state")
+    assert ScheduledFault.parse("2:dead_motor:2:1.5").args == (2.0,)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("soon:push:0,1,0", r"expected T:KIND"),
+        ("1:teleport", r"unknown kind 'teleport'; known: stop_state, push"),
+        ("1:push:0,1", r"push takes 3 number\(s\), got 2"),
+        ("1:dead_motor:x", r"dead_motor takes 1 number"),
+    ],
+)
+def test_bad_fault_specs_are_one_line_errors(text: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        ScheduledFault.parse(text)
+
+
+def _receive_for(drv: Go2Driver, seconds: float) -> list[tuple[float, int]]:
+    seen, last = [], -1
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        st = drv.read()
+        if st.seq != last:
+            seen.append((st.stamp, st.tick))
+            last = st.seq
+        time.sleep(0.0005)
+    return seen
+
+
+@pytest.mark.slow
+def test_drop_rate_and_latency_reach_the_driver() -> None:
+    loopback_dds()
+    domain = free_domain()
+    with FakeRobotProcess(
+        domain, duration=20, extra=["--no-sport-mode", "--drop-rate", "0.5", "--latency", "0.05", "--seed", "3"]
+    ) as robot:
+        with Go2Driver(ROBOT, interface="lo", domain=domain, release_sport_mode=False) as drv:
+            seen = _receive_for(drv, 2.0)
+        stats = robot.stop()
+    # about half the 500 states per second arrive
+    rate = len(seen) / 2.0
+    assert 150 < rate < 350, rate
+    assert 0.35 < stats["lowstate_dropped"] / (stats["lowstate_dropped"] + stats["lowstate_sent"]) < 0.65
+    # ticks advance 2 ms per state; with drops, gaps are multiples of 2 ms
+    ticks = np.array([t for _, t in seen])
+    assert np.all(np.diff(ticks) % 2 == 0) and np.diff(ticks).max() >= 4
+
+
+@pytest.mark.slow
+def test_dead_motor_fault_stops_that_joint_responding() -> None:
+    from masq_deploy.drivers.base import JointCommand
+
+    loopback_dds()
+    domain = free_domain()
+    with FakeRobotProcess(domain, duration=20, extra=["--no-sport-mode", "--fault", "0:dead_motor:1"]):
+        with Go2Driver(ROBOT, interface="lo", domain=domain, release_sport_mode=False) as drv:
+            drv.activate()
+            q0 = drv.read().q.copy()
+            target = q0.copy()
+            target[[1, 4]] -= 0.5  # both front thighs asked to move by 0.5 rad
+            cmd = JointCommand(q=target, kp=np.full(12, 40.0), kd=np.full(12, 1.0))
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 1.0:
+                drv.write(cmd)
+                time.sleep(0.002)
+            q1 = drv.read().q
+    moved = q0 - q1
+    assert moved[4] > 0.15, f"a live motor follows its target: moved {moved[4]:.3f} rad of 0.5"
+    assert abs(moved[1]) < 0.05, f"the dead motor does not: moved {moved[1]:.3f} rad"

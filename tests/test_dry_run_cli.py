@@ -1,0 +1,126 @@
+"""``masq-deploy dry-run`` as a user runs it: a subprocess that starts the fake robot, stands, walks, sits."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.slow
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "masq_deploy.cli", *args]
+
+
+def _sim_processes(parent: int) -> list[int]:
+    """Fake robots started by the dry run with process id ``parent``."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            args = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if (
+            b"masq_deploy.cli" in args
+            and b"sim" in args
+            and b"--parent-pid" in args
+            and args[args.index(b"--parent-pid") + 1] == str(parent).encode()
+        ):
+            pids.append(int(proc.name))
+    return pids
+
+
+def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_policy_path: Path) -> None:
+    proc = subprocess.run(
+        _cli("dry-run", "--policy", str(example_policy_path), "--auto", "--duration", "8", "--runs", str(tmp_path)),
+        capture_output=True,
+        text=True,
+        timeout=90,
+        cwd=REPO,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = proc.stdout
+    assert "timing summary:" in out and "period error" in out and "overruns" in out
+    assert "ended: finished (mode PASSIVE)" in out
+    run_dir = Path(next(line.split(": ", 1)[1] for line in out.splitlines() if line.startswith("run directory:")))
+    kinds = [
+        json.loads(line)["reason"].split(":")[0]
+        for line in (run_dir / "events.jsonl").read_text().splitlines()
+        if json.loads(line)["kind"] == "transition"
+    ]
+    assert kinds == ["PASSIVE -> STAND", "STAND -> POLICY", "POLICY -> SIT", "SIT -> PASSIVE"]
+    assert json.loads((run_dir / "timing.json").read_text())["ticks"] > 4000
+
+
+def test_ctrl_c_sits_then_exits_and_the_fake_robot_goes_with_it(tmp_path: Path, example_policy_path: Path) -> None:
+    proc = subprocess.Popen(
+        _cli("dry-run", "--policy", str(example_policy_path), "--auto", "--runs", str(tmp_path)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
+    try:
+        deadline = time.monotonic() + 20
+        while not _sim_processes(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        if not _sim_processes(proc.pid):
+            proc.kill()
+            raise AssertionError("the fake robot did not start: " + " ".join(proc.communicate()))
+        time.sleep(5.0)  # standing and walking by now
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, out + err
+    assert "ended: interrupted" in out
+    run_dir = Path(next(line.split(": ", 1)[1] for line in out.splitlines() if line.startswith("run directory:")))
+    reasons = [json.loads(line)["reason"] for line in (run_dir / "events.jsonl").read_text().splitlines()]
+    assert any("-> SIT: interrupted" in r for r in reasons), reasons
+    time.sleep(0.5)
+    assert not _sim_processes(proc.pid), "the fake robot outlived the run"
+
+
+def test_killed_dry_run_takes_the_fake_robot_down(tmp_path: Path, example_policy_path: Path) -> None:
+    proc = subprocess.Popen(
+        _cli("dry-run", "--policy", str(example_policy_path), "--auto", "--runs", str(tmp_path)),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        cwd=REPO,
+    )
+    deadline = time.monotonic() + 20
+    while not _sim_processes(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    sims = _sim_processes(proc.pid)
+    assert sims
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=5)
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and any(_alive(p) for p in sims):
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in sims), "the fake robot outlived a killed run"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie still answers kill(0); it is gone for our purpose
+    stat = Path(f"/proc/{pid}/stat")
+    return stat.exists() and stat.read_text().split()[2] != "Z"
+
+
+def test_unknown_flag_is_a_one_line_usage_error() -> None:
+    proc = subprocess.run(_cli("dry-run", "--bogus"), capture_output=True, text=True, timeout=30, cwd=REPO)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "unrecognized arguments: --bogus" in proc.stderr
