@@ -599,3 +599,41 @@ def take_raw(reader: Any, max_samples: int = 16) -> list[bytes]:
     if isinstance(ret, int):
         raise DDSException(ret, f"while taking raw samples from {reader!r}")
     return [data for data, info in ret if info.valid_data]
+
+
+class FrameFilter:
+    """Keeps the newest frame whose CRC holds; counts every frame, and every bad one by reason.
+
+    Each frame is decoded into a scratch buffer and copied into :attr:`latest` only once its length, header and
+    CRC check out, so a corrupt frame that arrives after a good one can never overwrite it.
+
+    Args:
+        frame_type: :class:`LowCmdBuffer` or :class:`LowStateBuffer`.
+        stats: Counter to count into.
+        keys: Counter names for (received, bad frame, bad CRC, valid).
+    """
+
+    def __init__(self, frame_type: type[_Frame], stats: Any, keys: tuple[str, str, str, str]) -> None:
+        self.latest = frame_type()
+        self._scratch = frame_type()
+        self.stats = stats
+        self._received, self._bad_frame, self._bad_crc, self._valid = keys
+
+    def feed(self, frames: list[bytes]) -> int:
+        """Check ``frames`` (oldest first); returns how many were valid. :attr:`latest` holds the newest of them."""
+        valid = 0
+        stats, scratch = self.stats, self._scratch
+        for frame in frames:
+            stats[self._received] += 1
+            try:
+                scratch.update(frame)
+            except FrameError:
+                stats[self._bad_frame] += 1
+                continue
+            if not scratch.crc_ok():
+                stats[self._bad_crc] += 1
+                continue
+            valid += 1
+            self.latest.c[...] = scratch.c
+        stats[self._valid] += valid
+        return valid

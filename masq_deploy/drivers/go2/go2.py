@@ -15,7 +15,7 @@ import numpy as np
 
 from masq_deploy.config import RobotConfig
 from masq_deploy.drivers.base import NUM_JOINTS, Driver, JointCommand, RobotState
-from masq_deploy.drivers.go2.codec import FrameError, LowCmdBuffer, LowStateBuffer
+from masq_deploy.drivers.go2.codec import FrameFilter, LowCmdBuffer, LowStateBuffer
 from masq_deploy.drivers.go2.transport import DdsTransport, Transport
 from masq_deploy.errors import DriverError, DriverTimeoutError
 
@@ -67,7 +67,10 @@ class Go2Driver(Driver):
         self.stats: Counter[str] = Counter()
         #: Sport modes released by activate(), for the run log.
         self.released_modes: list[str] = []
-        self._rx = LowStateBuffer()
+        self._filter = FrameFilter(
+            LowStateBuffer, self.stats, ("states_received", "frame_errors", "crc_errors", "states_valid")
+        )
+        self._rx = self._filter.latest
         self._state = RobotState()
         self._tx = LowCmdBuffer()
         self._tx.set_low_level_header()
@@ -119,22 +122,9 @@ class Go2Driver(Driver):
 
     # ---- I/O --------------------------------------------------------------------------------------
     def _poll(self) -> None:
-        # Every frame is checked, so that each bad one is counted; the newest valid one becomes the state.
-        newest_valid = False
-        for frame in self.transport.take_lowstate():
-            self.stats["states_received"] += 1
-            try:
-                self._rx.update(frame)
-            except FrameError:
-                self.stats["frame_errors"] += 1
-                continue
-            if not self._rx.crc_ok():
-                self.stats["crc_errors"] += 1
-                continue
-            self.stats["states_valid"] += 1
-            newest_valid = True
+        # Every frame is checked so each bad one is counted; only the newest valid one becomes the state.
+        if self._filter.feed(self.transport.take_lowstate()):
             self._publish_state()
-        if newest_valid:
             self._state.stamp = self.clock()
 
     def _publish_state(self) -> None:

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from masq_deploy.config import RobotConfig
-from masq_deploy.drivers.go2.codec import FrameError, LowCmdBuffer, LowStateBuffer, SportModeStateBuffer
+from masq_deploy.drivers.go2.codec import FrameFilter, LowCmdBuffer, LowStateBuffer, SportModeStateBuffer
 from masq_deploy.drivers.mujoco_sim.physics import Go2Sim, SimFaults
 from masq_deploy.errors import ConfigError
 
@@ -133,7 +133,11 @@ class SimServer:
         self._dead_until: float | None = None
         self._drop_until: float | None = None
         self._delayed: collections.deque[tuple[float, bytes]] = collections.deque()
-        self._rx = LowCmdBuffer()
+        # The robot ignores frames with a bad CRC; so does the fake, and it counts them.
+        self._cmds = FrameFilter(
+            LowCmdBuffer, self.stats, ("lowcmd_received", "lowcmd_bad_frame", "lowcmd_bad_crc", "lowcmd_valid")
+        )
+        self._rx = self._cmds.latest
         self._tx = LowStateBuffer()
         self._sport = SportModeStateBuffer()
         self._tx.head[:] = (0xFE, 0xEF)
@@ -231,19 +235,7 @@ class SimServer:
     def _take_commands(self) -> None:
         from masq_deploy.drivers.go2.codec import take_raw
 
-        newest = None
-        for frame in take_raw(self._cmd_reader, 32):
-            self.stats["lowcmd_received"] += 1
-            try:
-                self._rx.update(frame)
-            except FrameError:
-                self.stats["lowcmd_bad_frame"] += 1
-                continue
-            if not self._rx.crc_ok():
-                self.stats["lowcmd_bad_crc"] += 1
-                continue
-            newest = True
-        if newest is None:
+        if not self._cmds.feed(take_raw(self._cmd_reader, 32)):
             return
         if self.sport_mode:
             # The sport service owns the motors: low-level commands are not followed.

@@ -102,8 +102,11 @@ def test_configure_times_out_naming_the_link() -> None:
     t = FakeTransport()
     t.inbox.append(lowstate(corrupt=True))
     drv = Go2Driver(ROBOT, transport=t)
-    with pytest.raises(DriverTimeoutError, match=r"no valid LowState within 2.0 s on fake transport; 1 frames with a "
-                       r"bad CRC.*--iface.*--domain"):
+    with pytest.raises(
+        DriverTimeoutError,
+        match=r"no valid LowState within 2.0 s on fake transport; 1 frames with a "
+        r"bad CRC.*--iface.*--domain",
+    ):
         drv.configure()
 
 
@@ -147,3 +150,15 @@ def test_nan_command_is_refused() -> None:
     with pytest.raises(DriverError, match="NaN"):
         drv.write(JointCommand(q=np.full(12, np.nan)))
     assert len(t.sent) == n
+
+
+def test_a_corrupt_frame_after_a_good_one_never_overwrites_it() -> None:
+    from collections import Counter
+
+    from masq_deploy.drivers.go2.codec import FrameFilter
+
+    stats: Counter = Counter()
+    filt = FrameFilter(LowStateBuffer, stats, ("rx", "bad_frame", "bad_crc", "ok"))
+    assert filt.feed([lowstate(q0=0.5), lowstate(q0=7.0, corrupt=True), b"\x00\x01short"]) == 1
+    assert filt.latest.q[0] == pytest.approx(0.5) and filt.latest.crc_ok()
+    assert stats == Counter(rx=3, ok=1, bad_crc=1, bad_frame=1)
