@@ -23,6 +23,7 @@ _VERB_MODULES = (
     "masq_deploy.cli.export_cmd",
     "masq_deploy.cli.sim_cmd",
     "masq_deploy.cli.run_cmd",
+    "masq_deploy.cli.check_cmd",
 )
 
 #: Exit codes.
