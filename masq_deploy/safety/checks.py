@@ -62,9 +62,3 @@ def check_state(state: RobotState, robot: RobotConfig, *, crc_errors: int = 0, s
             + (f" (and {bad.size - 1} more)" if bad.size > 1 else "")
             + ": move it back by hand with the motors off"
         )
-
-
-def check_released(modes_after: str) -> None:
-    """Sport mode no longer owns the motors."""
-    if modes_after:
-        raise SafetyError(f"startup check: sport mode {modes_after!r} still owns the motors")
