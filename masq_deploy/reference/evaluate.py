@@ -70,7 +70,7 @@ class Scenario:
     duration_s: float = 10.0
     pushes: tuple[Push, ...] = ()
     #: Metric names scored for this scenario, each a key of :data:`METRICS`.
-    metrics: tuple[str, ...] = ("no_fall",)
+    metrics: tuple[str, ...] = ("min_height", "max_tilt")
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -141,15 +141,21 @@ def _metric(name: str) -> Callable[[Metric], Metric]:
 
 
 def fell(trace: Trace) -> bool:
-    """True when the trunk went below :data:`FALL_HEIGHT_M` or tilted past :data:`FALL_TILT_RAD` at any tick."""
-    tilt = np.abs(trace.rpy[:, :2]).max()
-    return bool(trace.base_pos[:, 2].min() < FALL_HEIGHT_M or tilt > FALL_TILT_RAD)
+    """Whether the trunk ever got down to :data:`FALL_HEIGHT_M` or tilted to :data:`FALL_TILT_RAD` (roll or pitch)."""
+    tilt = float(np.abs(trace.rpy[:, :2]).max())
+    return not (float(trace.base_pos[:, 2].min()) > FALL_HEIGHT_M and tilt < FALL_TILT_RAD)
 
 
-@_metric("no_fall")
-def _no_fall(trace: Trace, scenario: Scenario) -> tuple[float, str, bool]:
-    worst = float(max(np.abs(trace.rpy[:, :2]).max() / FALL_TILT_RAD, FALL_HEIGHT_M / trace.base_pos[:, 2].min()))
-    return worst, "< 1 (max tilt / 0.6 rad, 0.18 m / min height)", not fell(trace)
+@_metric("min_height")
+def _min_height(trace: Trace, scenario: Scenario) -> tuple[float, str, bool]:
+    low = float(trace.base_pos[:, 2].min())
+    return low, f"> {FALL_HEIGHT_M} m (trunk, lowest)", low > FALL_HEIGHT_M
+
+
+@_metric("max_tilt")
+def _max_tilt(trace: Trace, scenario: Scenario) -> tuple[float, str, bool]:
+    tilt = float(np.abs(trace.rpy[:, :2]).max())
+    return tilt, f"< {FALL_TILT_RAD} rad (|roll|, |pitch|, largest)", tilt < FALL_TILT_RAD
 
 
 def _displacement_body0(trace: Trace) -> np.ndarray:
@@ -200,25 +206,26 @@ def _schedule(trace: Trace, scenario: Scenario) -> tuple[float, str, bool]:
     return agree, ">= 0.80", agree >= 0.80
 
 
-@_metric("velocity_error")
+@_metric("vel_estimate")
 def _velocity_error(trace: Trace, scenario: Scenario) -> tuple[float, str, bool]:
     keep = trace.time >= SCHEDULE_WARMUP_S
     err = float(np.abs(trace.est_lin_vel[keep, :2] - trace.true_lin_vel[keep, :2]).mean())
-    return err, "<= 0.1 m/s (estimate vs truth, mean |err|)", err <= 0.1
+    return err, "<= 0.1 m/s (mean |estimate - truth|, x and y)", err <= 0.1
 
 
 #: The standard scenario table.
+_FALL = ("min_height", "max_tilt")
 SCENARIOS: tuple[Scenario, ...] = (
     Scenario(name="trot_0.5", gait="trot", command=(0.5, 0.0, 0.0),
-             metrics=("forward_4m", "lateral_drift", "no_fall")),
-    Scenario(name="zero", gait="trot", command=(0.0, 0.0, 0.0), metrics=("drift", "no_fall")),
-    Scenario(name="yaw_0.5", gait="trot", command=(0.0, 0.0, 0.5), metrics=("heading", "no_fall")),
-    Scenario(name="trot_0.3", gait="trot", command=(0.3, 0.0, 0.0), metrics=("no_fall", "schedule", "forward_info")),
-    Scenario(name="pace_0.3", gait="pace", command=(0.3, 0.0, 0.0), metrics=("no_fall", "forward_info")),
-    Scenario(name="bound_0.3", gait="bound", command=(0.3, 0.0, 0.0), metrics=("no_fall", "forward_info")),
-    Scenario(name="pronk_0.3", gait="pronk", command=(0.3, 0.0, 0.0), metrics=("no_fall", "forward_info")),
+             metrics=("forward_4m", "lateral_drift", *_FALL, "vel_estimate")),
+    Scenario(name="zero", gait="trot", command=(0.0, 0.0, 0.0), metrics=("drift", *_FALL)),
+    Scenario(name="yaw_0.5", gait="trot", command=(0.0, 0.0, 0.5), metrics=("heading", *_FALL)),
+    Scenario(name="trot_0.3", gait="trot", command=(0.3, 0.0, 0.0), metrics=(*_FALL, "schedule", "forward_info")),
+    Scenario(name="pace_0.3", gait="pace", command=(0.3, 0.0, 0.0), metrics=(*_FALL, "forward_info")),
+    Scenario(name="bound_0.3", gait="bound", command=(0.3, 0.0, 0.0), metrics=(*_FALL, "forward_info")),
+    Scenario(name="pronk_0.3", gait="pronk", command=(0.3, 0.0, 0.0), metrics=(*_FALL, "forward_info")),
     Scenario(name="push_30N", gait="trot", command=(0.5, 0.0, 0.0),
-             pushes=(Push(at_s=4.0, force=(0.0, 30.0, 0.0), duration_s=0.1),), metrics=("no_fall", "lateral_drift")),
+             pushes=(Push(at_s=4.0, force=(0.0, 30.0, 0.0), duration_s=0.1),), metrics=(*_FALL, "lateral_drift")),
 )
 
 
@@ -265,8 +272,10 @@ class LockstepEvaluator:
         Args:
             controller: An object with ``act(...)`` (see :meth:`GaitController.act`) or such a callable.
             scenario: What to run.
-            recorder: Called once per policy step with the controller's inputs and its output ``q_des``
-                (copies), e.g. to collect DAgger data.
+            recorder: Called once per policy step with a dict of copies: the controller's inputs (the keyword
+                arguments of ``act``), ``time`` (s since the controller started) and its output ``q_des``. To label
+                a student's run with the expert, call the expert's ``act(**inputs)`` on every step's dict (the
+                expert keeps a plan from step to step, so it must see every step).
 
         Returns:
             The run's :class:`Trace`.
@@ -279,89 +288,93 @@ class LockstepEvaluator:
         sim = Go2Sim(self.robot, faults=faults, seed=opts.seed)
         sim.reset("standing")
         driver = SimDriver(self.robot, sim, pose=None)
-        driver.configure()
-        driver.activate()
-        tick_dt = 1.0 / self.robot.rates.command_hz
-        est = StateEstimator(self.robot, dt=tick_dt)
-        delay = round(opts.latency_s / tick_dt)
-        history: collections.deque[RobotState] = collections.deque(maxlen=delay + 1)
-        rng = np.random.default_rng(opts.seed + 1)
+        # The driver goes passive on every way out, a controller's exception included.
+        try:
+            driver.configure()
+            driver.activate()
+            tick_dt = 1.0 / self.robot.rates.command_hz
+            est = StateEstimator(self.robot, dt=tick_dt)
+            delay = round(opts.latency_s / tick_dt)
+            history: collections.deque[RobotState] = collections.deque(maxlen=delay + 1)
+            rng = np.random.default_rng(opts.seed + 1)
 
-        cmd = JointCommand(q=np.asarray(self.robot.joints.default_pos, dtype=np.float64).copy(), kp=kp, kd=kd)
+            cmd = JointCommand(q=np.asarray(self.robot.joints.default_pos, dtype=np.float64).copy(), kp=kp, kd=kd)
 
-        def tick() -> None:
-            driver.write(cmd)
-            history.append(driver.read().copy())
-            est.update(history[0])
+            def tick() -> None:
+                driver.write(cmd)
+                history.append(driver.read().copy())
+                est.update(history[0])
 
-        for _ in range(round(SETTLE_S / tick_dt)):
-            tick()
-
-        clock = GaitClock(self.contract, scenario.gait)
-        clock.reset()
-        ctl.reset()
-        leg_sdk = self.joints.leg_policy_to_sdk
-        n_steps = round(scenario.duration_s / self.contract.policy.dt)
-        n_ticks = n_steps * self.decimation
-        rec_t = np.empty(n_ticks)
-        rec_pos = np.empty((n_ticks, 3))
-        rec_rpy = np.empty((n_ticks, 3))
-        rec_est = np.empty((n_ticks, 3))
-        rec_true = np.empty((n_ticks, 3))
-        rec_contact = np.empty((n_ticks, 4), dtype=bool)
-        rec_expect = np.empty((n_ticks, 4), dtype=bool)
-        rec_feet = np.empty((n_ticks, 4, 3))
-        foot_geoms = np.asarray(sim.map.foot_geoms)[leg_sdk]
-        pushes = sorted(scenario.pushes, key=lambda p: p.at_s)
-        next_random = rng.exponential(opts.random_push_every_s) if opts.random_push_n > 0.0 else math.inf
-        yaw_prev, yaw_turns = None, 0.0
-        command = tuple(float(c) for c in scenario.command)
-        spec = self.contract.gait.table[scenario.gait]
-        k = 0
-        for step in range(n_steps):
-            t = step * self.contract.policy.dt
-            while pushes and pushes[0].at_s <= t:
-                p = pushes.pop(0)
-                sim.push(p.force, p.duration_s)
-            if t >= next_random:
-                ang = rng.uniform(0.0, 2.0 * math.pi)
-                sim.push((opts.random_push_n * math.cos(ang), opts.random_push_n * math.sin(ang), 0.0),
-                         opts.random_push_s)
-                next_random = t + rng.exponential(opts.random_push_every_s)
-            state = history[0]
-            e = est.estimate
-            inputs = {
-                "q": state.q.copy(), "dq": state.dq.copy(), "projected_gravity": e.projected_gravity.copy(),
-                "base_ang_vel": e.base_ang_vel.copy(), "base_lin_vel": e.base_lin_vel.copy(), "command": command,
-                "phases": clock.phases(), "duration": spec.duration, "frequency": spec.frequency,
-            }
-            q_des = np.asarray(ctl.fn(**inputs), dtype=np.float64)
-            if recorder is not None:
-                recorder({**inputs, "time": t, "q_des": q_des.copy()})
-            cmd.q[:] = q_des
-            expected = clock.expected_stance()
-            for _ in range(self.decimation):
+            for _ in range(round(SETTLE_S / tick_dt)):
                 tick()
-                gt = sim.ground_truth()
-                rpy = quat_to_rpy(gt.base_quat)
-                if yaw_prev is not None:
-                    jump = rpy[2] - yaw_prev
-                    yaw_turns -= 2.0 * math.pi * round(jump / (2.0 * math.pi))
-                yaw_prev = rpy[2]
-                rpy[2] += yaw_turns
-                rec_t[k] = t + (k % self.decimation + 1) * tick_dt
-                rec_pos[k] = gt.base_pos
-                rec_rpy[k] = rpy
-                rec_est[k] = est.estimate.base_lin_vel
-                rec_true[k] = gt.lin_vel_body
-                rec_contact[k] = gt.foot_contact[leg_sdk]
-                rec_expect[k] = expected
-                rec_feet[k] = sim.data.geom_xpos[foot_geoms]
-                k += 1
-            clock.advance()
-        driver.shutdown()
+
+            clock = GaitClock(self.contract, scenario.gait)
+            clock.reset()
+            ctl.reset()
+            leg_sdk = self.joints.leg_policy_to_sdk
+            n_steps = round(scenario.duration_s / self.contract.policy.dt)
+            n_ticks = n_steps * self.decimation
+            rec_t = np.empty(n_ticks)
+            rec_pos = np.empty((n_ticks, 3))
+            rec_rpy = np.empty((n_ticks, 3))
+            rec_est = np.empty((n_ticks, 3))
+            rec_true = np.empty((n_ticks, 3))
+            rec_contact = np.empty((n_ticks, 4), dtype=bool)
+            rec_expect = np.empty((n_ticks, 4), dtype=bool)
+            rec_feet = np.empty((n_ticks, 4, 3))
+            foot_geoms = np.asarray(sim.map.foot_geoms)[leg_sdk]
+            pushes = sorted(scenario.pushes, key=lambda p: p.at_s)
+            next_random = rng.exponential(opts.random_push_every_s) if opts.random_push_n > 0.0 else math.inf
+            yaw_prev, yaw_turns = None, 0.0
+            command = tuple(float(c) for c in scenario.command)
+            spec = self.contract.gait.table[scenario.gait]
+            k = 0
+            for step in range(n_steps):
+                t = step * self.contract.policy.dt
+                while pushes and pushes[0].at_s <= t:
+                    p = pushes.pop(0)
+                    sim.push(p.force, p.duration_s)
+                if t >= next_random:
+                    ang = rng.uniform(0.0, 2.0 * math.pi)
+                    sim.push((opts.random_push_n * math.cos(ang), opts.random_push_n * math.sin(ang), 0.0),
+                             opts.random_push_s)
+                    next_random = t + rng.exponential(opts.random_push_every_s)
+                state = history[0]
+                e = est.estimate
+                inputs = {
+                    "q": state.q.copy(), "dq": state.dq.copy(), "projected_gravity": e.projected_gravity.copy(),
+                    "base_ang_vel": e.base_ang_vel.copy(), "base_lin_vel": e.base_lin_vel.copy(), "command": command,
+                    "phases": clock.phases(), "duration": spec.duration, "frequency": spec.frequency,
+                }
+                q_des = np.asarray(ctl.fn(**inputs), dtype=np.float64)
+                if recorder is not None:
+                    recorder({**inputs, "time": t, "q_des": q_des.copy()})
+                cmd.q[:] = q_des
+                expected = clock.expected_stance()
+                for _ in range(self.decimation):
+                    tick()
+                    gt = sim.ground_truth()
+                    rpy = quat_to_rpy(gt.base_quat)
+                    if yaw_prev is not None:
+                        jump = rpy[2] - yaw_prev
+                        yaw_turns -= 2.0 * math.pi * round(jump / (2.0 * math.pi))
+                    yaw_prev = rpy[2]
+                    rpy[2] += yaw_turns
+                    rec_t[k] = t + (k % self.decimation + 1) * tick_dt
+                    rec_pos[k] = gt.base_pos
+                    rec_rpy[k] = rpy
+                    rec_est[k] = est.estimate.base_lin_vel
+                    rec_true[k] = gt.lin_vel_body
+                    rec_contact[k] = gt.foot_contact[leg_sdk]
+                    rec_expect[k] = expected
+                    rec_feet[k] = sim.data.geom_xpos[foot_geoms]
+                    k += 1
+                clock.advance()
+        finally:
+            driver.shutdown()
         return Trace(time=rec_t, base_pos=rec_pos, rpy=rec_rpy, est_lin_vel=rec_est, true_lin_vel=rec_true,
-                     contact=rec_contact, expected_stance=rec_expect, foot_pos=rec_feet, wall_s=time.perf_counter() - wall0)
+                     contact=rec_contact, expected_stance=rec_expect, foot_pos=rec_feet,
+                     wall_s=time.perf_counter() - wall0)
 
     def score(self, trace: Trace, scenario: Scenario) -> list[Row]:
         """Score a trace on the scenario's metrics."""
@@ -442,7 +455,8 @@ def _stand(robot: RobotConfig, contract: PolicyContract) -> Any:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line: run the scenario table for a named controller and print it; non-zero if a row fails."""
-    parser = argparse.ArgumentParser(prog="python -m masq_deploy.reference.evaluate", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m masq_deploy.reference.evaluate",
+                                     description=__doc__.split("\n")[0])
     parser.add_argument("--controller", default="expert", help=f"one of {', '.join(sorted(CONTROLLERS))}")
     parser.add_argument("--scenario", action="append", help="run only these scenarios (repeatable)")
     parser.add_argument("--noise", type=float, default=0.0, help="sensor noise std (SimFaults units)")

@@ -20,6 +20,11 @@ through a rotation that over-corrects the measured tilt, so the stance legs push
 joint angles. Because the motors only run a PD law, the stance legs' share of the weight and the joint velocity of
 the plan are folded into the position target as ``q_des = q_ik + (-J^T f + kd dq_ref) / kp``: the target at which
 the PD law produces the wanted torque.
+
+The gait comes from the phases alone (which legs move together, :func:`classify_gait`); a few parameters differ
+per gait (:attr:`GaitControllerConfig.gait_overrides`): a pace steps narrower, because its support line along one
+side would otherwise leave the centre of mass 0.14 m off it; a pronk and a bound raise their feet less, because
+their unsupported phases drop the trunk onto the feet.
 """
 
 from __future__ import annotations
@@ -73,17 +78,18 @@ class GaitControllerConfig:
     #: Integral gain on the yaw-rate error (1/s): holds the heading against a steady turning bias.
     yaw_int: float = 3.0
     #: Bound on the sweep's yaw-rate correction (rad/s).
-    yaw_max: float = 0.6
-    #: Levelling gain (1): the level plan is turned by -(gain * tilt + rate_gain * rate) into the tilted body
-    #: frame. 0 holds any tilt, 1 holds the plan fixed in the body frame, above 1 over-corrects.
-    tilt_gain: float = 1.5
-    start_ramp_s: float = 0.0
-    roll_mode: str = "rotate"
-    swing_level: str = "full"
-    level_ramp: float = 0.0
-    roll_length_gain: float = 1.0
+    yaw_max: float = 1.0
+    #: Levelling gain (1): the level plan of a stance foot is turned into the body frame by the tilt minus
+    #: (gain * tilt + rate_gain * rate). 0 holds any tilt, 1 holds the plan fixed in the body frame, above 1
+    #: over-corrects, so the stance legs push the trunk back toward level.
+    tilt_gain: float = 2.0
     #: Gain on the roll/pitch rate in the levelling (s).
-    tilt_rate_gain: float = 0.05
+    tilt_rate_gain: float = 0.1
+    #: Fraction of the stance feet's levelling correction a swing foot takes (0 = placed in the level frame).
+    swing_tilt: float = 0.5
+    #: Time after reset over which the swing height ramps up from 0 (s): the first steps from a standstill shuffle
+    #: instead of dropping the trunk onto the far side of a wide stance.
+    start_ramp_s: float = 1.0
     #: Robot mass carried by the stance legs (kg).
     mass: float = 15.2
     #: Fraction of the stance legs' weight share folded into the position target (1 = full compensation).
@@ -98,8 +104,10 @@ class GaitControllerConfig:
     #: Per-gait changes of the fields above, keyed by the name :func:`classify_gait` gives the phases. The motor
     #: gains cannot change per gait: they are the contract's.
     gait_overrides: dict[str, dict[str, float]] = dataclasses.field(default_factory=lambda: {
-        "pronk": {"swing_height": 0.05},
-        "pace": {"stance_width": 0.05},
+        "pronk": {"swing_height": 0.05, "body_height": 0.32, "swing_tilt": 1.0, "tilt_gain": 1.5,
+                  "tilt_rate_gain": 0.05, "start_ramp_s": 0.0},
+        "bound": {"swing_height": 0.05},
+        "pace": {"stance_width": 0.06, "swing_tilt": 0.0, "swing_height": 0.06, "start_ramp_s": 1.0},
     })
 
     def __post_init__(self) -> None:
@@ -207,7 +215,8 @@ class GaitController:
         config: Gains and geometry; the tuned defaults when omitted.
     """
 
-    def __init__(self, robot: RobotConfig, contract: PolicyContract, config: GaitControllerConfig | None = None) -> None:
+    def __init__(self, robot: RobotConfig, contract: PolicyContract,
+                 config: GaitControllerConfig | None = None) -> None:
         self.robot = robot
         self.contract = contract
         self.config = config if config is not None else GaitControllerConfig()
@@ -364,22 +373,17 @@ class GaitController:
         target = foot.copy()
         target[stance, :2] -= sweep[stance, :2] * (cfg.lead_steps * dt)
 
-        # The plan is level; R^T takes it into the body frame as tilted now, which alone would hold any tilt
-        # (the feet stay in a level plane). Turning by less than the tilt makes the legs push the trunk level.
+        # The plan is level; R^T takes it into the body frame as tilted now, which alone would hold any tilt (the
+        # feet stay in a level plane). Stance feet are turned by less than the tilt, so the stance legs push the
+        # trunk level; swing feet take only a fraction of that correction, so a tilt does not throw a landing
+        # sideways.
         k, kr = cfg.tilt_gain, cfg.tilt_rate_gain
         roll_fix = k * roll + kr * omega[0]
         pitch_fix = k * pitch + kr * omega[1]
-        if cfg.roll_mode == "length":
-            r_ctrl = tilt_rotation(roll, pitch - pitch_fix)
-            body = target @ r_ctrl
-            body[:, 2] += nominal[:, 1] * roll_fix * cfg.roll_length_gain
-        else:
-            r_ctrl = tilt_rotation(roll - roll_fix, pitch - pitch_fix)
-            body = target @ r_ctrl
-            if cfg.swing_level != "none":
-                w = self._ramp_in(phase, duration, cfg.level_ramp)[:, None]
-                r_swing = r_level if cfg.swing_level == "full" else tilt_rotation(roll, pitch - pitch_fix)
-                body = w * body + (1.0 - w) * (target @ r_swing)
+        r_stance = tilt_rotation(roll - roll_fix, pitch - pitch_fix)
+        a = cfg.swing_tilt
+        r_swing = tilt_rotation(roll - a * roll_fix, pitch - a * pitch_fix)
+        body = np.where(stance[:, None], target @ r_stance, target @ r_swing)
         self.foot_target[:] = body
         q_ik = self.kin.inverse(body)
 
@@ -395,7 +399,7 @@ class GaitController:
             forces = (share / total)[:, None] * f_body
             extra -= np.einsum("lij,li->lj", jac, forces)
         if cfg.vel_ff > 0.0 and stance.any():
-            v_body = -sweep @ r_ctrl
+            v_body = -sweep @ r_stance
             for leg in np.flatnonzero(stance):
                 try:
                     dq_ref = np.linalg.solve(jac[leg], v_body[leg])
@@ -404,14 +408,6 @@ class GaitController:
                 extra[leg] += cfg.vel_ff * self.kd[3 * leg:3 * leg + 3] * dq_ref
         np.clip(q_ik.reshape(12) + extra.reshape(12) / self.kp, self._pos_min, self._pos_max, out=self.q_des)
         return self.q_des
-
-    @staticmethod
-    def _ramp_in(phase: np.ndarray, duration: float, ramp: float) -> np.ndarray:
-        """(4,) 0 in swing, ramping to 1 over the first ``ramp`` of stance."""
-        w = (phase < duration).astype(np.float64)
-        if ramp > 0.0:
-            w *= np.clip(phase / (duration * ramp), 0.0, 1.0)
-        return w
 
     @staticmethod
     def _load_share(phase: np.ndarray, duration: float, ramp: float) -> np.ndarray:

@@ -1,0 +1,217 @@
+"""The expert gait controller: its foot plan, its action form, and a short lockstep walk on real MuJoCo physics."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from masq_deploy.config import RobotConfig, load_robot_config
+from masq_deploy.contract import ActionSection, PolicyContract
+from masq_deploy.reference.evaluate import LockstepEvaluator, Scenario, fell
+from masq_deploy.reference.gait_controller import GaitController, GaitControllerConfig, classify_gait
+from masq_deploy.runtime.gait import GaitClock
+from masq_deploy.runtime.observation import ActionDecoder
+
+LEVEL = np.array([0.0, 0.0, -1.0])
+ZERO3 = np.zeros(3)
+
+
+@pytest.fixture(scope="module")
+def robot() -> RobotConfig:
+    return load_robot_config("go2")
+
+
+@pytest.fixture(scope="module")
+def contract() -> PolicyContract:
+    return PolicyContract()
+
+
+def plain_config(**changes: object) -> GaitControllerConfig:
+    """A config whose targets are pure IK of the plan: no torque terms, no lead, no velocity feedback."""
+    base = dict(weight_ff=0.0, vel_ff=0.0, lead_steps=0.0, vel_gain=0.0, vel_int=0.0, yaw_gain=0.0, yaw_int=0.0,
+                start_ramp_s=0.0, touchdown_blend=0.0, gait_overrides={})
+    return GaitControllerConfig(**{**base, **changes})
+
+
+def run_open_loop(ctl: GaitController, robot: RobotConfig, contract: PolicyContract,
+                  command: tuple[float, float, float], steps: int, lin_vel: tuple[float, float, float] | None = None,
+                  ang_vel: np.ndarray = ZERO3, gait: str = "trot") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step the controller with a level, unmoving observation; return per-step plans, stance masks and targets.
+
+    The body's velocity is reported as the command (so there is no velocity error) unless lin_vel is given.
+    """
+    clock = GaitClock(contract, gait)
+    spec = contract.gait.table[gait]
+    q = np.asarray(robot.joints.default_pos, dtype=np.float64)
+    v = np.array([command[0], command[1], 0.0]) if lin_vel is None else np.asarray(lin_vel, dtype=np.float64)
+    plans, stances, targets = [], [], []
+    leg_sdk = ctl.joints.leg_policy_to_sdk
+    for _ in range(steps):
+        phases = clock.phases()
+        q_des = ctl.act(q, np.zeros(12), LEVEL, ang_vel, v, command, phases, spec.duration, spec.frequency)
+        stance = np.empty(4, dtype=bool)
+        stance[leg_sdk] = phases < spec.duration
+        plans.append(ctl.foot_target.copy())
+        stances.append(stance)
+        targets.append(q_des.copy())
+        clock.advance()
+    return np.array(plans), np.array(stances), np.array(targets)
+
+
+def test_stance_feet_move_backward_at_the_commanded_velocity(robot: RobotConfig, contract: PolicyContract) -> None:
+    vx, vy = 0.4, -0.1
+    ctl = GaitController(robot, contract, plain_config())
+    plans, stances, _ = run_open_loop(ctl, robot, contract, (vx, vy, 0.0), steps=60)
+    steps = 0
+    for k in range(1, len(plans)):
+        both = stances[k] & stances[k - 1]
+        if not both.any():
+            continue
+        d = (plans[k] - plans[k - 1])[both]
+        np.testing.assert_allclose(d[:, 0], -vx * ctl.dt, atol=1e-9)
+        np.testing.assert_allclose(d[:, 1], -vy * ctl.dt, atol=1e-9)
+        # A planted foot stays on the ground plane at the body height.
+        np.testing.assert_allclose(plans[k][both, 2], ctl.nominal[0, 2], atol=1e-9)
+        steps += int(both.sum())
+    assert steps > 40
+
+
+def test_stance_feet_sweep_tangentially_for_a_yaw_command(robot: RobotConfig, contract: PolicyContract) -> None:
+    wz = 0.6
+    ctl = GaitController(robot, contract, plain_config())
+    plans, stances, _ = run_open_loop(ctl, robot, contract, (0.0, 0.0, wz), steps=30, ang_vel=np.array([0, 0, wz]))
+    for k in range(1, len(plans)):
+        both = stances[k] & stances[k - 1]
+        p = plans[k - 1][both]
+        # A ground-fixed point seen from a body turning at wz moves at -(w x p) = wz (y, -x).
+        np.testing.assert_allclose((plans[k] - plans[k - 1])[both, :2], wz * ctl.dt * np.stack([p[:, 1], -p[:, 0]], 1),
+                                   atol=1e-9)
+
+
+def test_swing_rises_and_lands_at_the_raibert_target(robot: RobotConfig, contract: PolicyContract) -> None:
+    cfg = plain_config()
+    ctl = GaitController(robot, contract, cfg)
+    vx = 0.5
+    plans, stances, _ = run_open_loop(ctl, robot, contract, (vx, 0.0, 0.0), steps=75)
+    spec = contract.gait.table["trot"]
+    t_stance = spec.duration / spec.frequency
+    ground = ctl.nominal[0, 2]
+    # After the first cycle, each swing peaks near the swing height and lands where Raibert says.
+    for leg in range(4):
+        swing = ~stances[25:, leg]
+        heights = plans[25:, leg, 2][swing] - ground
+        assert heights.max() == pytest.approx(cfg.swing_height, abs=0.01)
+        landings = [k for k in range(26, len(plans)) if stances[k, leg] and not stances[k - 1, leg]]
+        assert landings
+        for k in landings:
+            # The last swing target (4 % of the swing before its end) is all but the landing point,
+            # nominal + v T_stance / 2 when there is no velocity error, and nearly down on the ground.
+            assert plans[k - 1, leg, 0] == pytest.approx(ctl.nominal[leg, 0] + vx * t_stance / 2, abs=0.01)
+            assert plans[k - 1, leg, 2] == pytest.approx(ground, abs=0.1 * cfg.swing_height)
+
+
+def test_raibert_moves_the_landing_forward_when_too_fast(robot: RobotConfig, contract: PolicyContract) -> None:
+    def landing_x(measured_vx: float) -> float:
+        ctl = GaitController(robot, contract, plain_config())
+        plans, stances, _ = run_open_loop(ctl, robot, contract, (0.3, 0.0, 0.0), steps=60,
+                                          lin_vel=(measured_vx, 0.0, 0.0))
+        leg = 0
+        k = next(k for k in range(26, 60) if stances[k, leg] and not stances[k - 1, leg])
+        return float(plans[k - 1, leg, 0])
+
+    assert landing_x(0.6) > landing_x(0.3) + 0.05
+    assert landing_x(0.0) < landing_x(0.3) - 0.05
+
+
+def test_targets_are_the_ik_of_the_plan_in_sdk_order(robot: RobotConfig, contract: PolicyContract) -> None:
+    ctl = GaitController(robot, contract, plain_config())
+    plans, _, targets = run_open_loop(ctl, robot, contract, (0.3, 0.1, 0.2), steps=20)
+    # FK of the joint targets gives back the planned feet, leg by leg in SDK order: joint order and IK agree.
+    np.testing.assert_allclose(ctl.kin.forward(targets), plans, atol=1e-6)
+    # Right legs (SDK 0 and 2) sit at negative y, front legs (SDK 0 and 1) at positive x.
+    assert (plans[:, [0, 2], 1] < 0).all() and (plans[:, [1, 3], 1] > 0).all()
+    assert (plans[:, [0, 1], 0] > 0).all() and (plans[:, [2, 3], 0] < 0).all()
+
+
+def test_weight_compensation_bends_the_targets_below_the_plan(robot: RobotConfig, contract: PolicyContract) -> None:
+    stiff = GaitController(robot, contract, plain_config(weight_ff=1.0))
+    plain = GaitController(robot, contract, plain_config())
+    _, stances, with_ff = run_open_loop(stiff, robot, contract, (0.0, 0.0, 0.0), steps=20)
+    _, _, without = run_open_loop(plain, robot, contract, (0.0, 0.0, 0.0), steps=20)
+    mid = 6  # mid-stance of the first pair, where the weight share is full
+    feet_ff = stiff.kin.forward(with_ff[mid])
+    feet = plain.kin.forward(without[mid])
+    loaded = stances[mid]
+    # The PD law only pushes up on the ground if the target lies below it.
+    assert (feet_ff[loaded, 2] < feet[loaded, 2] - 0.02).all()
+    np.testing.assert_allclose(feet_ff[~loaded], feet[~loaded], atol=1e-9)
+
+
+def test_action_form_inverts_the_contract_decoder(robot: RobotConfig, contract: PolicyContract) -> None:
+    ctl = GaitController(robot, contract)
+    _, _, targets = run_open_loop(ctl, robot, contract, (0.4, 0.0, 0.0), steps=10)
+    decoder = ActionDecoder(contract, robot)
+    for q_des in targets:
+        a = ctl.to_action(q_des)
+        assert a.shape == (4, 3)
+        np.testing.assert_allclose(decoder.decode(a), q_des, atol=1e-12)
+    np.testing.assert_allclose(ctl.to_action(ctl.default_pos), 0.0, atol=1e-12)
+    # With walk-these-ways' hip_scale_reduction 0.5 a hip offset of 0.125 rad is a whole unit of action, and the
+    # FL hip (SDK index 3) lands in row 0 (FL), column 0 (hip) of the policy layout.
+    reduced = PolicyContract(action=ActionSection(hip_scale_reduction=0.5))
+    ctl = GaitController(robot, reduced)
+    q = ctl.default_pos.copy()
+    q[3] += 0.125
+    q[4] += 0.25
+    a = ctl.to_action(q)
+    expected = np.zeros((4, 3))
+    expected[0, :2] = 1.0
+    np.testing.assert_allclose(a, expected, atol=1e-12)
+
+
+def test_classify_gait_names_every_gait_of_the_contract(contract: PolicyContract) -> None:
+    for name in ("trot", "pace", "bound", "pronk"):
+        clock = GaitClock(contract, name)
+        for _ in range(7):
+            assert classify_gait(clock.phases(), contract.policy.leg_order) == name
+            clock.advance()
+    assert classify_gait(np.array([0.0, 0.25, 0.5, 0.75]), contract.policy.leg_order) == "other"
+
+
+def test_gait_overrides_reject_the_motor_gains() -> None:
+    with pytest.raises(ValueError, match="kp"):
+        GaitControllerConfig(gait_overrides={"trot": {"kp": 20.0}})
+
+
+def test_lockstep_trot_walks_forward_without_falling(robot: RobotConfig, contract: PolicyContract) -> None:
+    evaluator = LockstepEvaluator(robot, contract)
+    ctl = GaitController(robot, contract)
+    seen: list[dict] = []
+    scenario = Scenario(name="trot_3s", gait="trot", command=(0.5, 0.0, 0.0), duration_s=3.0,
+                        metrics=("min_height", "max_tilt", "schedule"))
+    trace = evaluator.run(ctl, scenario, recorder=seen.append)
+    forward = trace.base_pos[-1, 0] - trace.base_pos[0, 0]
+    assert forward >= 1.0
+    assert not fell(trace)
+    rows = {r.metric: r for r in evaluator.score(trace, scenario)}
+    assert rows["schedule"].passed, rows["schedule"]
+    # The controller saw only the deployable observation, and the estimate it walked on tracked the truth.
+    assert set(seen[0]) == {"q", "dq", "projected_gravity", "base_ang_vel", "base_lin_vel", "command", "phases",
+                            "duration", "frequency", "time", "q_des"}
+    walking = trace.time > 1.0
+    assert np.abs(trace.est_lin_vel[walking, 0] - trace.true_lin_vel[walking, 0]).mean() < 0.05
+
+
+def test_standing_still_scores_no_drift_and_a_failed_walk(robot: RobotConfig, contract: PolicyContract) -> None:
+    evaluator = LockstepEvaluator(robot, contract)
+    default = np.asarray(robot.joints.default_pos, dtype=np.float64)
+    scenario = Scenario(name="stand", gait="trot", command=(0.5, 0.0, 0.0), duration_s=1.0,
+                        metrics=("drift", "forward_4m", "max_tilt"))
+    trace = evaluator.run(lambda **_: default, scenario)
+    rows = {r.metric: r for r in evaluator.score(trace, scenario)}
+    assert rows["drift"].passed and rows["max_tilt"].passed
+    assert not rows["forward_4m"].passed
+    with pytest.raises(ValueError, match="unknown metric"):
+        evaluator.score(trace, dataclasses.replace(scenario, metrics=("nope",)))
