@@ -5,9 +5,11 @@ Deadlines are absolute (t0 + k * period), so a late tick never shifts the ones a
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
+from collections.abc import Iterator
 from typing import Protocol
 
 log = logging.getLogger(__name__)
@@ -102,3 +104,24 @@ def set_realtime(priority: int | None = 50, cpu: int | None = None) -> list[str]
     for w in warnings:
         log.warning(w)
     return warnings
+
+
+@contextlib.contextmanager
+def realtime(priority: int | None = 50, cpu: int | None = None) -> Iterator[list[str]]:
+    """:func:`set_realtime` for the calling thread, put back as it was on exit.
+
+    Threads started inside the block (CycloneDDS's receive threads among them) inherit the priority.
+
+    Yields:
+        The warnings for what was not permitted.
+    """
+    policy = os.sched_getscheduler(0)
+    param = os.sched_getparam(0)
+    affinity = os.sched_getaffinity(0)
+    try:
+        yield set_realtime(priority, cpu)
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, policy, param)
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, affinity)

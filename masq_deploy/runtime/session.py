@@ -8,6 +8,7 @@ the driver's damping command.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -20,7 +21,7 @@ from masq_deploy.config import RobotConfig, load_robot_config
 from masq_deploy.drivers.base import Driver
 from masq_deploy.errors import PolicyLoadError, SafetyError
 from masq_deploy.runtime.autopilot import AutoPilot, load_profile
-from masq_deploy.runtime.clock import Clock, quiet_gc, set_realtime
+from masq_deploy.runtime.clock import Clock, quiet_gc, realtime
 from masq_deploy.runtime.loop import ControlLoop
 from masq_deploy.runtime.operator import OperatorInput
 from masq_deploy.runtime.rundir import RunDir
@@ -156,7 +157,13 @@ def run_session(
     loop: ControlLoop | None = None
     keyboard = None
     stop_requests = {"n": 0}
+    stack = contextlib.ExitStack()
     try:
+        if opts.realtime and clock is None:
+            # Before the driver opens DDS: the threads CycloneDDS starts inherit the priority, so received
+            # states reach the reader on time even when the machine is busy.
+            for w in stack.enter_context(realtime(cpu=opts.cpu)):
+                print(f"warning: {w}", flush=True)
         driver.configure()
         stats = getattr(driver, "stats", {})
         checks.check_state(
@@ -200,9 +207,6 @@ def run_session(
 
             signal.signal(signal.SIGINT, _interrupt)
             signal.signal(signal.SIGTERM, _interrupt)
-        if opts.realtime and clock is None:
-            for w in set_realtime(cpu=opts.cpu):
-                print(f"warning: {w}", flush=True)
         t_sit: list[float] = []
 
         def until() -> bool:
@@ -240,6 +244,7 @@ def run_session(
         if keyboard is not None:
             keyboard.stop()
         driver.shutdown()
+        stack.close()
         timing = loop.timing.summary() if loop is not None else {}
         rundir.write_json("timing.json", timing)
         counts = dict(sup.counts)

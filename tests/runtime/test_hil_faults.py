@@ -6,6 +6,7 @@ does, so scheduled faults fire a few seconds in, while the robot stands or walks
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import time
@@ -14,18 +15,26 @@ import pytest
 from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
 
 from masq_deploy.cli import main
+from masq_deploy.config import load_robot_config
 from masq_deploy.runtime.onnx_policy import OnnxPolicy
 from masq_deploy.runtime.operator import OperatorInput
 from masq_deploy.runtime.session import RunOptions, run_session
 
 pytestmark = pytest.mark.slow
+ROBOT = load_robot_config("go2")
 
 
 def _events(run_dir) -> list[dict]:
     return [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
 
 
-def _hil(tmp_path, policy_path, *, sim_args=(), duration=8.0, **kw):
+#: The robot config for tests of other reactions than the state watchdog. The test machine is shared: a
+#: scheduling hiccup of the test process there must not read as a lost robot. The watchdog's own test below
+#: keeps the real 20 ms.
+PATIENT = dataclasses.replace(ROBOT, safety=dataclasses.replace(ROBOT.safety, state_timeout_s=0.1))
+
+
+def _hil(tmp_path, policy_path, *, sim_args=(), duration=8.0, robot_config=PATIENT, **kw):
     loopback_dds()
     domain = free_domain()
     with FakeRobotProcess(domain, duration=40, extra=list(sim_args)) as robot:
@@ -35,17 +44,17 @@ def _hil(tmp_path, policy_path, *, sim_args=(), duration=8.0, **kw):
             auto=True,
             duration=duration,
             run_root=tmp_path,
-            realtime=False,
+            realtime=True,
             keyboard=False,
             policy=policy_path,
         )
-        result = run_session(opts, install_signals=False, **kw)
+        result = run_session(opts, install_signals=False, robot=robot_config, **kw)
         stats = robot.stop()
     return result, stats
 
 
 def test_state_stream_stop_damps_within_25_ms(tmp_path, example_policy_path) -> None:
-    result, stats = _hil(tmp_path, example_policy_path, sim_args=["--fault", "4.5:stop_state"])
+    result, stats = _hil(tmp_path, example_policy_path, sim_args=["--fault", "4.5:stop_state"], robot_config=ROBOT)
     assert result.final_mode == "DAMPING" and result.exit_code == 1
     ev = next(e for e in _events(result.run_dir) if e["kind"] == "state_timeout")
     silence_ms = float(re.search(r"for ([0-9.]+) ms", ev["reason"]).group(1))
@@ -54,7 +63,7 @@ def test_state_stream_stop_damps_within_25_ms(tmp_path, example_policy_path) -> 
 
 
 def test_push_past_the_tilt_limit_damps(tmp_path, example_policy_path) -> None:
-    result, _ = _hil(tmp_path, example_policy_path, sim_args=["--fault", "4.5:push:0,500,0:0.3"])
+    result, _ = _hil(tmp_path, example_policy_path, sim_args=["--fault", "4.5:push:0,200,0:0.6"])
     kinds = [e["kind"] for e in _events(result.run_dir)]
     assert "tilt" in kinds and result.final_mode == "DAMPING", _events(result.run_dir)
 
