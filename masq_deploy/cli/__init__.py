@@ -24,6 +24,9 @@ _VERB_MODULES = (
     "masq_deploy.cli.sim_cmd",
     "masq_deploy.cli.run_cmd",
     "masq_deploy.cli.check_cmd",
+    "masq_deploy.cli.view_cmd",
+    "masq_deploy.cli.report_cmd",
+    "masq_deploy.cli.remote_cmd",
 )
 
 #: Exit codes.

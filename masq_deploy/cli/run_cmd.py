@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import random
@@ -12,6 +13,7 @@ import time
 from pathlib import Path
 
 from masq_deploy.cli import command
+from masq_deploy.cli.remote_cmd import add_robot_link_arguments, robot_link_from_args
 from masq_deploy.errors import DriverError
 
 
@@ -49,6 +51,16 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-rt", action="store_true", help="do not ask for real-time priority")
     p.add_argument("--cpu", type=int, default=None, help="pin the control thread to this CPU")
     p.add_argument("-v", "--verbose", action="store_true", help="log every event")
+    p.add_argument(
+        "--view",
+        nargs="?",
+        const="grpc",
+        default=None,
+        metavar="LIVE",
+        help="serve live telemetry on 127.0.0.1: grpc[:PORT] (the default), web[:PORT] or spawn",
+    )
+    p.add_argument("--no-record", action="store_true", help="do not record telemetry.rrd in the run directory")
+    add_robot_link_arguments(p)
 
 
 def _add_run(p: argparse.ArgumentParser) -> None:
@@ -68,8 +80,9 @@ def _add_dry(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _session(args: argparse.Namespace, *, interface: str | None, domain: int | None) -> int:
+def _session(args: argparse.Namespace, *, interface: str | None, domain: int | None, truth: bool = False) -> int:
     from masq_deploy.runtime.session import RunOptions, run_session
+    from masq_deploy.telemetry.rerun_sink import GroundTruth, rerun_sink_factory
 
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
@@ -88,7 +101,14 @@ def _session(args: argparse.Namespace, *, interface: str | None, domain: int | N
         realtime=not args.no_rt,
         cpu=args.cpu,
     )
-    result = run_session(opts)
+    link = robot_link_from_args(args)
+    remote = {} if link is None else {"operator": link.operator, "sinks": [link.sink], "on_tick": link.on_tick}
+    with link if link is not None else contextlib.nullcontext():
+        sinks = remote.pop("sinks", [])
+        if args.view is not None or not args.no_record:
+            gt = GroundTruth(domain, interface or "lo") if truth and domain is not None else None
+            sinks.insert(0, rerun_sink_factory(live=args.view, record=not args.no_record, ground_truth=gt))
+        result = run_session(opts, sinks=sinks, **remote)
     from masq_deploy.runtime.timing import LoopTiming
 
     print(f"run directory: {result.run_dir}")
@@ -97,6 +117,8 @@ def _session(args: argparse.Namespace, *, interface: str | None, domain: int | N
     events = ", ".join(f"{k} {v}" for k, v in sorted(result.counts.items())) or "none"
     print(f"events: {events}")
     print(f"ended: {result.reason} (mode {result.final_mode})")
+    if link is not None:
+        print(f"zenoh link: {link.stats()}")
     return result.exit_code
 
 
@@ -138,7 +160,7 @@ def dry_run(args: argparse.Namespace) -> int:
             err = sim.stderr.read().strip().splitlines()
             raise DriverError(f"the fake robot did not start: {err[-1] if err else line or 'no output'}")
         print(line, flush=True)
-        return _session(args, interface=args.iface, domain=domain)
+        return _session(args, interface=args.iface, domain=domain, truth=True)
     finally:
         if sim.poll() is None:
             sim.terminate()
