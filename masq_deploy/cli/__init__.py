@@ -27,6 +27,7 @@ _VERB_MODULES = (
     "masq_deploy.cli.view_cmd",
     "masq_deploy.cli.report_cmd",
     "masq_deploy.cli.remote_cmd",
+    "masq_deploy.cli.reference_cmd",
 )
 
 #: Exit codes.

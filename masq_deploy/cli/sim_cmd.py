@@ -93,12 +93,13 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _stop)
     if args.parent_pid is not None:
         server.watch_parent(args.parent_pid)
-    server.open()
     from masq_deploy.runtime.clock import quiet_gc, set_realtime
 
     if not args.no_rt:
+        # Before DDS opens: CycloneDDS's threads inherit the priority of the thread that starts them.
         for w in set_realtime():
             print(f"masq-deploy sim: warning: {w}", file=sys.stderr, flush=True)
+    server.open()
     quiet_gc()
     try:
         print(

@@ -1,0 +1,80 @@
+"""``masq-deploy train-reference`` (DAgger distillation of the reference policy) and ``masq-deploy evaluate``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from masq_deploy.cli import command
+
+
+def _add_train(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=Path("runs/reference"),
+                   help="where actor.pt, spec.toml, policy.onnx and the logs go (default runs/reference)")
+    p.add_argument("--minutes", type=float, default=50.0,
+                   help="wall-time budget on a 2-core machine; sets the policy steps collected per iteration "
+                        "(default 50)")
+    p.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="collection processes (default 2; 0 collects in this process); results do not depend on it")
+    p.add_argument("--hidden", type=int, default=None, help="MLP width and GRU size H (default 128)")
+    p.add_argument("--no-eval", action="store_true", help="skip the scenario table on the exported policy")
+
+
+@command("train-reference", help="distil the gait controller into a MASQ actor (DAgger) and export it",
+         add_arguments=_add_train)
+def train(args: argparse.Namespace) -> int:
+    """Plan from the budget, train, export, print the table."""
+    from masq_deploy.reference.train import TrainConfig, train_reference
+
+    overrides = {k: v for k, v in (("workers", args.workers), ("hidden", args.hidden)) if v is not None}
+    cfg = TrainConfig.for_budget(args.minutes, seed=args.seed, **overrides)
+    print(f"masq-deploy train-reference: {cfg.iterations} DAgger iterations of {cfg.steps_per_iteration} policy steps "
+          f"(episodes up to {cfg.episode_s:g} s), H = {cfg.hidden}, seed {cfg.seed}; planned "
+          f"{cfg.estimate_s() / 60:.0f} min", flush=True)
+    result = train_reference(args.out, cfg, evaluate=not args.no_eval)
+    print(f"wrote {result.actor_path}, {result.spec_path}, {result.onnx_path} (parity {result.parity:.2g}) in "
+          f"{result.wall_s / 60:.1f} min")
+    if result.evaluation is not None:
+        print(result.evaluation.table())
+        return 0 if result.evaluation.passed else 1
+    return 0
+
+
+def _add_eval(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", type=Path, default=None, help="exported policy (.onnx); default: the bundled one")
+    p.add_argument("--hil", action="store_true",
+                   help="real time over DDS against 'masq-deploy sim' in its own process (default: lockstep)")
+    p.add_argument("--scenario", action="append", default=None, metavar="NAME",
+                   help="run only these scenarios (repeatable)")
+    p.add_argument("--runs", type=Path, default=None, help="keep the HIL run directories here (default: discard)")
+    p.add_argument("--no-rt", action="store_true", help="HIL: do not ask for real-time priority")
+
+
+@command("evaluate", help="score a policy on the reference scenario table (lockstep, or HIL with --hil)",
+         add_arguments=_add_eval)
+def evaluate(args: argparse.Namespace) -> int:
+    """Run the table, print it; exit 1 if any row fails."""
+    from masq_deploy.errors import ConfigError
+    from masq_deploy.reference.dagger import evaluate_hil, evaluate_lockstep
+    from masq_deploy.reference.evaluate import SCENARIOS
+    from masq_deploy.runtime.session import DEFAULT_POLICY
+
+    table = {sc.name: sc for sc in SCENARIOS}
+    names = args.scenario or list(table)
+    unknown = [n for n in names if n not in table]
+    if unknown:
+        raise ConfigError(f"--scenario: unknown {', '.join(unknown)}; known: {', '.join(table)}")
+    policy = args.policy or DEFAULT_POLICY
+
+    def progress(name: str) -> None:
+        print(f"  {name} done", file=sys.stderr, flush=True)
+
+    scenarios = [table[n] for n in names]
+    if args.hil:
+        report = evaluate_hil(policy, scenarios, realtime=not args.no_rt, run_root=args.runs, progress=progress)
+    else:
+        report = evaluate_lockstep(policy, scenarios, progress=progress)
+    print(report.table())
+    return 0 if report.passed else 1

@@ -1,0 +1,831 @@
+"""DAgger data collection and student evaluation on the deployed control loop.
+
+Everything here runs the loop a robot runs: :class:`~masq_deploy.runtime.loop.ControlLoop` with its
+:class:`~masq_deploy.safety.supervisor.Supervisor` (joint clamps, the per-tick rate limit, the torque clamp),
+:class:`~masq_deploy.runtime.estimator.StateEstimator`, :class:`~masq_deploy.runtime.observation.ObservationBuilder`
+and :class:`~masq_deploy.runtime.observation.ActionDecoder`, on the MuJoCo fake robot in lockstep
+(:class:`~masq_deploy.drivers.mujoco_sim.driver.SimDriver` at 500 Hz, a :class:`~masq_deploy.runtime.clock.FakeClock`).
+The student therefore observes in training exactly what it observes when deployed, and body velocity always
+comes from the estimator.
+
+- Collection: :class:`DaggerAgent` stands in the loop's policy slot. Every policy step it runs the expert
+  (:class:`~masq_deploy.reference.gait_controller.GaitController`, on the same inputs the observation was built
+  from) and the student, labels the step with the expert's normalized action, and hands the loop one of the two
+  actions: the expert's with probability ``beta`` per control segment, the student's otherwise.
+- Evaluation: the scenarios and metrics of :mod:`masq_deploy.reference.evaluate`, scored on a trace recorded
+  while the exported policy runs, either in lockstep here or in real time over DDS against ``masq-deploy sim``
+  (:func:`evaluate_hil`, ground truth from rt/sportmodestate, contacts from the LowState foot forces).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import math
+import os
+import random
+import subprocess
+import sys
+import tempfile
+import time
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from masq_deploy.config import RobotConfig, load_robot_config
+from masq_deploy.contract import PolicyContract
+from masq_deploy.drivers.base import JointCommand
+from masq_deploy.drivers.mujoco_sim.driver import SimDriver
+from masq_deploy.drivers.mujoco_sim.physics import CONTACT_FORCE_N, Go2Sim, SimFaults, quat_to_rpy
+from masq_deploy.joints import JointMap
+from masq_deploy.reference.evaluate import (
+    FALL_HEIGHT_M,
+    FALL_TILT_RAD,
+    SCENARIOS,
+    SCHEDULE_WARMUP_S,
+    LockstepEvaluator,
+    Push,
+    Row,
+    Scenario,
+    Trace,
+    format_table,
+)
+from masq_deploy.runtime.clock import FakeClock
+from masq_deploy.runtime.estimator import StateEstimator
+from masq_deploy.runtime.loop import ControlLoop
+from masq_deploy.runtime.observation import ActionDecoder
+from masq_deploy.runtime.operator import OperatorInput
+from masq_deploy.safety.supervisor import Mode, Supervisor
+
+#: Gaits of the contract's table and how often an episode walks each. Trot carries most of the evaluation.
+GAIT_WEIGHTS = {"trot": 0.4, "pace": 0.2, "bound": 0.2, "pronk": 0.2}
+
+#: Seconds after a push's start over which the estimator's error counts as "while pushed".
+PUSH_WINDOW_S = 1.0
+
+#: Seconds of an episode dropped before a fall: the expert's labels there come from states it cannot recover.
+FALL_TRIM_S = 0.5
+
+
+@dataclasses.dataclass(kw_only=True)
+class CommandRanges:
+    """Velocity commands of the collection episodes, resampled within an episode.
+
+    The ranges are the expert's trotting envelope on the deployed loop, measured with 8 s constant commands: it
+    falls at vx 1.0 m/s, vy -0.3 m/s (not +0.3) and |wz| 0.7 rad/s and more, and a fall teaches the student
+    nothing. The other gaits get a fraction of these ranges (``gait_scale``): bound and pronk fall at 0.4 m/s.
+    """
+
+    #: Forward velocity range (m/s).
+    vx: tuple[float, float] = (-0.5, 0.8)
+    #: Lateral velocity range (m/s).
+    vy: tuple[float, float] = (-0.2, 0.2)
+    #: Yaw rate range (rad/s).
+    wz: tuple[float, float] = (-0.6, 0.6)
+    #: How long one command holds (s), uniform in this range.
+    hold_s: tuple[float, float] = (2.0, 5.0)
+    #: Chance that a command is zero: standing in place is a scenario of its own.
+    zero_prob: float = 0.15
+    #: Chance that a command moves along one axis only, as the evaluation's commands do; then the axis is vx,
+    #: vy or wz with these chances.
+    single_axis_prob: float = 0.45
+    axis_probs: tuple[float, float, float] = (0.55, 0.15, 0.3)
+    #: Per gait, a factor on the three ranges; the evaluation asks the other gaits for 0.3 m/s.
+    gait_scale: dict[str, float] = dataclasses.field(
+        default_factory=lambda: {"trot": 1.0, "pace": 0.5, "bound": 0.4, "pronk": 0.4})
+
+
+@dataclasses.dataclass(kw_only=True)
+class Randomization:
+    """Domain randomization of the collection episodes, drawn once per episode."""
+
+    #: Chance that an episode has sensor noise; its std is then uniform in [0, noise_std_max] (SimFaults units).
+    noise_prob: float = 0.7
+    noise_std_max: float = 0.01
+    #: Chance of a short command latency (transport, driver), 1..latency_ticks_max command ticks.
+    latency_prob: float = 0.35
+    latency_ticks_max: int = 3
+    #: Chance that the motors act one whole policy step late. Off by default: the expert falls within a second
+    #: of trotting with 20 ms of latency, and the student cannot learn what its teacher cannot do.
+    step_latency_prob: float = 0.0
+    #: Chance that an episode has random pushes; magnitudes (N) and durations (s) uniform in the ranges.
+    push_prob: float = 0.5
+    push_n: tuple[float, float] = (15.0, 45.0)
+    push_s: tuple[float, float] = (0.05, 0.15)
+    #: Mean time between pushes (s).
+    push_every_s: float = 4.0
+    #: Scale of the feet's sliding friction (the feet's friction wins over the floor's), uniform in this range.
+    friction_scale: tuple[float, float] = (0.8, 1.2)
+    #: Mass added to the trunk (kg), uniform in this range.
+    payload_kg: tuple[float, float] = (-0.3, 1.0)
+
+    @classmethod
+    def none(cls) -> Randomization:
+        """No randomization at all: the nominal robot."""
+        return cls(noise_prob=0.0, latency_prob=0.0, step_latency_prob=0.0, push_prob=0.0, friction_scale=(1.0, 1.0),
+                   payload_kg=(0.0, 0.0))
+
+
+@dataclasses.dataclass(kw_only=True)
+class EpisodeSpec:
+    """One collection episode, fully drawn from its seed before it runs."""
+
+    seed: int
+    gait: str
+    #: Walking time (s).
+    duration_s: float
+    #: (start time (s), (vx, vy, wz)) in order; the first starts at 0.
+    commands: list[tuple[float, tuple[float, float, float]]]
+    pushes: list[Push]
+    sensor_noise_std: float = 0.0
+    #: Command ticks between the loop sending a command and the motors acting on it.
+    delay_ticks: int = 0
+    friction_scale: float = 1.0
+    payload_kg: float = 0.0
+    #: Chance per control segment that the expert's action is the one executed.
+    beta: float = 1.0
+
+
+def _command(rng: np.random.Generator, c: CommandRanges, gait: str) -> tuple[float, float, float]:
+    u = rng.random()
+    k = c.gait_scale.get(gait, 1.0)
+    ranges = tuple((k * lo, k * hi) for lo, hi in (c.vx, c.vy, c.wz))
+    if u < c.zero_prob:
+        return (0.0, 0.0, 0.0)
+    if u < c.zero_prob + c.single_axis_prob:
+        axis = int(rng.choice(3, p=np.asarray(c.axis_probs) / sum(c.axis_probs)))
+        out = [0.0, 0.0, 0.0]
+        out[axis] = float(rng.uniform(*ranges[axis]))
+        return tuple(out)
+    return tuple(float(rng.uniform(*r)) for r in ranges)
+
+
+def sample_episode(seed: int, *, duration_s: float, beta: float, commands: CommandRanges | None = None,
+                   randomization: Randomization | None = None, decimation: int = 10,
+                   gaits: dict[str, float] | None = None) -> EpisodeSpec:
+    """Draw one episode: gait, command schedule, pushes and the robot's randomized properties.
+
+    Args:
+        seed: The episode's seed; the same seed gives the same episode.
+        duration_s: Walking time (s).
+        beta: Chance per control segment that the expert acts.
+        commands: Command ranges; the defaults when None.
+        randomization: Domain randomization; the defaults when None.
+        decimation: Command ticks per policy step (a whole policy step of latency is this many ticks).
+        gaits: Gait name -> weight; :data:`GAIT_WEIGHTS` when None.
+
+    Returns:
+        The episode.
+    """
+    rng = np.random.default_rng(seed)
+    c = commands if commands is not None else CommandRanges()
+    r = randomization if randomization is not None else Randomization()
+    weights = gaits if gaits is not None else GAIT_WEIGHTS
+    names = sorted(weights)
+    p = np.array([weights[n] for n in names], dtype=np.float64)
+    gait = names[int(rng.choice(len(names), p=p / p.sum()))]
+    schedule, t = [], 0.0
+    while t < duration_s:
+        schedule.append((t, _command(rng, c, gait)))
+        t += float(rng.uniform(*c.hold_s))
+    pushes = []
+    if rng.random() < r.push_prob:
+        t = float(rng.exponential(r.push_every_s))
+        while t < duration_s:
+            ang = rng.uniform(0.0, 2.0 * math.pi)
+            mag = rng.uniform(*r.push_n)
+            pushes.append(Push(at_s=t, force=(mag * math.cos(ang), mag * math.sin(ang), 0.0),
+                               duration_s=float(rng.uniform(*r.push_s))))
+            t += float(rng.exponential(r.push_every_s))
+    noise = float(rng.uniform(0.0, r.noise_std_max)) if rng.random() < r.noise_prob else 0.0
+    u = rng.random()
+    if u < r.step_latency_prob:
+        delay = decimation
+    elif u < r.step_latency_prob + r.latency_prob:
+        delay = int(rng.integers(1, r.latency_ticks_max + 1))
+    else:
+        delay = 0
+    return EpisodeSpec(seed=seed, gait=gait, duration_s=duration_s, commands=schedule, pushes=pushes,
+                       sensor_noise_std=noise, delay_ticks=delay, friction_scale=float(rng.uniform(*r.friction_scale)),
+                       payload_kg=float(rng.uniform(*r.payload_kg)), beta=beta)
+
+
+class DelayedSimDriver(SimDriver):
+    """A lockstep :class:`SimDriver` whose motors act on the command sent ``delay_ticks`` ticks earlier.
+
+    Args:
+        robot: Robot config.
+        sim: The physics.
+        clock: State stamps (s).
+        delay_ticks: Command ticks of latency; 0 behaves as SimDriver.
+    """
+
+    name = "sim_delayed"
+
+    def __init__(self, robot: RobotConfig, sim: Go2Sim, *, clock: Callable[[], float], delay_ticks: int) -> None:
+        super().__init__(robot, sim, clock=clock, pose=None)
+        self.delay_ticks = int(delay_ticks)
+        self._queue: deque[JointCommand] = deque()
+
+    def _write(self, cmd: JointCommand) -> JointCommand:
+        if self.delay_ticks <= 0:
+            return super()._write(cmd)
+        sent = JointCommand()
+        sent.copy_from(cmd)
+        self._queue.append(sent)
+        # Until the pipe is full the motors keep acting on the oldest command: the one activate() sent.
+        late = self._queue.popleft() if len(self._queue) > self.delay_ticks else self._queue[0]
+        super()._write(late)
+        return sent
+
+
+def _jitter(sim: Go2Sim, friction_scale: float, payload_kg: float) -> None:
+    """Scale the feet's sliding friction and add a payload to the trunk (before the sim settles)."""
+    m = sim.model
+    if friction_scale != 1.0:
+        m.geom_friction[sim.map.foot_geoms, 0] *= friction_scale
+    if payload_kg != 0.0:
+        trunk = sim.map.trunk_body
+        scale = (m.body_mass[trunk] + payload_kg) / m.body_mass[trunk]
+        m.body_mass[trunk] *= scale
+        m.body_inertia[trunk] *= scale
+        mujoco.mj_setConst(m, sim.data)
+
+
+@contextlib.contextmanager
+def quiet_supervisor() -> Iterator[None]:
+    """Keep the supervisor's event warnings (rate limits, clamps, faults) off stderr while a rig or a scenario runs.
+
+    They are still counted and kept in the run's events; printed, they would bury the progress and the table
+    (a lockstep run logs one per fake second, several per wall second).
+    """
+    logger = logging.getLogger("masq_deploy.safety.supervisor")
+    old = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(old)
+
+
+class LockstepRig:
+    """The deployed control loop on the lockstep fake robot, started in the standing pose.
+
+    Args:
+        robot: Robot config (gains, limits, safety, estimator).
+        policy: What the loop runs: an :class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy` or any object with
+            ``contract``, ``reset()`` and ``step(obs)``.
+        sensor_noise_std: Sensor noise (SimFaults units).
+        delay_ticks: Command latency (ticks).
+        friction_scale: Scale of the feet's sliding friction.
+        payload_kg: Mass added to the trunk (kg).
+        seed: Seed of the sensor noise.
+    """
+
+    def __init__(self, robot: RobotConfig, policy: Any, *, sensor_noise_std: float = 0.0, delay_ticks: int = 0,
+                 friction_scale: float = 1.0, payload_kg: float = 0.0, seed: int = 0) -> None:
+        self.robot = robot
+        self.period = 1.0 / robot.rates.command_hz
+        self.sim = Go2Sim(robot, faults=SimFaults(sensor_noise_std=sensor_noise_std), seed=seed)
+        _jitter(self.sim, friction_scale, payload_kg)
+        self.sim.reset("standing")
+        self.clock = FakeClock(0.0)
+        self.driver = DelayedSimDriver(robot, self.sim, clock=self.clock.now, delay_ticks=delay_ticks)
+        self.driver.configure()
+        self.driver.activate()
+        decoder = ActionDecoder(policy.contract, robot)
+        self.sup = Supervisor(robot, policy_kp=decoder.kp, policy_kd=decoder.kd)
+        est = StateEstimator(robot, dt=self.period, config=robot.estimator_config())
+        self.op = OperatorInput()
+        self.loop = ControlLoop(self.driver, robot, self.sup, est, policy=policy, operator=self.op, clock=self.clock)
+        self.ticks = 0
+
+    def tick(self) -> None:
+        """One 2 ms command tick on the fake clock, as :meth:`ControlLoop.run` schedules it."""
+        deadline = self.ticks * self.period
+        self.clock.sleep_until(deadline)
+        self.loop.tick(deadline)
+        self.ticks += 1
+
+    def start_policy(self, gait: str, command: Sequence[float], timeout_s: float = 10.0) -> None:
+        """Stand, then enter POLICY with a gait and a velocity command; the first policy step has run on return.
+
+        Raises:
+            RuntimeError: STAND did not finish or POLICY was refused within ``timeout_s`` of fake time.
+        """
+        self.op.set_gait(gait)
+        self.op.set_velocity(*command)
+        self.op.request("stand", "rig: stand up")
+        limit = self.ticks + round(timeout_s / self.period)
+        while not (self.sup.mode is Mode.STAND and self.sup.interpolation_done()):
+            self.tick()
+            if self.ticks > limit:
+                raise RuntimeError(f"rig: STAND did not finish in {timeout_s} s (mode {self.sup.mode.value})")
+        self.op.request("policy", "rig: stood up")
+        self.tick()
+        if self.sup.mode is not Mode.POLICY:
+            raise RuntimeError(f"rig: POLICY refused (mode {self.sup.mode.value})")
+
+    def fallen(self) -> bool:
+        """The evaluator's fall test on the ground truth, or the supervisor latched DAMPING."""
+        gt = self.sim.ground_truth()
+        roll, pitch, _ = quat_to_rpy(gt.base_quat)
+        return bool(gt.base_pos[2] < FALL_HEIGHT_M or max(abs(roll), abs(pitch)) > FALL_TILT_RAD
+                    or self.sup.mode is Mode.DAMPING)
+
+    def close(self) -> None:
+        """Shut the driver down (damping command)."""
+        self.driver.shutdown()
+
+
+# ---- collection ---------------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(kw_only=True)
+class EpisodeData:
+    """What one collection episode recorded, one row per policy step."""
+
+    spec: EpisodeSpec
+    #: (T, 4, obs_dim) float32 observations, exactly as the loop built them (before a fall, the last
+    #: :data:`FALL_TRIM_S` are left out).
+    obs: np.ndarray
+    #: (T, 4, 3) float32 the expert's normalized actions (the labels).
+    labels: np.ndarray
+    #: (T,) bool: whether the expert's action was the one executed.
+    expert_acted: np.ndarray
+    #: Whether the episode ended in a fall.
+    fell: bool
+    #: Policy steps the episode ran, including those left out before a fall.
+    steps: int
+    #: Mean |true planar velocity - command| over the episode (m/s), scored on the ground truth.
+    tracking_err: float
+    #: Wall-clock seconds the episode took.
+    wall_s: float
+
+
+class DaggerAgent:
+    """The collection loop's policy: the expert and the student side by side, one of them in control.
+
+    Args:
+        contract: The reference policy's contract.
+        expert: The expert, built for that contract.
+        student: A :class:`~masq_deploy.export.actor.RecurrentActor` (eval mode), or None to run the expert only.
+        beta: Chance per control segment that the expert's action is executed.
+        segment_steps: Policy steps per control segment.
+        seed: Seed of the segment draws.
+    """
+
+    def __init__(self, contract: PolicyContract, expert: Any, student: Any = None, *, beta: float = 1.0,
+                 segment_steps: int = 25, seed: int = 0) -> None:
+        self.contract = contract
+        self.expert = expert
+        self.student = student
+        self.beta = beta
+        self.segment_steps = segment_steps
+        self.rng = np.random.default_rng(seed)
+        #: The loop this agent runs in; set before the first step (its inputs are the expert's inputs).
+        self.loop: ControlLoop | None = None
+        self.obs: list[np.ndarray] = []
+        self.labels: list[np.ndarray] = []
+        self.expert_acted: list[bool] = []
+        self._h: Any = None
+        self._expert_in_control = True
+
+    def reset(self) -> None:
+        """Entry into POLICY: the expert's plan and the student's GRU state start over."""
+        self.expert.reset()
+        if self.student is not None:
+            import torch
+
+            self._h = torch.zeros(self.student.recurrent_n, self.contract.num_agents, self.student.rnn_hidden)
+
+    def step(self, obs: np.ndarray) -> np.ndarray:
+        """One policy step: label with the expert, act with the expert or the student.
+
+        Args:
+            obs: The observation the loop built, float32 [4, obs_dim].
+
+        Returns:
+            The executed action, float32 [4, 3].
+        """
+        loop = self.loop
+        x, gait = loop.inputs, loop.gait
+        q_des = self.expert.act(x.q, x.dq, x.projected_gravity, x.base_ang_vel, x.base_lin_vel,
+                                loop.commands.velocity(), gait.phases(), gait.duration, gait.frequency)
+        label = self.expert.to_action(q_des).astype(np.float32)
+        action = label
+        if self.student is not None:
+            import torch
+
+            with torch.inference_mode():
+                out, self._h = self.student.step(torch.from_numpy(obs), self._h)
+            if len(self.obs) % self.segment_steps == 0:
+                self._expert_in_control = bool(self.rng.random() < self.beta)
+            if not self._expert_in_control:
+                action = out.numpy().astype(np.float32)
+        self.obs.append(obs.copy())
+        self.labels.append(label)
+        self.expert_acted.append(action is label)
+        return action
+
+
+def run_episode(spec: EpisodeSpec, robot: RobotConfig, contract: PolicyContract, *, expert_factory: Callable,
+                student: Any = None) -> EpisodeData:
+    """Run one collection episode on the lockstep rig.
+
+    Args:
+        spec: The episode.
+        robot: Robot config of the rig.
+        contract: The reference policy's contract.
+        expert_factory: ``(robot, contract) -> expert``.
+        student: The student network, or None for the expert alone (then ``spec.beta`` is ignored).
+
+    Returns:
+        The recorded steps and the episode's score.
+    """
+    wall0 = time.perf_counter()
+    agent = DaggerAgent(contract, expert_factory(robot, contract), student, beta=spec.beta, seed=spec.seed + 7)
+    rig = LockstepRig(robot, agent, sensor_noise_std=spec.sensor_noise_std, delay_ticks=spec.delay_ticks,
+                      friction_scale=spec.friction_scale, payload_kg=spec.payload_kg, seed=spec.seed)
+    agent.loop = rig.loop
+    decimation = rig.loop.decimation
+    n_steps = round(spec.duration_s / contract.policy.dt)
+    commands = deque(spec.commands)
+    pushes = deque(sorted(spec.pushes, key=lambda p: p.at_s))
+    err_sum, fell = 0.0, False
+    command = commands.popleft()[1]
+    with quiet_supervisor():
+        rig.start_policy(spec.gait, command)
+        for step in range(1, n_steps):
+            t = step * contract.policy.dt
+            while commands and commands[0][0] <= t:
+                command = commands.popleft()[1]
+                rig.op.set_velocity(*command)
+            while pushes and pushes[0].at_s <= t:
+                p = pushes.popleft()
+                rig.sim.push(p.force, p.duration_s)
+            for _ in range(decimation):
+                rig.tick()
+            gt = rig.sim.ground_truth()
+            err_sum += math.hypot(gt.lin_vel_body[0] - command[0], gt.lin_vel_body[1] - command[1])
+            if rig.fallen():
+                fell = True
+                break
+        rig.close()
+    n = len(agent.obs)
+    keep = max(0, n - round(FALL_TRIM_S / contract.policy.dt)) if fell else n
+    obs = np.stack(agent.obs)[:keep]
+    return EpisodeData(spec=spec, obs=obs, labels=np.stack(agent.labels)[:keep],
+                       expert_acted=np.array(agent.expert_acted[:keep], dtype=bool), fell=fell, steps=n,
+                       tracking_err=err_sum / max(1, n - 1), wall_s=time.perf_counter() - wall0)
+
+
+# ---- evaluation ---------------------------------------------------------------------------------------------------
+
+def body_velocity(quat: np.ndarray, v_world: np.ndarray) -> np.ndarray:
+    """World-frame vectors in the body frame: ``R(q)^T v`` row by row.
+
+    Args:
+        quat: (N, 4) orientations (w, x, y, z).
+        v_world: (N, 3) vectors in the world frame.
+
+    Returns:
+        (N, 3) the vectors in the body frame.
+    """
+    q = np.asarray(quat, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, u = q[:, :1], -q[:, 1:]
+    v = np.asarray(v_world, dtype=np.float64)
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+class TraceRecorder:
+    """Records one scenario's POLICY phase: what the robot side measured each tick, and the ground truth.
+
+    The robot side comes from the loop (``on_tick``): the estimator's velocity, the LowState foot forces (contact
+    above :data:`~masq_deploy.drivers.mujoco_sim.physics.CONTACT_FORCE_N`, as the simulator's own contact test)
+    and the stance the gait clock asked for at the policy step that set the current targets. Ground truth
+    arrives separately (:meth:`truth`), timed on the simulator's clock, as LowState ticks are.
+
+    Args:
+        robot: Robot config (leg order of the foot forces).
+        contract: The policy's contract (leg order, gait table, policy dt).
+    """
+
+    def __init__(self, robot: RobotConfig, contract: PolicyContract) -> None:
+        self.contract = contract
+        self.leg_sdk = JointMap.build(robot, contract).leg_policy_to_sdk
+        #: Simulator time (s) of the state the first policy step used; None until POLICY.
+        self.t_start: float | None = None
+        self._ticks: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._truth: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.modes: list[str] = []
+
+    def on_tick(self, loop: ControlLoop) -> None:
+        """Call after every loop tick."""
+        if loop.sup.mode is not Mode.POLICY or loop.state is None:
+            return
+        st = loop.state
+        t = st.tick / 1000.0
+        if self.t_start is None:
+            self.t_start = t
+        g = loop.gait
+        # The clock advanced after the step that set the current targets: step back to its phases.
+        clock = (g.clock - self.contract.policy.dt * g.frequency) % 1.0
+        phases = (clock + np.asarray(self.contract.leg_phase_offsets(g.gait))) % 1.0
+        contact = np.asarray(st.foot_force, dtype=np.float64)[self.leg_sdk] > CONTACT_FORCE_N
+        self._ticks.append((t, loop.estimate.base_lin_vel.copy(), contact, phases < g.duration))
+
+    def truth(self, t: float, pos: np.ndarray, quat: np.ndarray, vel_world: np.ndarray) -> None:
+        """One ground-truth sample at simulator time ``t`` (s): trunk position, orientation, world velocity."""
+        self._truth.append((t, np.array(pos, dtype=np.float64), np.array(quat, dtype=np.float64),
+                            np.array(vel_world, dtype=np.float64)))
+
+    def trace(self, duration_s: float, wall_s: float) -> Trace | None:
+        """The evaluator's :class:`Trace` over ``duration_s`` of POLICY, at the ground truth's samples.
+
+        Returns:
+            None when POLICY never started or no ground truth arrived during it.
+        """
+        if self.t_start is None or not self._ticks:
+            return None
+        t0 = self.t_start
+        truth = [s for s in self._truth if t0 <= s[0] <= t0 + duration_s + 1e-9]
+        if not truth:
+            return None
+        tick_t = np.array([s[0] for s in self._ticks])
+        gt_t = np.array([s[0] for s in truth])
+        # Each ground-truth sample takes the newest tick at or before it.
+        idx = np.clip(np.searchsorted(tick_t, gt_t + 1e-6, side="right") - 1, 0, len(tick_t) - 1)
+        quat = np.stack([s[2] for s in truth])
+        rpy = np.stack([quat_to_rpy(q) for q in quat])
+        rpy[:, 2] = np.unwrap(rpy[:, 2])
+        return Trace(time=gt_t - t0, base_pos=np.stack([s[1] for s in truth]), rpy=rpy,
+                     est_lin_vel=np.stack([self._ticks[i][1] for i in idx]),
+                     true_lin_vel=body_velocity(quat, np.stack([s[3] for s in truth])),
+                     contact=np.stack([self._ticks[i][2] for i in idx]),
+                     expected_stance=np.stack([self._ticks[i][3] for i in idx]),
+                     foot_pos=np.full((len(truth), 4, 3), np.nan), wall_s=wall_s)
+
+
+def velocity_rms(trace: Trace, t_from: float, t_to: float) -> float:
+    """RMS of the estimator's planar velocity error against the ground truth over a time window (m/s)."""
+    keep = (trace.time >= t_from) & (trace.time <= t_to)
+    if not keep.any():
+        return float("nan")
+    err = trace.est_lin_vel[keep, :2] - trace.true_lin_vel[keep, :2]
+    return float(np.sqrt((err ** 2).sum(axis=1).mean()))
+
+
+def _info(scenario: str, metric: str, value: float, what: str) -> Row:
+    return Row(scenario=scenario, metric=metric, value=value, target=f"(info) {what}", passed=True)
+
+
+@dataclasses.dataclass(kw_only=True)
+class EvalReport:
+    """An evaluation of a policy over the scenario table."""
+
+    #: "lockstep" or "hil".
+    mode: str
+    rows: list[Row]
+    #: Scenario -> wall-clock seconds.
+    walls: dict[str, float]
+    #: The policy file evaluated.
+    policy: str
+    #: Scenario -> its recorded trace (absent when POLICY never started).
+    traces: dict[str, Trace] = dataclasses.field(default_factory=dict)
+
+    @property
+    def passed(self) -> bool:
+        """Every row passed."""
+        return all(r.passed for r in self.rows)
+
+    def table(self) -> str:
+        """The table, then a one-line summary."""
+        failed = sum(not r.passed for r in self.rows)
+        head = f"{self.mode} evaluation of {self.policy}"
+        return (f"{head}\n{format_table(self.rows, self.walls)}\n\n{len(self.rows) - failed}/{len(self.rows)} rows "
+                f"pass; {sum(self.walls.values()):.1f} s wall in all")
+
+
+def _score(robot: RobotConfig, contract: PolicyContract, sc: Scenario, trace: Trace | None,
+           extra: dict[str, float]) -> list[Row]:
+    """The scenario's metric rows (failed rows when there is no trace), then the estimator and push rows."""
+    if trace is None:
+        return [Row(scenario=sc.name, metric=m, value=float("nan"), target="no POLICY phase recorded", passed=False)
+                for m in sc.metrics]
+    rows = LockstepEvaluator(robot, contract).score(trace, sc)
+    if sc.pushes:
+        at = extra.get("push_at_s", sc.pushes[0].at_s)
+        if "push_at_s" in extra:
+            rows.append(_info(sc.name, "push_at_s", at, "push start after POLICY entry (s)"))
+        rows.append(_info(sc.name, "vel_rms_push", velocity_rms(trace, at, at + PUSH_WINDOW_S),
+                          f"estimator RMS planar velocity error, {PUSH_WINDOW_S:g} s from the push (m/s)"))
+    elif any(sc.command):
+        rows.append(_info(sc.name, "vel_rms_walk", velocity_rms(trace, SCHEDULE_WARMUP_S, sc.duration_s),
+                          "estimator RMS planar velocity error while walking (m/s)"))
+    return rows
+
+
+def evaluate_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENARIOS, *,
+                      robot: RobotConfig | None = None, progress: Callable[[str], None] | None = None) -> EvalReport:
+    """The scenario table with an exported policy on the deployed loop, in lockstep.
+
+    Args:
+        policy_path: The ``.onnx`` file, loaded through :class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy`.
+        scenarios: Which scenarios; the evaluator's table by default.
+        robot: Robot config; "go2" when None.
+        progress: Called with each finished scenario's name.
+
+    Returns:
+        The report.
+    """
+    from masq_deploy.runtime.onnx_policy import OnnxPolicy
+
+    robot = robot if robot is not None else load_robot_config("go2")
+    policy = OnnxPolicy.load(policy_path)
+    rows: list[Row] = []
+    walls: dict[str, float] = {}
+    traces: dict[str, Trace] = {}
+    for sc in scenarios:
+        wall0 = time.perf_counter()
+        rig = LockstepRig(robot, policy)
+        rec = TraceRecorder(robot, policy.contract)
+        pushes = deque(sorted(sc.pushes, key=lambda p: p.at_s))
+        with quiet_supervisor():
+            rig.start_policy(sc.gait, sc.command)
+            t0 = rig.sim.time
+            n_ticks = round(sc.duration_s / rig.period)
+            for k in range(n_ticks):
+                if k:
+                    rig.tick()
+                while pushes and pushes[0].at_s <= rig.sim.time - t0 + 1e-9:
+                    p = pushes.popleft()
+                    rig.sim.push(p.force, p.duration_s)
+                rec.on_tick(rig.loop)
+                gt = rig.sim.ground_truth()
+                rec.truth(gt.time_s, gt.base_pos, gt.base_quat, gt.lin_vel_world)
+            rig.close()
+        walls[sc.name] = time.perf_counter() - wall0
+        trace = rec.trace(sc.duration_s, walls[sc.name])
+        if trace is not None:
+            traces[sc.name] = trace
+        rows.extend(_score(robot, policy.contract, sc, trace, {}))
+        if progress is not None:
+            progress(sc.name)
+    return EvalReport(mode="lockstep", rows=rows, walls=walls, policy=str(policy_path), traces=traces)
+
+
+# ---- hardware in the loop ------------------------------------------------------------------------------------------
+
+def _profile_toml(sc: Scenario) -> str:
+    vx, vy, wz = (float(v) for v in sc.command)
+    return f'[[segment]]\nduration = {float(sc.duration_s)}\ngait = "{sc.gait}"\nvelocity = [{vx}, {vy}, {wz}]\n'
+
+
+class _SportStateReader:
+    """rt/sportmodestate on one DDS domain, decoded without the generic deserializer into a recorder."""
+
+    def __init__(self, robot: RobotConfig, domain: int, rec: TraceRecorder) -> None:
+        from cyclonedds.domain import DomainParticipant
+        from cyclonedds.sub import DataReader
+        from cyclonedds.topic import Topic
+
+        from masq_deploy.drivers.go2.codec import SportModeStateBuffer
+        from masq_deploy.drivers.go2.msgs import SportModeState_
+        from masq_deploy.drivers.go2.rpc import READER_QOS
+
+        self._dp = DomainParticipant(domain)
+        self._reader = DataReader(self._dp, Topic(self._dp, robot.dds.sportstate_topic, SportModeState_),
+                                  qos=READER_QOS)
+        self._buf = SportModeStateBuffer()
+        self._rec = rec
+
+    def poll(self) -> None:
+        """Take what arrived (never blocks)."""
+        from masq_deploy.drivers.go2.codec import FrameError, take_raw
+
+        for frame in take_raw(self._reader, 32):
+            try:
+                sp = self._buf.update(frame)
+            except FrameError:
+                continue
+            self._rec.truth(sp.stamp_sec + sp.stamp_nanosec * 1e-9, sp.position, sp.quaternion, sp.velocity)
+
+    def close(self) -> None:
+        self._reader = None
+        self._dp = None
+
+
+def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENARIOS, *, robot_name: str = "go2",
+                 realtime: bool = True, run_root: Path | None = None,
+                 progress: Callable[[str], None] | None = None) -> EvalReport:
+    """The scenario table in real time over DDS: ``masq-deploy sim`` in its own process, the run path here.
+
+    Per scenario: start the fake robot on a fresh loopback domain (a push scenario schedules its push there, at
+    the simulator time POLICY is expected to start plus the push's ``at_s``), run :func:`run_session` with the
+    autopilot and a one-segment command profile (stand, walk ``duration_s``, sit), and record the ground truth
+    the fake robot publishes on rt/sportmodestate beside what the loop measured.
+
+    Args:
+        policy_path: The ``.onnx`` file.
+        scenarios: Which scenarios; the evaluator's table by default.
+        robot_name: Robot config of both sides.
+        realtime: Ask for real-time priority for the control loop, as ``masq-deploy dry-run`` does.
+        run_root: Where the run directories go; a temporary directory when None.
+        progress: Called with each finished scenario's name.
+
+    Returns:
+        The report. A push scenario adds the push's measured start after POLICY entry (``push_at_s``).
+    """
+    from masq_deploy.drivers.go2.transport import configure_cyclonedds
+    from masq_deploy.errors import DriverError, MasqDeployError
+    from masq_deploy.runtime.clock import realtime as realtime_priority
+    from masq_deploy.runtime.onnx_policy import OnnxPolicy
+    from masq_deploy.runtime.session import RunOptions, run_session
+
+    configure_cyclonedds("lo")
+    robot = load_robot_config(robot_name)
+    policy_path = Path(policy_path)
+    contract = OnnxPolicy.load(policy_path).contract
+    rows: list[Row] = []
+    walls: dict[str, float] = {}
+    traces: dict[str, Trace] = {}
+    entries: list[float] = []
+    with tempfile.TemporaryDirectory(prefix="masq-hil-") as tmp:
+        root = run_root if run_root is not None else Path(tmp)
+        for sc in scenarios:
+            wall0 = time.perf_counter()
+            domain = random.Random(os.getpid() ^ time.time_ns()).randrange(100, 230)
+            profile = Path(tmp) / f"{sc.name}.toml"
+            profile.write_text(_profile_toml(sc))
+            # The fake robot's clock starts with its process; POLICY starts after discovery, sport-mode release
+            # and STAND, so a push is timed from the entries seen so far.
+            entry = float(np.median(entries)) if entries else 3.0
+            faults = [f"--fault={entry + p.at_s:.3f}:push:{p.force[0]},{p.force[1]},{p.force[2]}:{p.duration_s}"
+                      for p in sc.pushes]
+            cmd = [sys.executable, "-m", "masq_deploy.cli", "sim", "--robot", robot_name, "--iface", "lo", "--domain",
+                   str(domain), "--quiet", "--duration", str(sc.duration_s + 30.0), "--parent-pid", str(os.getpid()),
+                   *faults]
+            sim = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            rec = TraceRecorder(robot, contract)
+            reader = None
+            session = (1, "not started")
+            stack = contextlib.ExitStack()
+            try:
+                line = sim.stdout.readline()
+                if "ready" not in line:
+                    raise DriverError(f"the fake robot did not start: {line.strip() or 'no output'}")
+                # Real-time priority from before the first participant on this domain: CycloneDDS's receive
+                # threads start with it and inherit it, so the states reach the loop on time.
+                if realtime:
+                    stack.enter_context(realtime_priority())
+                reader = _SportStateReader(robot, domain, rec)
+
+                def on_tick(loop: ControlLoop, rd: _SportStateReader = reader, r: TraceRecorder = rec) -> None:
+                    rd.poll()
+                    r.on_tick(loop)
+
+                opts = RunOptions(robot=robot_name, policy=policy_path, interface="lo", domain=domain, auto=True,
+                                  profile=profile, run_root=root, realtime=realtime, keyboard=False,
+                                  use_remote=False)
+                with quiet_supervisor():
+                    result = run_session(opts, install_signals=False, on_tick=on_tick)
+                session = (result.exit_code, result.reason)
+            except MasqDeployError as exc:
+                # One scenario that cannot run (no fake robot, a refused start) fails its rows; the rest still run.
+                session = (1, f"{type(exc).__name__}: {exc}")
+            finally:
+                if reader is not None:
+                    reader.close()
+                stack.close()
+                if sim.poll() is None:
+                    sim.terminate()
+                try:
+                    sim.communicate(timeout=10)
+                except subprocess.TimeoutExpired:
+                    sim.kill()
+                    sim.communicate()
+            walls[sc.name] = time.perf_counter() - wall0
+            extra = {}
+            if rec.t_start is not None:
+                entries.append(rec.t_start)
+                if sc.pushes:
+                    extra["push_at_s"] = entry + sc.pushes[0].at_s - rec.t_start
+            trace = rec.trace(sc.duration_s, walls[sc.name])
+            if trace is not None:
+                traces[sc.name] = trace
+            rows.extend(_score(robot, contract, sc, trace, extra))
+            if session[0] != 0:
+                # A run that ended otherwise than by its profile (a fault, a lost link) is a failure of its own, and
+                # its reason belongs in the table.
+                rows.append(Row(scenario=sc.name, metric="session", value=float(session[0]),
+                                target=f"exit 0 ({session[1][:80]})", passed=False))
+            if progress is not None:
+                progress(sc.name)
+    return EvalReport(mode="hil", rows=rows, walls=walls, policy=str(policy_path), traces=traces)

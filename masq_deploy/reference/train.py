@@ -1,0 +1,510 @@
+"""Distil the gait controller into the MASQ actor with DAgger, then export and score the result.
+
+One call, :func:`train_reference`, does the whole job and is deterministic given its :class:`TrainConfig`:
+
+1. For each DAgger iteration i with beta_i falling from 1 to 0: run collection episodes on the deployed loop
+   (:mod:`masq_deploy.reference.dagger`), the expert executing with probability beta_i per control segment and the
+   student otherwise, every visited state labelled with the expert's normalized action; add them to the dataset.
+2. Train the :class:`~masq_deploy.export.actor.RecurrentActor` on the whole dataset: truncated BPTT over each
+   leg's sequence (the four legs are four agents of one shared actor), MSE to the labels, Adam. The GRU state is
+   carried from one chunk to the next within an episode and starts at zero at each episode start, as it does on
+   the robot at each entry into POLICY.
+3. Save ``actor.pt`` (MAPPO's state_dict, its key names), ``spec.toml`` (the contract), export ``policy.onnx``
+   through :func:`~masq_deploy.export.onnx_export.export_policy` (parity checked), and run the evaluator's scenario
+   table on the exported file.
+
+The result is a reference policy produced by this toolkit, distilled from a model-based controller; it is not the
+MASQ paper's trained weights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import multiprocessing
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from masq_deploy.config import RobotConfig, load_robot_config
+from masq_deploy.contract import ActionSection, PolicyContract, PolicySection, load_policy_spec
+from masq_deploy.errors import ExportError
+from masq_deploy.reference.dagger import (
+    CommandRanges,
+    EpisodeData,
+    EvalReport,
+    Randomization,
+    evaluate_lockstep,
+    run_episode,
+    sample_episode,
+)
+from masq_deploy.reference.gait_controller import GaitController, GaitControllerConfig
+
+#: Episode walking time per wall-clock second of one collection worker on this machine (2 shared cores), with
+#: the student in the loop; :meth:`TrainConfig.for_budget` plans with it.
+SIM_S_PER_WALL_S = 4.5
+#: Policy steps of one leg per wall-clock second of training (forward and backward), one thread, H = 128, on the
+#: same shared machine.
+TRAIN_STEPS_PER_WALL_S = 45000.0
+#: Collection workers the budget assumes (the machine's cores); more or fewer change speed, never results.
+PLAN_WORKERS = 2
+
+
+@dataclasses.dataclass(kw_only=True)
+class TrainConfig:
+    """Everything a reference-policy run depends on; the same config gives the same files."""
+
+    seed: int = 0
+    #: MLP width and GRU state size H (MAPPO's hidden_size); layer_N = 1, recurrent_N = 1.
+    hidden: int = 128
+    #: DAgger iterations; beta falls linearly from 1 (iteration 0) to 0 (the last two).
+    iterations: int = 8
+    #: Policy steps collected per iteration: episodes (in seed order) are added until they reach it.
+    steps_per_iteration: int = 20000
+    #: Walking time of one collection episode (s).
+    episode_s: float = 20.0
+    #: Passes over the whole dataset after each iteration's collection, and more after the last one (with the
+    #: learning rate decaying): the fit keeps improving for tens of passes, the data is what DAgger adds.
+    epochs: int = 3
+    final_epochs: int = 12
+    #: Truncated-BPTT length (policy steps): 50 steps are 1 s, two cycles of a 2 Hz gait.
+    seq_len: int = 50
+    #: Episodes per gradient batch (four leg sequences each).
+    batch_episodes: int = 16
+    lr: float = 1e-3
+    #: Learning rate at the end of the final epochs (cosine decay from ``lr``).
+    final_lr: float = 3e-5
+    #: Gradient-norm clip.
+    max_grad_norm: float = 1.0
+    #: Policy steps per control segment: who acts (expert or student) is drawn once per segment.
+    segment_steps: int = 25
+    #: STAND time before each collection episode (s); the robot starts standing, so a short one does.
+    stand_s: float = 0.5
+    #: Collection worker processes; 0 collects in this process. Changes speed only.
+    workers: int = PLAN_WORKERS
+    #: torch threads for training. One: on two shared cores a second thread made an epoch 15 times slower here,
+    #: its OpenMP workers spinning against the other processes.
+    threads: int = 1
+    commands: CommandRanges = dataclasses.field(default_factory=CommandRanges)
+    randomization: Randomization = dataclasses.field(default_factory=Randomization)
+
+    def betas(self) -> list[float]:
+        """beta of each iteration."""
+        span = max(1, self.iterations - 2)
+        return [max(0.0, 1.0 - i / span) for i in range(self.iterations)]
+
+    def estimate_s(self) -> float:
+        """Planned wall time (s) on this machine: collection, training, then export and evaluation."""
+        dt = 0.02
+        collect = self.iterations * self.steps_per_iteration * dt / (SIM_S_PER_WALL_S * PLAN_WORKERS)
+        width = (self.hidden / 128.0) ** 2
+        passes = sum((i + 1) * (self.epochs + (self.final_epochs if i == self.iterations - 1 else 0))
+                     for i in range(self.iterations))
+        train = passes * self.steps_per_iteration * 4 * width / TRAIN_STEPS_PER_WALL_S
+        return collect + train + 90.0
+
+    @classmethod
+    def for_budget(cls, minutes: float, seed: int = 0, **overrides: Any) -> TrainConfig:
+        """The config whose planned wall time fits ``minutes`` on this machine.
+
+        The plan depends only on ``minutes`` (never on measured speed), so a run is reproducible: the steps per
+        iteration grow with the budget, iterations and epochs stay.
+        """
+        cfg = cls(seed=seed, **overrides)
+        lo, hi = 1, 400
+        while lo < hi:
+            n = (lo + hi + 1) // 2
+            if dataclasses.replace(cfg, steps_per_iteration=500 * n).estimate_s() <= minutes * 60.0:
+                lo = n
+            else:
+                hi = n - 1
+        return dataclasses.replace(cfg, steps_per_iteration=500 * lo)
+
+
+def reference_contract(robot: RobotConfig, expert: GaitControllerConfig | None = None) -> PolicyContract:
+    """The reference policy's contract: the paper's 35-value layout, the expert's gains, the default gait table.
+
+    Args:
+        robot: Robot config (the default pose the actions are offsets from).
+        expert: The expert's config (kp, kd); its defaults when None.
+
+    Returns:
+        The contract, without a network section (export adds it).
+    """
+    cfg = expert if expert is not None else GaitControllerConfig()
+    q0 = dict(zip(robot.robot.joint_names, robot.joints.default_pos, strict=True))
+    default_pos = {leg: [float(q0[f"{leg}_{j}_joint"]) for j in ("hip", "thigh", "calf")]
+                   for leg in ("FL", "FR", "RL", "RR")}
+    return PolicyContract(
+        policy=PolicySection(name="masq_reference", kind="multi_agent", activation="relu", dt=0.02,
+                             description="Reference MASQ policy produced by masq-deploy: a MAPPO R_Actor distilled "
+                                         "with DAgger from a model-based gait controller on the MuJoCo fake Go2. "
+                                         "Not the MASQ paper's trained weights."),
+        action=ActionSection(scale=0.25, hip_scale_reduction=1.0, clip=100.0, kp=[float(k) for k in cfg.kp],
+                             kd=[float(k) for k in cfg.kd], default_pos=default_pos),
+    )
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML form for {type(v).__name__}")
+
+
+def _toml_table(path: str, table: dict[str, Any], out: list[str]) -> None:
+    scalars = {k: v for k, v in table.items() if v is not None and not isinstance(v, dict)
+               and not (isinstance(v, list) and v and isinstance(v[0], dict))}
+    if path:
+        out.append(f"\n[{path}]")
+    out.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
+    for k, v in table.items():
+        sub = f"{path}.{k}" if path else k
+        if isinstance(v, dict):
+            _toml_table(sub, v, out)
+        elif isinstance(v, list) and v and isinstance(v[0], dict):
+            for item in v:
+                out.append(f"\n[[{sub}]]")
+                out.extend(f"{ik} = {_toml_value(iv)}" for ik, iv in item.items() if iv is not None)
+
+
+def write_spec(contract: PolicyContract, path: Path, header: str = "") -> None:
+    """Write a contract as a policy spec (TOML) and check that it reads back to the same contract.
+
+    Raises:
+        ExportError: The file does not read back to ``contract``.
+    """
+    data = contract.to_dict()
+    data.pop("network", None)
+    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
+    _toml_table("", data, lines)
+    path.write_text("\n".join(lines) + "\n")
+    back = load_policy_spec(path).to_dict()
+    back.pop("network", None)
+    if back != data:
+        raise ExportError(f"{path}: the written spec does not read back to the contract")
+
+
+# ---- the network ---------------------------------------------------------------------------------------------------
+
+def build_student(hidden: int, seed: int) -> Any:
+    """A MAPPO R_Actor (obs 35, act 3, layer_N 1, recurrent_N 1, relu) with MAPPO's initialization.
+
+    Linear layers orthogonal with the ReLU gain and zero bias, the action mean orthogonal with gain 0.01, GRU
+    weights orthogonal with zero biases, log-std zero (MAPPO's ``AddBias(torch.zeros)``; distillation never
+    trains it).
+    """
+    import torch
+    from torch import nn
+
+    from masq_deploy.export.actor import RecurrentActor
+
+    torch.manual_seed(seed)
+    actor = RecurrentActor(obs_dim=35, act_dim=3, hidden=[hidden, hidden], recurrent_n=1, rnn_hidden=hidden,
+                           activation="relu", feature_norm=True)
+    gain = nn.init.calculate_gain("relu")
+    for block in [actor.base.mlp.fc1, *actor.base.mlp.fc2]:
+        nn.init.orthogonal_(block[0].weight, gain=gain)
+        nn.init.zeros_(block[0].bias)
+    for name, p in actor.rnn.rnn.named_parameters():
+        if "weight" in name:
+            nn.init.orthogonal_(p)
+        else:
+            nn.init.zeros_(p)
+    nn.init.orthogonal_(actor.act.action_out.fc_mean.weight, gain=0.01)
+    nn.init.zeros_(actor.act.action_out.fc_mean.bias)
+    return actor
+
+
+def _sequence_loss(actor: Any, obs: Any, labels: Any, mask: Any, h: Any) -> tuple[Any, Any]:
+    """Masked MSE over one chunk [L, N, ...] run as one GRU sequence; returns (loss, final state)."""
+    y, h = actor.rnn.rnn(actor.base(obs), h)
+    pred = actor.act.action_out.fc_mean(actor.rnn.norm(y))
+    err = ((pred - labels) ** 2).sum(-1) * mask
+    return err.sum() / (mask.sum() * labels.shape[-1]).clamp(min=1.0), h
+
+
+def train_epoch(actor: Any, optim: Any, data: Sequence[EpisodeData], cfg: TrainConfig, rng: np.random.Generator,
+                lr_at: Callable[[float], float], report: Callable[[float, float], None] | None = None) -> float:
+    """One pass over the dataset: batches of episodes, truncated BPTT along each, the state carried across chunks.
+
+    Args:
+        actor: The student (train mode is set here).
+        optim: Its optimizer.
+        data: The episodes.
+        cfg: Sequence length, batch size, gradient clip.
+        rng: Shuffles the episodes.
+        lr_at: Learning rate as a function of the epoch's progress in [0, 1).
+        report: Called with (progress, mean loss so far) after each gradient step.
+
+    Returns:
+        The epoch's mean loss, weighted by labelled steps.
+    """
+    import torch
+
+    if not data:
+        return float("nan")
+    actor.train()
+    order = rng.permutation(len(data))
+    # Episodes that ended in a fall are short; batching episodes of like length (sorted within a window of eight
+    # batches, the batches then shuffled) keeps the padding, computed and masked out, small.
+    window = 8 * cfg.batch_episodes
+    order = np.concatenate([sorted(order[i:i + window], key=lambda j: len(data[j].obs))
+                            for i in range(0, len(order), window)]).astype(int)
+    batches = [order[i:i + cfg.batch_episodes] for i in range(0, len(order), cfg.batch_episodes)]
+    batches = [batches[i] for i in rng.permutation(len(batches))]
+    chunks = sum(math.ceil(max(len(data[j].obs) for j in b) / cfg.seq_len) for b in batches)
+    done, total, weight = 0, 0.0, 0.0
+    for b in batches:
+        eps = [data[j] for j in b]
+        length = max(len(e.obs) for e in eps)
+        n = 4 * len(eps)
+        obs = np.zeros((length, n, eps[0].obs.shape[-1]), np.float32)
+        lab = np.zeros((length, n, 3), np.float32)
+        mask = np.zeros((length, n), np.float32)
+        for k, e in enumerate(eps):
+            t = len(e.obs)
+            obs[:t, 4 * k:4 * k + 4] = e.obs
+            lab[:t, 4 * k:4 * k + 4] = e.labels
+            mask[:t, 4 * k:4 * k + 4] = 1.0
+        obs_t, lab_t, mask_t = torch.from_numpy(obs), torch.from_numpy(lab), torch.from_numpy(mask)
+        h = torch.zeros(1, n, actor.rnn_hidden)
+        for s in range(0, length, cfg.seq_len):
+            for group in optim.param_groups:
+                group["lr"] = lr_at(done / chunks)
+            m = mask_t[s:s + cfg.seq_len]
+            loss, h = _sequence_loss(actor, obs_t[s:s + cfg.seq_len], lab_t[s:s + cfg.seq_len], m, h)
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
+            optim.step()
+            h = h.detach()
+            w = float(m.sum())
+            total += float(loss.detach()) * w
+            weight += w
+            done += 1
+            if report is not None:
+                report(done / chunks, total / max(weight, 1.0))
+    actor.eval()
+    return total / max(weight, 1.0)
+
+
+# ---- collection workers ------------------------------------------------------------------------------------------
+
+_WORKER: dict[str, Any] = {}
+
+
+def _expert(robot: RobotConfig, contract: PolicyContract) -> GaitController:
+    return GaitController(robot, contract)
+
+
+def _worker_init(robot: RobotConfig, contract: PolicyContract) -> None:
+    import torch
+
+    # Each worker is one core's worth of work; torch's own pool would oversubscribe the machine.
+    torch.set_num_threads(1)
+    _WORKER.update(robot=robot, contract=contract, student=None, version=None)
+
+
+def _collect(task: tuple[Any, int, dict | None, int]) -> EpisodeData:
+    spec, version, weights, hidden = task
+    student = None
+    if weights is not None:
+        if _WORKER["version"] != version:
+            import torch
+
+            net = build_student(hidden, 0)
+            net.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
+            _WORKER.update(student=net.eval(), version=version)
+        student = _WORKER["student"]
+    return run_episode(spec, _WORKER["robot"], _WORKER["contract"], expert_factory=_expert, student=student)
+
+
+class Progress:
+    """One status line on stderr, rewritten in place on a terminal, printed every ``every_s`` otherwise."""
+
+    def __init__(self, stream: Any = None, every_s: float = 15.0) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.every_s = every_s
+        self.t0 = time.monotonic()
+        self._last = -math.inf
+        self._width = 0
+
+    def update(self, text: str, *, force: bool = False) -> None:
+        """Show ``text`` (prefixed with the elapsed time)."""
+        now = time.monotonic()
+        el = now - self.t0
+        line = f"[{int(el // 60):3d}:{int(el % 60):02d}] {text}"
+        if self.tty:
+            if force or now - self._last >= 0.2:
+                self.stream.write("\r" + line.ljust(self._width))
+                self._width = len(line)
+                self._last = now
+                self.stream.flush()
+        elif force or now - self._last >= self.every_s:
+            self.stream.write(line + "\n")
+            self._last = now
+            self.stream.flush()
+
+    def done(self, text: str) -> None:
+        """Finish the current line with ``text``."""
+        self.update(text, force=True)
+        if self.tty:
+            self.stream.write("\n")
+            self._width = 0
+            self.stream.flush()
+
+
+@dataclasses.dataclass(kw_only=True)
+class TrainResult:
+    """What :func:`train_reference` wrote and measured."""
+
+    out_dir: Path
+    actor_path: Path
+    spec_path: Path
+    onnx_path: Path
+    #: Export's parity figure (max |torch - onnxruntime|).
+    parity: float
+    #: Per iteration: beta, episodes, steps, falls, tracking error, loss, wall time.
+    history: list[dict[str, float]]
+    evaluation: EvalReport | None
+    wall_s: float
+
+
+def _train_iteration(actor: Any, optim: Any, data: Sequence[EpisodeData], cfg: TrainConfig,
+                     rng: np.random.Generator, it: int, beta: float, prog: Progress) -> float:
+    """The epochs after one iteration's collection; the last iteration adds the cosine-decayed final epochs."""
+    last = it == cfg.iterations - 1
+    epochs = cfg.epochs + (cfg.final_epochs if last else 0)
+    loss = float("nan")
+    for e in range(epochs):
+        final = last and e >= cfg.epochs
+
+        def lr_at(frac: float, e: int = e, final: bool = final) -> float:
+            if not final:
+                return cfg.lr
+            x = (e - cfg.epochs + frac) / cfg.final_epochs
+            return cfg.final_lr + 0.5 * (cfg.lr - cfg.final_lr) * (1.0 + math.cos(math.pi * x))
+
+        def report(frac: float, mean: float, e: int = e) -> None:
+            prog.update(f"iter {it + 1}/{cfg.iterations} beta {beta:.2f} | train epoch {e + 1}/{epochs} "
+                        f"{100 * frac:3.0f}% loss {mean:.4f}")
+
+        loss = train_epoch(actor, optim, data, cfg, rng, lr_at, report)
+    return loss
+
+
+def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig | None = None,
+                    evaluate: bool = True, progress: Progress | None = None) -> TrainResult:
+    """Run DAgger, save actor.pt and spec.toml, export policy.onnx and score it on the scenario table.
+
+    Args:
+        out_dir: Where the files go (created).
+        cfg: The run's configuration.
+        robot: Robot config; "go2" when None.
+        evaluate: Run the lockstep scenario table on the exported policy at the end.
+        progress: Status output; a :class:`Progress` on stderr when None.
+
+    Returns:
+        The result; ``history`` and the table are also written to ``train_log.json`` and ``evaluation.txt``.
+    """
+    import torch
+
+    t_start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    prog = progress if progress is not None else Progress()
+    base_robot = robot if robot is not None else load_robot_config("go2")
+    rig_robot = dataclasses.replace(base_robot, safety=dataclasses.replace(base_robot.safety,
+                                                                           stand_duration_s=cfg.stand_s))
+    expert_cfg = GaitControllerConfig()
+    contract = reference_contract(base_robot, expert_cfg)
+    pool = None
+    if cfg.workers > 0:
+        # Forked before this process runs any torch operation (so no OpenMP pool is copied half-alive), and
+        # not spawned: spawn re-runs the main module, which `python -m masq_deploy.cli` does not guard.
+        pool = multiprocessing.get_context("fork").Pool(cfg.workers, initializer=_worker_init,
+                                                        initargs=(rig_robot, contract))
+    else:
+        _worker_init(rig_robot, contract)
+    torch.set_num_threads(cfg.threads)
+    actor = build_student(cfg.hidden, cfg.seed)
+    optim = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
+    rng = np.random.default_rng(cfg.seed)
+    decimation = max(1, round(contract.policy.dt * base_robot.rates.command_hz))
+    data: list[EpisodeData] = []
+    history: list[dict[str, float]] = []
+    try:
+        for it, beta in enumerate(cfg.betas()):
+            wall0 = time.perf_counter()
+            weights = None if it == 0 else {k: v.detach().numpy().copy() for k, v in actor.state_dict().items()}
+            new: list[EpisodeData] = []
+            got, k = 0, 0
+            while got < cfg.steps_per_iteration:
+                # Episodes run a batch at a time and are kept in seed order until the target is met; the rest of
+                # the last batch is dropped, so the dataset does not depend on the number of workers.
+                batch = max(1, 2 * cfg.workers)
+                specs = [sample_episode(cfg.seed * 1_000_003 + it * 10_007 + k + j, duration_s=cfg.episode_s,
+                                        beta=beta, commands=cfg.commands, randomization=cfg.randomization,
+                                        decimation=decimation) for j in range(batch)]
+                k += batch
+                tasks = [(spec, it, weights, cfg.hidden) for spec in specs]
+                for ep in (pool.map(_collect, tasks) if pool is not None else map(_collect, tasks)):
+                    if got >= cfg.steps_per_iteration:
+                        break
+                    new.append(ep)
+                    got += ep.steps
+                shown = min(got, cfg.steps_per_iteration)
+                prog.update(f"iter {it + 1}/{cfg.iterations} beta {beta:.2f} | collect {shown}/"
+                            f"{cfg.steps_per_iteration} steps, {len(new)} episodes, {sum(e.fell for e in new)} falls")
+            data.extend(e for e in new if len(e.obs))
+            collect_s = time.perf_counter() - wall0
+            loss = _train_iteration(actor, optim, data, cfg, rng, it, beta, prog)
+            steps = int(sum(e.steps for e in new))
+            student_steps = int(sum((~e.expert_acted).sum() for e in new))
+            row = {"iteration": it, "beta": beta, "episodes": len(new), "steps": steps,
+                   "student_fraction": student_steps / max(1, steps), "falls": int(sum(e.fell for e in new)),
+                   "tracking_err": float(np.mean([e.tracking_err for e in new])), "loss": loss,
+                   "dataset_steps": int(sum(len(e.obs) for e in data)), "collect_s": collect_s,
+                   "wall_s": time.perf_counter() - wall0}
+            history.append(row)
+            prog.done(f"iter {it + 1}/{cfg.iterations} beta {beta:.2f} | {row['episodes']} episodes "
+                      f"({100 * row['student_fraction']:.0f}% student steps), {row['falls']} falls, tracking "
+                      f"{row['tracking_err']:.3f} m/s | loss {loss:.4f} | {row['wall_s']:.0f} s")
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+
+    from masq_deploy.export.onnx_export import export_policy
+
+    actor_path, spec_path, onnx_path = out / "actor.pt", out / "spec.toml", out / "policy.onnx"
+    torch.save({k: v.detach().clone().contiguous() for k, v in actor.state_dict().items()}, actor_path)
+    write_spec(contract, spec_path, header=(
+        "Policy spec of the masq-deploy reference policy (written by `masq-deploy train-reference`).\n"
+        "A MAPPO R_Actor distilled with DAgger from the model-based gait controller in\n"
+        "masq_deploy/reference/gait_controller.py; not the MASQ paper's trained weights.\n\n"
+        f"masq-deploy export {actor_path.name} --spec {spec_path.name} -o policy.onnx"))
+    report = export_policy(actor_path, spec_path, onnx_path)
+    (out / "train_log.json").write_text(json.dumps({"config": dataclasses.asdict(cfg), "history": history,
+                                                    "parity": report.max_abs_err}, indent=2) + "\n")
+    evaluation = None
+    if evaluate:
+        evaluation = evaluate_lockstep(onnx_path, robot=base_robot,
+                                       progress=lambda name: prog.update(f"evaluate: {name} done", force=True))
+        prog.done("evaluation done")
+        (out / "evaluation.txt").write_text(evaluation.table() + "\n")
+    return TrainResult(out_dir=out, actor_path=actor_path, spec_path=spec_path, onnx_path=onnx_path,
+                       parity=report.max_abs_err, history=history, evaluation=evaluation,
+                       wall_s=time.perf_counter() - t_start)

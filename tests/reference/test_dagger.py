@@ -1,0 +1,154 @@
+"""The reference policy: a tiny DAgger run end to end, and the shipped default policy walking the fake robot."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from masq_deploy.config import load_robot_config  # noqa: E402
+from masq_deploy.contract import MASQ_DEFAULT_OBS, load_policy_spec  # noqa: E402
+from masq_deploy.export.checkpoint import load_checkpoint  # noqa: E402
+from masq_deploy.reference.dagger import (  # noqa: E402
+    CommandRanges,
+    EpisodeSpec,
+    Randomization,
+    evaluate_lockstep,
+    run_episode,
+    sample_episode,
+)
+from masq_deploy.reference.evaluate import Scenario, fell  # noqa: E402
+from masq_deploy.reference.gait_controller import GaitController, GaitControllerConfig  # noqa: E402
+from masq_deploy.reference.train import TrainConfig, build_student, reference_contract, train_reference  # noqa: E402
+from masq_deploy.runtime.onnx_policy import OnnxPolicy  # noqa: E402
+from masq_deploy.runtime.session import DEFAULT_POLICY  # noqa: E402
+
+ROBOT = load_robot_config("go2")
+H = 16
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def _mappo_keys(hidden: int) -> dict[str, tuple[int, ...]]:
+    """MAPPO R_Actor's state_dict for obs 35, act 3, hidden H, layer_N 1, recurrent_N 1, written out by hand."""
+    h = hidden
+    return {
+        "base.feature_norm.weight": (35,), "base.feature_norm.bias": (35,),
+        "base.mlp.fc1.0.weight": (h, 35), "base.mlp.fc1.0.bias": (h,),
+        "base.mlp.fc1.2.weight": (h,), "base.mlp.fc1.2.bias": (h,),
+        "base.mlp.fc2.0.0.weight": (h, h), "base.mlp.fc2.0.0.bias": (h,),
+        "base.mlp.fc2.0.2.weight": (h,), "base.mlp.fc2.0.2.bias": (h,),
+        "rnn.rnn.weight_ih_l0": (3 * h, h), "rnn.rnn.weight_hh_l0": (3 * h, h),
+        "rnn.rnn.bias_ih_l0": (3 * h,), "rnn.rnn.bias_hh_l0": (3 * h,),
+        "rnn.norm.weight": (h,), "rnn.norm.bias": (h,),
+        "act.action_out.fc_mean.weight": (3, h), "act.action_out.fc_mean.bias": (3,),
+        "act.action_out.logstd._bias": (3, 1),
+    }
+
+
+def test_episode_draw_is_deterministic_and_inside_the_ranges() -> None:
+    a = sample_episode(17, duration_s=30.0, beta=0.5)
+    b = sample_episode(17, duration_s=30.0, beta=0.5)
+    assert a == b and a != sample_episode(18, duration_s=30.0, beta=0.5)
+    ranges = CommandRanges()
+    for seed in range(40):
+        spec = sample_episode(seed, duration_s=30.0, beta=1.0)
+        k = ranges.gait_scale[spec.gait]
+        assert spec.commands[0][0] == 0.0 and len(spec.commands) >= 6
+        for _, (vx, vy, wz) in spec.commands:
+            assert k * ranges.vx[0] <= vx <= k * ranges.vx[1]
+            assert abs(vy) <= k * ranges.vy[1] and abs(wz) <= k * ranges.wz[1]
+        assert 0.8 <= spec.friction_scale <= 1.2 and spec.delay_ticks <= 3
+
+
+def test_student_in_control_is_labelled_by_the_expert(tmp_path) -> None:
+    robot = dataclasses.replace(ROBOT, safety=dataclasses.replace(ROBOT.safety, stand_duration_s=0.2))
+    contract = reference_contract(robot)
+    spec = EpisodeSpec(seed=3, gait="trot", duration_s=1.0, commands=[(0.0, (0.4, 0.0, 0.0))], pushes=[], beta=0.0)
+    student = build_student(H, 0)
+    ep = run_episode(spec, robot, contract, expert_factory=GaitController, student=student)
+    assert ep.obs.shape == (50, 4, 35) and ep.labels.shape == (50, 4, 3)
+    assert not ep.expert_acted.any()
+    # An untrained student outputs ~0 (gain 0.01 on its action mean) while the expert's labels move the legs.
+    with torch.inference_mode():
+        out, _ = student.step(torch.from_numpy(ep.obs[0]), torch.zeros(1, 4, H))
+    assert np.abs(out.numpy()).max() < 0.1 and np.abs(ep.labels).max() > 0.5
+    # The agent-id column is the contract's: the builder made these rows.
+    assert ep.obs[:, :, 34].tolist() == [[0.0, 1.0, 2.0, 3.0]] * 50
+
+
+def test_tiny_dagger_run_writes_a_mappo_checkpoint_that_exports_with_parity(tmp_path) -> None:
+    cfg = TrainConfig(seed=1, hidden=H, iterations=2, steps_per_iteration=40, episode_s=1.0, epochs=1,
+                      final_epochs=1, seq_len=10, batch_episodes=1, stand_s=0.2, workers=0,
+                      randomization=Randomization.none())
+    result = train_reference(tmp_path / "ref", cfg, robot=ROBOT, evaluate=False)
+    sd = torch.load(result.actor_path, weights_only=True)
+    assert {k: tuple(v.shape) for k, v in sd.items()} == _mappo_keys(H)
+    init = build_student(H, 1).state_dict()
+    assert not torch.equal(sd["act.action_out.fc_mean.weight"], init["act.action_out.fc_mean.weight"])
+    assert torch.equal(sd["act.action_out.logstd._bias"], torch.zeros(3, 1))
+    ckpt = load_checkpoint(result.actor_path)
+    assert ckpt.spec.layout == "mappo_rnn" and tuple(ckpt.spec.hidden) == (H, H) and ckpt.spec.recurrent_n == 1
+    assert result.parity <= 1e-5
+    assert [h["beta"] for h in result.history] == [1.0, 0.0]
+    assert result.history[0]["student_fraction"] == 0.0 and result.history[1]["student_fraction"] == 1.0
+
+    spec = load_policy_spec(result.spec_path)
+    policy = OnnxPolicy.load(result.onnx_path)
+    for c in (spec, policy.contract):
+        assert [(t.term, t.size) for t in c.observation] == [(t, s) for t, s, _ in MASQ_DEFAULT_OBS]
+        assert c.action.kp == list(GaitControllerConfig().kp) and c.action.kd == list(GaitControllerConfig().kd)
+        assert sorted(c.gait.table) == ["bound", "pace", "pronk", "trot"]
+        assert "Not the MASQ paper's trained weights" in c.policy.description
+    assert policy.recurrent and policy.obs_dim == 35 and policy.contract.network.rnn_hidden == H
+
+
+def test_a_run_is_determined_by_its_seed_not_by_the_number_of_workers(tmp_path) -> None:
+    def run(seed: int, workers: int, name: str) -> dict:
+        # Two iterations: the second runs the student of the first in the collection workers.
+        cfg = TrainConfig(seed=seed, hidden=H, iterations=2, steps_per_iteration=60, episode_s=0.6, epochs=1,
+                          final_epochs=1, seq_len=10, batch_episodes=2, stand_s=0.2, workers=workers)
+        result = train_reference(tmp_path / name, cfg, robot=ROBOT, evaluate=False)
+        return torch.load(result.actor_path, weights_only=True)
+
+    a, b = run(4, 0, "a"), run(4, 1, "b")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # The weights moved from their seeded start: the equality above is not two untouched initializations.
+    assert not torch.equal(a["rnn.rnn.weight_hh_l0"], build_student(H, 4).state_dict()["rnn.rnn.weight_hh_l0"])
+
+
+def test_shipped_default_policy_walks_forward_in_lockstep() -> None:
+    assert DEFAULT_POLICY.stat().st_size < 1_000_000
+    policy = OnnxPolicy.load(DEFAULT_POLICY)
+    assert "Not the MASQ paper's trained weights" in policy.contract.policy.description
+    walk = Scenario(name="trot_4s", gait="trot", command=(0.5, 0.0, 0.0), duration_s=4.0,
+                    metrics=("forward_info", "schedule"))
+    report = evaluate_lockstep(DEFAULT_POLICY, [walk], robot=ROBOT)
+    trace = report.traces["trot_4s"]
+    forward = next(r.value for r in report.rows if r.metric == "forward_info")
+    # Standing still or stepping in place covers well under a metre in 4 s; walking at 0.5 m/s covers ~2 m.
+    assert forward >= 1.2, report.table()
+    assert not fell(trace), report.table()
+    assert abs(trace.base_pos[-1, 1] - trace.base_pos[0, 1]) < 0.5
+    assert next(r.value for r in report.rows if r.metric == "schedule") >= 0.8, report.table()
+
+
+@pytest.mark.slow
+def test_shipped_default_policy_walks_over_dds_measured_from_the_fake_robots_ground_truth() -> None:
+    from masq_deploy.reference.dagger import evaluate_hil
+
+    walk = Scenario(name="trot_4s", gait="trot", command=(0.5, 0.0, 0.0), duration_s=4.0,
+                    metrics=("forward_info",))
+    report = evaluate_hil(DEFAULT_POLICY, [walk], realtime=False)
+    trace = report.traces["trot_4s"]
+    # rt/sportmodestate arrives at 100 Hz over the whole walk, and the LowState foot forces show steps.
+    assert trace.time[-1] > 3.9 and 300 <= len(trace.time) <= 410
+    assert trace.contact.any(axis=0).all() and not trace.contact.all(axis=0).any()
+    assert next(r.value for r in report.rows if r.metric == "forward_info") >= 1.2, report.table()
+    assert not fell(trace), report.table()
