@@ -127,12 +127,6 @@ def run_session(
     rundir.write_json("contract.json", policy.contract.to_dict())
     rundir.write_json("options.json", dataclasses.asdict(opts))
     telemetry = None
-    if sinks:
-        from masq_deploy.joints import JointMap
-        from masq_deploy.telemetry.tap import TelemetryTap
-
-        built = [make(rundir.path, robot, policy.contract) for make in sinks]
-        telemetry = TelemetryTap(built, leg_policy_to_sdk=JointMap.build(robot, policy.contract).leg_policy_to_sdk)
     if driver is None:
         from masq_deploy.drivers.go2.go2 import Go2Driver
 
@@ -159,6 +153,15 @@ def run_session(
     stop_requests = {"n": 0}
     stack = contextlib.ExitStack()
     try:
+        if sinks:
+            # Built inside the try, so a sink that fails to start still closes the run directory; and before
+            # the real-time block, so the telemetry thread does not inherit the control thread's priority.
+            from masq_deploy.joints import JointMap
+            from masq_deploy.telemetry.tap import TelemetryTap
+
+            built = [make(rundir.path, robot, policy.contract) for make in sinks]
+            leg_map = JointMap.build(robot, policy.contract).leg_policy_to_sdk
+            telemetry = TelemetryTap(built, leg_policy_to_sdk=leg_map)
         if opts.realtime and clock is None:
             # Before the driver opens DDS: the threads CycloneDDS starts inherit the priority, so received
             # states reach the reader on time even when the machine is busy.

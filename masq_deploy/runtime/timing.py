@@ -71,10 +71,6 @@ class LoopTiming:
             "sections": {name: stats(arr) for name, arr in self.sections.items()},
         }
 
-    def format_summary(self) -> str:
-        """The summary as a few readable lines."""
-        return self.format_dict(self.summary())
-
     @staticmethod
     def format_dict(s: dict) -> str:
         """A summary dict (from :meth:`summary`) as a few readable lines."""

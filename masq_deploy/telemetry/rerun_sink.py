@@ -1,10 +1,10 @@
 """The rerun sink: every run recorded to ``runs/<ts>/telemetry.rrd``, and a live viewer on demand.
 
 Two halves. :class:`RerunSink`, on the run's telemetry thread, packs each tick into a fixed binary record and
-writes it down a pipe; a writer process (:mod:`masq_deploy.telemetry.recorder`) turns the records into the rerun
-recording, the live server and, in dry runs, the fake robot's ground truth. The run process never executes rerun's logging
-code, so rerun cannot take the interpreter lock away from the control thread. The writer runs at SCHED_IDLE:
-it gets only the CPU time nothing else wants, and the pipe holds seconds of ticks while it waits.
+writes it down a pipe; a writer process (:mod:`masq_deploy.telemetry.recorder`) turns the records into the
+rerun recording, the live server and, in dry runs, the fake robot's ground truth. The run process never executes
+rerun's logging code, so rerun cannot take the interpreter lock away from the control thread. The writer runs at
+SCHED_IDLE: it gets only the CPU time nothing else wants, and the pipe holds seconds of ticks while it waits.
 
 Rates: foot forces, contacts and the period error every tick; joints, body state, commands and phases at
 ``joint_hz``; contact agreement at 50 Hz in POLICY; the 3D scene at ``scene_hz``.
