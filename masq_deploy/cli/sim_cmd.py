@@ -28,7 +28,7 @@ def _add(p: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="T:KIND[:ARGS][:DUR]",
-        help="schedule a fault, e.g. 3.0:push:0,60,0:0.2, 5:stop_state, 2:dead_motor:2 (repeatable)",
+        help="schedule a fault, e.g. 3.0:push:0,60,0:0.2, 5:stop_state, 2:dead_motor:2, 4:stall:0.03 (repeatable)",
     )
     p.add_argument("--noise", type=float, default=0.0, help="sensor noise std (see SimFaults)")
     p.add_argument("--drop-rate", type=float, default=0.0, help="fraction of LowState messages dropped")
@@ -110,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         server.run(args.duration)
     finally:
         server.close()
-    print("masq-deploy sim: stopped " + json.dumps(dict(sorted(server.stats.items()))), flush=True)
+    summary = {**dict(sorted(server.stats.items())), **server.timing_report()}
+    print("masq-deploy sim: stopped " + json.dumps(summary), flush=True)
     sys.stdout.flush()
     return 0

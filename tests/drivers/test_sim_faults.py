@@ -10,7 +10,7 @@ from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
 
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.go2.go2 import Go2Driver
-from masq_deploy.drivers.mujoco_sim.server import ScheduledFault
+from masq_deploy.drivers.mujoco_sim.server import ScheduledFault, stall_behind
 from masq_deploy.errors import ConfigError
 
 ROBOT = load_robot_config("go2")
@@ -89,3 +89,37 @@ def test_dead_motor_fault_stops_that_joint_responding() -> None:
     moved = q0 - q1
     assert moved[4] > 0.15, f"a live motor follows its target: moved {moved[4]:.3f} rad of 0.5"
     assert abs(moved[1]) < 0.05, f"the dead motor does not: moved {moved[1]:.3f} rad"
+
+
+@pytest.mark.slow
+def test_a_stall_of_the_fake_robot_is_measured_and_reported() -> None:
+    """A fake robot the host does not run is a robot gone silent to the controller: its own record says so."""
+    loopback_dds()
+    domain = free_domain()
+    with FakeRobotProcess(domain, duration=20, extra=["--no-sport-mode", "--fault", "1.0:stall:0.04"]) as robot:
+        with Go2Driver(ROBOT, interface="lo", domain=domain, release_sport_mode=False) as drv:
+            seen = _receive_for(drv, 2.5)
+        stats = robot.stop()
+    stamps = np.array([s for s, _ in seen])
+    gaps = np.diff(stamps)
+    i = int(np.argmax(gaps))
+    assert 0.035 < gaps[i] < 0.1, f"the driver saw a {gaps[i] * 1e3:.1f} ms gap"
+    assert stats["stalls_over_state_timeout"] == 1, stats
+    (t_stall, ms) = max(stats["stalls"], key=lambda s: s[1])
+    assert 38.0 < ms < 60.0, stats["stalls"]
+    assert stats["stall_max_ms"] == ms
+    # Both clocks are this host's monotonic clock: the stall begins where the driver's silence does.
+    assert abs(t_stall - stamps[i]) < 0.01, (t_stall, stamps[i])
+    assert "held up" in robot.stderr and "state watchdog" in robot.stderr
+
+
+def test_stall_behind_finds_only_a_stall_that_covers_the_watchdog_window() -> None:
+    summary = {"stalls": [[100.0, 8.0], [200.0, 30.0], [300.0, 6.0]]}
+    # Tripped 21 ms into the 30 ms stall: that stall covers the 20 ms window before the trip.
+    assert stall_behind(summary, 200.021, 0.020) == (200.0, 30.0)
+    # A trip long after any stall, or before one began, has another cause.
+    assert stall_behind(summary, 250.0, 0.020) is None
+    assert stall_behind(summary, 199.99, 0.020) is None
+    # A short stall that ended more than the watchdog's window before the trip explains nothing.
+    assert stall_behind(summary, 300.030, 0.020) is None
+    assert stall_behind({}, 1.0, 0.020) is None

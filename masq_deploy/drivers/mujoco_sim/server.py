@@ -33,6 +33,10 @@ log = logging.getLogger(__name__)
 
 NUM_JOINTS = 12
 MODE_FOC = 0x01
+#: A tick that starts this much after its deadline (s) is recorded as a stall of the fake robot.
+STALL_S = 0.005
+#: How many of the latest stalls are kept.
+STALLS_KEPT = 64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +51,8 @@ class ScheduledFault:
     - ``drop``: drop this fraction of LowStates (for ``duration`` s, or for good when 0).
     - ``latency``: add this many seconds of delay to every LowState.
     - ``noise``: sensor noise std (see SimFaults).
+    - ``stall``: the whole fake robot (physics and publishing) stops for ``duration`` s, then catches up: what
+      a host that does not run the process on time does to it.
     """
 
     t: float
@@ -54,7 +60,7 @@ class ScheduledFault:
     args: tuple[float, ...] = ()
     duration: float = 0.0
 
-    KINDS = {"stop_state": 0, "push": 3, "dead_motor": 1, "drop": 1, "latency": 1, "noise": 1}
+    KINDS = {"stop_state": 0, "push": 3, "dead_motor": 1, "drop": 1, "latency": 1, "noise": 1, "stall": 0}
 
     @classmethod
     def parse(cls, text: str) -> ScheduledFault:
@@ -147,6 +153,9 @@ class SimServer:
         self._q = np.zeros(NUM_JOINTS)
         self._zeros = np.zeros(NUM_JOINTS)
         self._on_step: list[Callable[[SimServer], None]] = []
+        #: The latest stalls, ``[monotonic start (s), length (s)]``; see :meth:`run`.
+        self.stalls: collections.deque[list[float]] = collections.deque(maxlen=STALLS_KEPT)
+        self.stall_max_s = 0.0
 
     # ---- DDS --------------------------------------------------------------------------------------
     def open(self) -> None:
@@ -230,6 +239,8 @@ class SimServer:
             self.sim.faults.latency_s = f.args[0]
         elif f.kind == "noise":
             self.sim.faults.sensor_noise_std = f.args[0]
+        elif f.kind == "stall":
+            time.sleep(f.duration)
 
     # ---- one tick ---------------------------------------------------------------------------------
     def _take_commands(self) -> None:
@@ -330,16 +341,35 @@ class SimServer:
         for fn in self._on_step:
             fn(self)
 
-    # ---- real-time loop ---------------------------------------------------------------------------
+    # ---- real-time loop ----------------------------------------------------------------------------
     def run(self, duration: float | None = None) -> None:
-        """Serve in real time until :meth:`stop` (or for ``duration`` s of wall time)."""
+        """Serve in real time until :meth:`stop` (or for ``duration`` s of wall time).
+
+        Each tick's start is checked against its deadline. A tick that starts more than ``STALL_S`` late is a
+        stall of the fake robot itself (the host did not run it: a busy or virtual machine), and it is kept in
+        :attr:`stalls`, because the controller sees it as a robot that went silent.
+        """
         period = self.period
         start = time.monotonic()
         k = 0
         late = 0
-        while not self._stop.is_set():
+        stalled = False
+        while True:
             now = time.monotonic()
-            if duration is not None and now - start >= duration:
+            lag = now - (start + k * period)
+            if lag > STALL_S:
+                # One stall, however many late ticks it takes to catch up; its length is the largest lag.
+                if not stalled:
+                    self.stalls.append([now - lag, lag])
+                    self.stats["stalls"] += 1
+                elif lag > self.stalls[-1][1]:
+                    self.stalls[-1][1] = lag
+                stalled = True
+            elif stalled:
+                self._end_stall()
+                stalled = False
+            # Checked after the stall bookkeeping, so a stall that ends in a stop request is still recorded.
+            if self._stop.is_set() or (duration is not None and now - start >= duration):
                 break
             self.step(now, k)
             k += 1
@@ -351,8 +381,30 @@ class SimServer:
                 # Far behind (a stall): skip ahead instead of bursting to catch up.
                 late += 1
                 start += -delay
+        if stalled:
+            self._end_stall()
         self.stats["ticks"] += k
         self.stats["resyncs"] += late
+
+    def _end_stall(self) -> None:
+        lag = self.stalls[-1][1]
+        self.stall_max_s = max(self.stall_max_s, lag)
+        if lag > self.robot.safety.state_timeout_s:
+            self.stats["stalls_over_state_timeout"] += 1
+            log.warning(
+                "the fake robot was held up %.1f ms (longer than the %.0f ms state watchdog): the host did not "
+                "run it on time",
+                lag * 1e3,
+                self.robot.safety.state_timeout_s * 1e3,
+            )
+
+    def timing_report(self) -> dict:
+        """The stall record, for the summary line: count, largest (ms) and the latest stalls as
+        ``[monotonic start (s), length (ms)]``."""
+        return {
+            "stall_max_ms": round(self.stall_max_s * 1e3, 2),
+            "stalls": [[round(t, 4), round(lag * 1e3, 2)] for t, lag in self.stalls],
+        }
 
     def stop(self) -> None:
         """Ask :meth:`run` to return (thread- and signal-safe)."""
@@ -380,3 +432,21 @@ class SimServer:
         self._servers = []
         self._dp = None
         self.sim.close()
+
+
+def stall_behind(summary: dict, t: float, state_timeout_s: float) -> tuple[float, float] | None:
+    """The fake robot's own stall that explains a state-watchdog trip at monotonic time ``t``, if there is one.
+
+    Args:
+        summary: The fake robot's summary (its "stopped" line): ``stalls`` as ``[start (s), length (ms)]``.
+        t: When the watchdog tripped (the loop's clock; the same host's monotonic clock).
+        state_timeout_s: The watchdog's limit (s).
+
+    Returns:
+        ``(start, length_ms)`` of a stall that began before ``t`` and was still going ``state_timeout_s``
+        before it (so no state could have been sent in the watchdog's window), or None.
+    """
+    for start, ms in reversed(summary.get("stalls", [])):
+        if start <= t and start + ms / 1e3 >= t - state_timeout_s:
+            return float(start), float(ms)
+    return None
