@@ -38,14 +38,17 @@ def _sim_processes(parent: int) -> list[int]:
     return pids
 
 
+#: What the dry run prints when the fake robot's own stall, not the run, tripped the state watchdog.
+HOST_STALL_NOTE = "note: the fake robot itself was held up"
+
+
 def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_policy_path: Path) -> None:
-    proc = subprocess.run(
-        _cli("dry-run", "--policy", str(example_policy_path), "--auto", "--duration", "8", "--runs", str(tmp_path)),
-        capture_output=True,
-        text=True,
-        timeout=90,
-        cwd=REPO,
-    )
+    args = _cli("dry-run", "--policy", str(example_policy_path), "--auto", "--duration", "8", "--runs", str(tmp_path))
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=90, cwd=REPO)
+    if proc.returncode == 1 and HOST_STALL_NOTE in proc.stderr:
+        # A shared or virtual host can hold the fake robot up past the 20 ms watchdog (see `masq-deploy check
+        # --latency`); the dry run says so, and that run tells nothing about the run path: run it once more.
+        proc = subprocess.run(args, capture_output=True, text=True, timeout=90, cwd=REPO)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     out = proc.stdout
     assert "timing summary:" in out and "period error" in out and "overruns" in out
@@ -58,6 +61,38 @@ def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_p
     ]
     assert kinds == ["PASSIVE -> STAND", "STAND -> POLICY", "POLICY -> SIT", "SIT -> PASSIVE"]
     assert json.loads((run_dir / "timing.json").read_text())["ticks"] > 4000
+
+
+def test_a_stalled_fake_robot_trips_the_watchdog_and_the_dry_run_names_the_cause(
+    tmp_path: Path, example_policy_path: Path
+) -> None:
+    # The fake robot freezes for 50 ms (physics and publishing) while walking, as a host that does not run it would.
+    proc = subprocess.run(
+        _cli(
+            "dry-run",
+            "--policy",
+            str(example_policy_path),
+            "--auto",
+            "--duration",
+            "10",
+            "--runs",
+            str(tmp_path),
+            "--no-record",
+            "--sim-arg=--fault=6:stall:0.05",
+        ),
+        capture_output=True,
+        text=True,
+        timeout=90,
+        cwd=REPO,
+    )
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "ended: damping: state_timeout" in proc.stdout
+    note = next(line for line in proc.stderr.splitlines() if line.startswith(HOST_STALL_NOTE))
+    held_ms = float(note.split("held up ", 1)[1].split(" ms", 1)[0])
+    assert 45.0 < held_ms < 70.0, note
+    assert "check --latency" in note
+    summary = json.loads(next(line for line in proc.stdout.splitlines() if "sim: stopped" in line).split("stopped ")[1])
+    assert summary["fault_stall"] == 1 and summary["stalls_over_state_timeout"] >= 1
 
 
 def test_ctrl_c_sits_then_exits_and_the_fake_robot_goes_with_it(tmp_path: Path, example_policy_path: Path) -> None:

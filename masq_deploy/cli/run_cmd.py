@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import logging
 import os
 import random
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from masq_deploy.cli import command
 from masq_deploy.cli.remote_cmd import add_robot_link_arguments, robot_link_from_args
@@ -80,7 +83,7 @@ def _add_dry(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _session(args: argparse.Namespace, *, interface: str | None, domain: int | None, truth: bool = False) -> int:
+def _session(args: argparse.Namespace, *, interface: str | None, domain: int | None, truth: bool = False) -> Any:
     from masq_deploy.runtime.session import RunOptions, run_session
     from masq_deploy.telemetry.rerun_sink import GroundTruth, rerun_sink_factory
 
@@ -119,13 +122,13 @@ def _session(args: argparse.Namespace, *, interface: str | None, domain: int | N
     print(f"ended: {result.reason} (mode {result.final_mode})")
     if link is not None:
         print(f"zenoh link: {link.stats()}")
-    return result.exit_code
+    return result
 
 
 @command("run", help="run a policy on the robot over DDS", add_arguments=_add_run)
 def run(args: argparse.Namespace) -> int:
     """The robot."""
-    return _session(args, interface=args.iface, domain=args.domain)
+    return _session(args, interface=args.iface, domain=args.domain).exit_code
 
 
 @command(
@@ -150,27 +153,60 @@ def dry_run(args: argparse.Namespace) -> int:
         str(os.getpid()),
         *args.sim_arg,
     ]
+    # The fake robot's log goes to a file, not a pipe that nobody reads while the run lasts (a full pipe would
+    # block it).
+    err_file = tempfile.TemporaryFile(mode="w+")
     sim = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+        cmd, stdout=subprocess.PIPE, stderr=err_file, text=True, start_new_session=True
     )  # the sim gets no Ctrl-C of its own: we stop it ourselves
+    result = None
     try:
         line = sim.stdout.readline().strip()
         if "ready" not in line:
             sim.wait(timeout=10)
-            err = sim.stderr.read().strip().splitlines()
+            err_file.seek(0)
+            err = err_file.read().strip().splitlines()
             raise DriverError(f"the fake robot did not start: {err[-1] if err else line or 'no output'}")
         print(line, flush=True)
-        return _session(args, interface=args.iface, domain=domain, truth=True)
+        result = _session(args, interface=args.iface, domain=domain, truth=True)
+        return result.exit_code
     finally:
         if sim.poll() is None:
             sim.terminate()
         try:
-            out, err = sim.communicate(timeout=10)
+            out, _ = sim.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             sim.kill()
-            out, err = sim.communicate()
+            out, _ = sim.communicate()
+        err_file.seek(0)
+        err = err_file.read()
+        err_file.close()
+        summary = {}
         for text in out.splitlines():
             if text.startswith("masq-deploy sim: stopped"):
                 print(text)
+                with contextlib.suppress(ValueError):
+                    summary = json.loads(text.split("stopped ", 1)[1])
         if sim.returncode not in (0, -15) and err.strip():
             print(f"fake robot: {err.strip().splitlines()[-1]}", file=sys.stderr)
+        if result is not None:
+            _explain(args, result, summary)
+
+
+def _explain(args: argparse.Namespace, result: Any, summary: dict) -> None:
+    """Say so when the fake robot itself, not the run, caused a state-watchdog trip."""
+    from masq_deploy.config import load_robot_config
+    from masq_deploy.drivers.mujoco_sim.server import stall_behind
+
+    fault = result.fault
+    if fault is None or fault.kind != "state_timeout":
+        return
+    limit = load_robot_config(args.robot).safety.state_timeout_s
+    stall = stall_behind(summary, fault.t, limit)
+    if stall is None:
+        return
+    print(
+        f"note: the fake robot itself was held up {stall[1]:.1f} ms when the watchdog tripped: this host did not run "
+        "it on time (a busy or virtual machine), so it went silent. `masq-deploy check --latency` measures the host",
+        file=sys.stderr,
+    )

@@ -66,6 +66,8 @@ class RunResult:
     timing: dict
     counts: dict
     final_mode: str
+    #: The event that latched DAMPING (its time on the loop's clock, kind and reason), or None.
+    fault: Any = None
 
 
 def load_policy(path: Path | None) -> Any:
@@ -148,6 +150,7 @@ def run_session(
     decoder = ActionDecoder(policy.contract, robot)
     sup = Supervisor(robot, policy_kp=decoder.kp, policy_kd=decoder.kd, on_event=on_event)
     reason, code = "finished", 0
+    fault = None
     loop: ControlLoop | None = None
     keyboard = None
     stop_requests = {"n": 0}
@@ -238,8 +241,8 @@ def run_session(
         if stop_requests["n"]:
             reason, code = "interrupted", 130
         if sup.mode is Mode.DAMPING:
-            last = next((e for e in reversed(sup.events) if e.kind not in ("transition",)), None)
-            reason, code = f"damping: {last.kind}: {last.reason}" if last else "damping", 1
+            fault = sup.latched
+            reason, code = f"damping: {fault.kind}: {fault.reason}" if fault else "damping", 1
     except BaseException as exc:
         reason, code = f"error: {exc.__class__.__name__}: {exc}", 1
         raise
@@ -271,5 +274,11 @@ def run_session(
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
     log.info("run %s: %s", rundir.path, json.dumps(counts))
     return RunResult(
-        exit_code=code, reason=reason, run_dir=rundir.path, timing=timing, counts=counts, final_mode=sup.mode.value
+        exit_code=code,
+        reason=reason,
+        run_dir=rundir.path,
+        timing=timing,
+        counts=counts,
+        final_mode=sup.mode.value,
+        fault=fault,
     )

@@ -118,6 +118,8 @@ class Supervisor:
         self.events: collections.deque[SafetyEvent] = collections.deque(maxlen=1000)
         #: Incremented on every entry into POLICY: the loop resets the policy's hidden state when it changes.
         self.policy_epoch = 0
+        #: The fault that latched DAMPING most recently, or None.
+        self.latched: SafetyEvent | None = None
         self._requests: collections.deque[tuple[str, str]] = collections.deque()
         self._last_logged: dict[str, float] = {}
         self._cmd = JointCommand()
@@ -175,6 +177,7 @@ class Supervisor:
         """Latch DAMPING because of a fault (also callable by the loop, e.g. for a failed policy step)."""
         if self.mode is not Mode.DAMPING:
             self._enter(Mode.DAMPING, f"{kind}: {reason}", q)
+            self.latched = SafetyEvent(self._now, kind, reason, Mode.DAMPING)
         self._event(kind, reason)
 
     def _start_interp(self, q_from: np.ndarray, q_to: np.ndarray, duration: float) -> None:
@@ -205,6 +208,8 @@ class Supervisor:
                     self._event("refused", f"policy requested before STAND reached the default pose ({reason})")
                 else:
                     self._enter(_TARGET[action], reason, q)
+                    if action == "damping":
+                        self.latched = SafetyEvent(now, "damping_request", reason, Mode.DAMPING)
             elif self.mode is not _TARGET[action]:
                 self._event("refused", f"{action} is not allowed from {self.mode.value} ({reason})")
 

@@ -126,6 +126,25 @@ def test_stale_state_latches_damping() -> None:
     assert "21.0 ms" in rig.sup.events[-1].reason
 
 
+def test_the_fault_that_latched_damping_is_kept_not_the_ones_after_it() -> None:
+    rig = Rig()
+    rig.stand()
+    assert rig.sup.latched is None
+    rig.tick(state_age=0.025)
+    t_trip = rig.t
+    rig.tick(5, state_age=0.030)  # still stale, and e-stopped on top
+    rig.sup.estop("remote e-stop")
+    rig.tick()
+    assert rig.sup.counts["state_timeout"] == 1 and rig.sup.counts["estop"] == 1
+    assert (rig.sup.latched.kind, rig.sup.latched.t) == ("state_timeout", t_trip)
+    assert "25.0 ms" in rig.sup.latched.reason
+    rig.sup.request("reset")
+    rig.tick()
+    rig.sup.request("damping", "operator pressed damping")
+    rig.tick()
+    assert (rig.sup.latched.kind, rig.sup.latched.reason) == ("damping_request", "operator pressed damping")
+
+
 def test_estop_from_another_thread_acts_on_next_tick() -> None:
     rig = Rig()
     rig.stand()
