@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from masq_deploy.cli import main
 from masq_deploy.cli.check_cmd import SOURCES
 from masq_deploy.contract import OBS_TERMS
+from masq_deploy.runtime import latency
 
 
 def test_every_observation_term_has_a_source_on_the_robot() -> None:
@@ -24,3 +27,50 @@ def test_check_refuses_a_file_that_is_not_a_policy(tmp_path, capsys: pytest.Capt
     bad.write_text("not a model")
     assert main(["check", "--policy", str(bad)]) == 1
     assert "not an ONNX model" in capsys.readouterr().err
+
+
+def test_check_latency_measures_every_cpu_and_gives_a_verdict(
+    example_policy_path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["check", "--policy", str(example_policy_path), "--latency", "0.5"])
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    i = next(n for n, line in enumerate(lines) if line.strip().startswith("cpu  samples"))
+    rows = [line.split() for line in lines[i + 1 : i + 1 + len(os.sched_getaffinity(0))]]
+    assert sorted(int(r[0]) for r in rows) == sorted(os.sched_getaffinity(0))
+    for r in rows:
+        samples, p50, p99, p999, max_ms = int(r[1]), float(r[2]), float(r[3]), float(r[4]), float(r[5])
+        assert 300 <= samples <= 500, r  # 0.5 s of 1 ms sleeps
+        assert 0 <= p50 <= p99 <= p999 <= max_ms * 1e3 + 1, r
+    verdict = lines[-1]
+    assert verdict.startswith("ok: " if code == 0 else "FAIL: "), verdict
+    assert code in (0, 1)
+
+
+def test_check_latency_refuses_a_non_positive_length(example_policy_path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["check", "--policy", str(example_policy_path), "--latency", "0"]) == 1
+    assert "--latency 0: expected a number of seconds > 0" in capsys.readouterr().err
+
+
+def _cpu(cpu: int, max_ms: float, over1: int = 0, steal: float | None = None) -> latency.CpuLatency:
+    return latency.CpuLatency(
+        cpu=cpu,
+        samples=1000,
+        p50_us=50.0,
+        p99_us=250.0,
+        p999_us=500.0,
+        max_us=max_ms * 1e3,
+        over={"1": over1, "5": 0, "20": 0},
+        worst=[],
+        steal_ms=steal,
+        realtime=True,
+    )
+
+
+def test_latency_verdict_compares_the_worst_wakeup_with_the_period_and_the_watchdog() -> None:
+    ok, why = latency.verdict([_cpu(0, 0.4), _cpu(1, 0.6)], period_s=0.002, state_timeout_s=0.02)
+    assert ok and "600 us late" in why
+    ok, why = latency.verdict([_cpu(0, 3.0, over1=4), _cpu(1, 0.6, over1=1)], period_s=0.002, state_timeout_s=0.02)
+    assert ok and "3.0 ms late on cpu0" in why and "5 wake-ups over 1 ms" in why
+    ok, why = latency.verdict([_cpu(0, 0.6), _cpu(1, 23.0, steal=30.0)], period_s=0.002, state_timeout_s=0.02)
+    assert not ok and "23.0 ms late on cpu1, beyond the 20 ms state watchdog" in why and "30 ms" in why

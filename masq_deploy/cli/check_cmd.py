@@ -25,6 +25,16 @@ SOURCES = {
 def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", type=Path, default=None, help="exported policy (.onnx); default: the bundled one")
     p.add_argument("--robot", default="go2", help="robot config name or .toml path")
+    p.add_argument(
+        "--latency",
+        type=float,
+        nargs="?",
+        const=10.0,
+        default=None,
+        metavar="SECONDS",
+        help="also measure how late this host wakes a real-time process, on every CPU (default 10 s); "
+        "exit 1 when a wake-up is later than the state watchdog",
+    )
 
 
 @command("check", help="check that a policy fits a robot, and where each observation comes from", add_arguments=_add)
@@ -55,4 +65,29 @@ def run(args: argparse.Namespace) -> int:
     print("  observation sources:")
     for term, sl in zip(c.observation, c.term_slices().values(), strict=True):
         print(f"    [{sl.start:2d}:{sl.stop:2d}] {term.term:18s} {SOURCES[term.term]}")
-    return 0
+    if args.latency is None:
+        return 0
+    return _latency(args.latency, robot)
+
+
+def _latency(seconds: float, robot: object) -> int:
+    from masq_deploy.errors import ConfigError
+    from masq_deploy.runtime import latency
+
+    if seconds <= 0:
+        raise ConfigError(f"--latency {seconds:g}: expected a number of seconds > 0")
+    period = 1.0 / robot.rates.command_hz
+    print(f"host wake-up latency: a SCHED_FIFO process per CPU sleeping 1 ms, {seconds:g} s")
+    results = latency.measure(seconds)
+    print("  cpu  samples   p50 us   p99 us  p99.9 us    max ms  >1ms  >5ms >20ms  steal ms  worst (s, ms)")
+    for r in results:
+        steal = "-" if r.steal_ms is None else f"{r.steal_ms:.0f}"
+        worst = ", ".join(f"{t:.1f}:{ms:.1f}" for t, ms in r.worst[:3])
+        rt = "" if r.realtime else "  (no SCHED_FIFO: ordinary scheduling)"
+        print(
+            f"  {r.cpu:3d} {r.samples:8d} {r.p50_us:8.0f} {r.p99_us:8.0f} {r.p999_us:9.0f} {r.max_us / 1e3:9.2f} "
+            f"{r.over['1']:5d} {r.over['5']:5d} {r.over['20']:5d} {steal:>9s}  {worst}{rt}"
+        )
+    ok, why = latency.verdict(results, period_s=period, state_timeout_s=robot.safety.state_timeout_s)
+    print(("ok: " if ok else "FAIL: ") + why)
+    return 0 if ok else 1
