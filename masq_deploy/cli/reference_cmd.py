@@ -57,8 +57,9 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
 def evaluate(args: argparse.Namespace) -> int:
     """Run the table, print it; exit 1 if any row fails."""
     from masq_deploy.errors import ConfigError
-    from masq_deploy.reference.dagger import evaluate_hil, evaluate_lockstep
     from masq_deploy.reference.evaluate import SCENARIOS
+    from masq_deploy.reference.hil import evaluate_hil
+    from masq_deploy.reference.scoring import evaluate_lockstep
     from masq_deploy.runtime.session import DEFAULT_POLICY
 
     table = {sc.name: sc for sc in SCENARIOS}

@@ -1,4 +1,4 @@
-"""DAgger data collection and student evaluation on the deployed control loop.
+"""DAgger data collection on the deployed control loop.
 
 Everything here runs the loop a robot runs: :class:`~masq_deploy.runtime.loop.ControlLoop` with its
 :class:`~masq_deploy.safety.supervisor.Supervisor` (joint clamps, the per-tick rate limit, the torque clamp),
@@ -12,9 +12,8 @@ comes from the estimator.
   (:class:`~masq_deploy.reference.gait_controller.GaitController`, on the same inputs the observation was built
   from) and the student, labels the step with the expert's normalized action, and hands the loop one of the two
   actions: the expert's with probability ``beta`` per control segment, the student's otherwise.
-- Evaluation: the scenarios and metrics of :mod:`masq_deploy.reference.evaluate`, scored on a trace recorded
-  while the exported policy runs, either in lockstep here or in real time over DDS against ``masq-deploy sim``
-  (:func:`evaluate_hil`, ground truth from rt/sportmodestate, contacts from the LowState foot forces).
+- Evaluation (:mod:`masq_deploy.reference.scoring`, :mod:`masq_deploy.reference.hil`) runs the same loop and
+  rig with the exported policy in the slot.
 """
 
 from __future__ import annotations
@@ -23,37 +22,23 @@ import contextlib
 import dataclasses
 import logging
 import math
-import os
-import random
-import subprocess
-import sys
-import tempfile
 import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
-from pathlib import Path
 from typing import Any
 
 import mujoco
 import numpy as np
 
-from masq_deploy.config import RobotConfig, load_robot_config
+from masq_deploy.config import RobotConfig
 from masq_deploy.contract import PolicyContract
 from masq_deploy.drivers.base import JointCommand
 from masq_deploy.drivers.mujoco_sim.driver import SimDriver
-from masq_deploy.drivers.mujoco_sim.physics import CONTACT_FORCE_N, Go2Sim, SimFaults, quat_to_rpy
-from masq_deploy.joints import JointMap
+from masq_deploy.drivers.mujoco_sim.physics import Go2Sim, SimFaults, quat_to_rpy
 from masq_deploy.reference.evaluate import (
     FALL_HEIGHT_M,
     FALL_TILT_RAD,
-    SCENARIOS,
-    SCHEDULE_WARMUP_S,
-    LockstepEvaluator,
     Push,
-    Row,
-    Scenario,
-    Trace,
-    format_table,
 )
 from masq_deploy.runtime.clock import FakeClock
 from masq_deploy.runtime.estimator import StateEstimator
@@ -64,9 +49,6 @@ from masq_deploy.safety.supervisor import Mode, Supervisor
 
 #: Gaits of the contract's table and how often an episode walks each. Trot carries most of the evaluation.
 GAIT_WEIGHTS = {"trot": 0.4, "pace": 0.2, "bound": 0.2, "pronk": 0.2}
-
-#: Seconds after a push's start over which the estimator's error counts as "while pushed".
-PUSH_WINDOW_S = 1.0
 
 #: Seconds of an episode dropped before a fall: the expert's labels there come from states it cannot recover.
 FALL_TRIM_S = 0.5
@@ -482,350 +464,3 @@ def run_episode(spec: EpisodeSpec, robot: RobotConfig, contract: PolicyContract,
     return EpisodeData(spec=spec, obs=obs, labels=np.stack(agent.labels)[:keep],
                        expert_acted=np.array(agent.expert_acted[:keep], dtype=bool), fell=fell, steps=n,
                        tracking_err=err_sum / max(1, n - 1), wall_s=time.perf_counter() - wall0)
-
-
-# ---- evaluation ---------------------------------------------------------------------------------------------------
-
-def body_velocity(quat: np.ndarray, v_world: np.ndarray) -> np.ndarray:
-    """World-frame vectors in the body frame: ``R(q)^T v`` row by row.
-
-    Args:
-        quat: (N, 4) orientations (w, x, y, z).
-        v_world: (N, 3) vectors in the world frame.
-
-    Returns:
-        (N, 3) the vectors in the body frame.
-    """
-    q = np.asarray(quat, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    w, u = q[:, :1], -q[:, 1:]
-    v = np.asarray(v_world, dtype=np.float64)
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
-class TraceRecorder:
-    """Records one scenario's POLICY phase: what the robot side measured each tick, and the ground truth.
-
-    The robot side comes from the loop (``on_tick``): the estimator's velocity, the LowState foot forces (contact
-    above :data:`~masq_deploy.drivers.mujoco_sim.physics.CONTACT_FORCE_N`, as the simulator's own contact test)
-    and the stance the gait clock asked for at the policy step that set the current targets. Ground truth
-    arrives separately (:meth:`truth`), timed on the simulator's clock, as LowState ticks are.
-
-    Args:
-        robot: Robot config (leg order of the foot forces).
-        contract: The policy's contract (leg order, gait table, policy dt).
-    """
-
-    def __init__(self, robot: RobotConfig, contract: PolicyContract) -> None:
-        self.contract = contract
-        self.leg_sdk = JointMap.build(robot, contract).leg_policy_to_sdk
-        #: Simulator time (s) of the state the first policy step used; None until POLICY.
-        self.t_start: float | None = None
-        self._ticks: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
-        self._truth: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
-        self.modes: list[str] = []
-
-    def on_tick(self, loop: ControlLoop) -> None:
-        """Call after every loop tick."""
-        if loop.sup.mode is not Mode.POLICY or loop.state is None:
-            return
-        st = loop.state
-        t = st.tick / 1000.0
-        if self.t_start is None:
-            self.t_start = t
-        g = loop.gait
-        # The clock advanced after the step that set the current targets: step back to its phases.
-        clock = (g.clock - self.contract.policy.dt * g.frequency) % 1.0
-        phases = (clock + np.asarray(self.contract.leg_phase_offsets(g.gait))) % 1.0
-        contact = np.asarray(st.foot_force, dtype=np.float64)[self.leg_sdk] > CONTACT_FORCE_N
-        self._ticks.append((t, loop.estimate.base_lin_vel.copy(), contact, phases < g.duration))
-
-    def truth(self, t: float, pos: np.ndarray, quat: np.ndarray, vel_world: np.ndarray) -> None:
-        """One ground-truth sample at simulator time ``t`` (s): trunk position, orientation, world velocity."""
-        self._truth.append((t, np.array(pos, dtype=np.float64), np.array(quat, dtype=np.float64),
-                            np.array(vel_world, dtype=np.float64)))
-
-    def trace(self, duration_s: float, wall_s: float) -> Trace | None:
-        """The evaluator's :class:`Trace` over ``duration_s`` of POLICY, at the ground truth's samples.
-
-        Returns:
-            None when POLICY never started or no ground truth arrived during it.
-        """
-        if self.t_start is None or not self._ticks:
-            return None
-        t0 = self.t_start
-        truth = [s for s in self._truth if t0 <= s[0] <= t0 + duration_s + 1e-9]
-        if not truth:
-            return None
-        tick_t = np.array([s[0] for s in self._ticks])
-        gt_t = np.array([s[0] for s in truth])
-        # Each ground-truth sample takes the newest tick at or before it.
-        idx = np.clip(np.searchsorted(tick_t, gt_t + 1e-6, side="right") - 1, 0, len(tick_t) - 1)
-        quat = np.stack([s[2] for s in truth])
-        rpy = np.stack([quat_to_rpy(q) for q in quat])
-        rpy[:, 2] = np.unwrap(rpy[:, 2])
-        return Trace(time=gt_t - t0, base_pos=np.stack([s[1] for s in truth]), rpy=rpy,
-                     est_lin_vel=np.stack([self._ticks[i][1] for i in idx]),
-                     true_lin_vel=body_velocity(quat, np.stack([s[3] for s in truth])),
-                     contact=np.stack([self._ticks[i][2] for i in idx]),
-                     expected_stance=np.stack([self._ticks[i][3] for i in idx]),
-                     foot_pos=np.full((len(truth), 4, 3), np.nan), wall_s=wall_s)
-
-
-def velocity_rms(trace: Trace, t_from: float, t_to: float) -> float:
-    """RMS of the estimator's planar velocity error against the ground truth over a time window (m/s)."""
-    keep = (trace.time >= t_from) & (trace.time <= t_to)
-    if not keep.any():
-        return float("nan")
-    err = trace.est_lin_vel[keep, :2] - trace.true_lin_vel[keep, :2]
-    return float(np.sqrt((err ** 2).sum(axis=1).mean()))
-
-
-def _info(scenario: str, metric: str, value: float, what: str) -> Row:
-    return Row(scenario=scenario, metric=metric, value=value, target=f"(info) {what}", passed=True)
-
-
-@dataclasses.dataclass(kw_only=True)
-class EvalReport:
-    """An evaluation of a policy over the scenario table."""
-
-    #: "lockstep" or "hil".
-    mode: str
-    rows: list[Row]
-    #: Scenario -> wall-clock seconds.
-    walls: dict[str, float]
-    #: The policy file evaluated.
-    policy: str
-    #: Scenario -> its recorded trace (absent when POLICY never started).
-    traces: dict[str, Trace] = dataclasses.field(default_factory=dict)
-
-    @property
-    def passed(self) -> bool:
-        """Every row passed."""
-        return all(r.passed for r in self.rows)
-
-    def table(self) -> str:
-        """The table, then a one-line summary."""
-        failed = sum(not r.passed for r in self.rows)
-        head = f"{self.mode} evaluation of {self.policy}"
-        return (f"{head}\n{format_table(self.rows, self.walls)}\n\n{len(self.rows) - failed}/{len(self.rows)} rows "
-                f"pass; {sum(self.walls.values()):.1f} s wall in all")
-
-
-def _score(robot: RobotConfig, contract: PolicyContract, sc: Scenario, trace: Trace | None,
-           extra: dict[str, float]) -> list[Row]:
-    """The scenario's metric rows (failed rows when there is no trace), then the estimator and push rows."""
-    if trace is None:
-        return [Row(scenario=sc.name, metric=m, value=float("nan"), target="no POLICY phase recorded", passed=False)
-                for m in sc.metrics]
-    rows = LockstepEvaluator(robot, contract).score(trace, sc)
-    if sc.pushes:
-        at = extra.get("push_at_s", sc.pushes[0].at_s)
-        if "push_at_s" in extra:
-            rows.append(_info(sc.name, "push_at_s", at, "push start after POLICY entry (s)"))
-        rows.append(_info(sc.name, "vel_rms_push", velocity_rms(trace, at, at + PUSH_WINDOW_S),
-                          f"estimator RMS planar velocity error, {PUSH_WINDOW_S:g} s from the push (m/s)"))
-    elif any(sc.command):
-        rows.append(_info(sc.name, "vel_rms_walk", velocity_rms(trace, SCHEDULE_WARMUP_S, sc.duration_s),
-                          "estimator RMS planar velocity error while walking (m/s)"))
-    return rows
-
-
-def evaluate_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENARIOS, *,
-                      robot: RobotConfig | None = None, progress: Callable[[str], None] | None = None) -> EvalReport:
-    """The scenario table with an exported policy on the deployed loop, in lockstep.
-
-    Args:
-        policy_path: The ``.onnx`` file, loaded through :class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy`.
-        scenarios: Which scenarios; the evaluator's table by default.
-        robot: Robot config; "go2" when None.
-        progress: Called with each finished scenario's name.
-
-    Returns:
-        The report.
-    """
-    from masq_deploy.runtime.onnx_policy import OnnxPolicy
-
-    robot = robot if robot is not None else load_robot_config("go2")
-    policy = OnnxPolicy.load(policy_path)
-    rows: list[Row] = []
-    walls: dict[str, float] = {}
-    traces: dict[str, Trace] = {}
-    for sc in scenarios:
-        wall0 = time.perf_counter()
-        rig = LockstepRig(robot, policy)
-        rec = TraceRecorder(robot, policy.contract)
-        pushes = deque(sorted(sc.pushes, key=lambda p: p.at_s))
-        with quiet_supervisor():
-            rig.start_policy(sc.gait, sc.command)
-            t0 = rig.sim.time
-            n_ticks = round(sc.duration_s / rig.period)
-            for k in range(n_ticks):
-                if k:
-                    rig.tick()
-                while pushes and pushes[0].at_s <= rig.sim.time - t0 + 1e-9:
-                    p = pushes.popleft()
-                    rig.sim.push(p.force, p.duration_s)
-                rec.on_tick(rig.loop)
-                gt = rig.sim.ground_truth()
-                rec.truth(gt.time_s, gt.base_pos, gt.base_quat, gt.lin_vel_world)
-            rig.close()
-        walls[sc.name] = time.perf_counter() - wall0
-        trace = rec.trace(sc.duration_s, walls[sc.name])
-        if trace is not None:
-            traces[sc.name] = trace
-        rows.extend(_score(robot, policy.contract, sc, trace, {}))
-        if progress is not None:
-            progress(sc.name)
-    return EvalReport(mode="lockstep", rows=rows, walls=walls, policy=str(policy_path), traces=traces)
-
-
-# ---- hardware in the loop ------------------------------------------------------------------------------------------
-
-def _profile_toml(sc: Scenario) -> str:
-    vx, vy, wz = (float(v) for v in sc.command)
-    return f'[[segment]]\nduration = {float(sc.duration_s)}\ngait = "{sc.gait}"\nvelocity = [{vx}, {vy}, {wz}]\n'
-
-
-class _SportStateReader:
-    """rt/sportmodestate on one DDS domain, decoded without the generic deserializer into a recorder."""
-
-    def __init__(self, robot: RobotConfig, domain: int, rec: TraceRecorder) -> None:
-        from cyclonedds.domain import DomainParticipant
-        from cyclonedds.sub import DataReader
-        from cyclonedds.topic import Topic
-
-        from masq_deploy.drivers.go2.codec import SportModeStateBuffer
-        from masq_deploy.drivers.go2.msgs import SportModeState_
-        from masq_deploy.drivers.go2.rpc import READER_QOS
-
-        self._dp = DomainParticipant(domain)
-        self._reader = DataReader(self._dp, Topic(self._dp, robot.dds.sportstate_topic, SportModeState_),
-                                  qos=READER_QOS)
-        self._buf = SportModeStateBuffer()
-        self._rec = rec
-
-    def poll(self) -> None:
-        """Take what arrived (never blocks)."""
-        from masq_deploy.drivers.go2.codec import FrameError, take_raw
-
-        for frame in take_raw(self._reader, 32):
-            try:
-                sp = self._buf.update(frame)
-            except FrameError:
-                continue
-            self._rec.truth(sp.stamp_sec + sp.stamp_nanosec * 1e-9, sp.position, sp.quaternion, sp.velocity)
-
-    def close(self) -> None:
-        self._reader = None
-        self._dp = None
-
-
-def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENARIOS, *, robot_name: str = "go2",
-                 realtime: bool = True, run_root: Path | None = None,
-                 progress: Callable[[str], None] | None = None) -> EvalReport:
-    """The scenario table in real time over DDS: ``masq-deploy sim`` in its own process, the run path here.
-
-    Per scenario: start the fake robot on a fresh loopback domain (a push scenario schedules its push there, at
-    the simulator time POLICY is expected to start plus the push's ``at_s``), run :func:`run_session` with the
-    autopilot and a one-segment command profile (stand, walk ``duration_s``, sit), and record the ground truth
-    the fake robot publishes on rt/sportmodestate beside what the loop measured.
-
-    Args:
-        policy_path: The ``.onnx`` file.
-        scenarios: Which scenarios; the evaluator's table by default.
-        robot_name: Robot config of both sides.
-        realtime: Ask for real-time priority for the control loop, as ``masq-deploy dry-run`` does.
-        run_root: Where the run directories go; a temporary directory when None.
-        progress: Called with each finished scenario's name.
-
-    Returns:
-        The report. A push scenario adds the push's measured start after POLICY entry (``push_at_s``).
-    """
-    from masq_deploy.drivers.go2.transport import configure_cyclonedds
-    from masq_deploy.errors import DriverError, MasqDeployError
-    from masq_deploy.runtime.clock import realtime as realtime_priority
-    from masq_deploy.runtime.onnx_policy import OnnxPolicy
-    from masq_deploy.runtime.session import RunOptions, run_session
-
-    configure_cyclonedds("lo")
-    robot = load_robot_config(robot_name)
-    policy_path = Path(policy_path)
-    contract = OnnxPolicy.load(policy_path).contract
-    rows: list[Row] = []
-    walls: dict[str, float] = {}
-    traces: dict[str, Trace] = {}
-    entries: list[float] = []
-    with tempfile.TemporaryDirectory(prefix="masq-hil-") as tmp:
-        root = run_root if run_root is not None else Path(tmp)
-        for sc in scenarios:
-            wall0 = time.perf_counter()
-            domain = random.Random(os.getpid() ^ time.time_ns()).randrange(100, 230)
-            profile = Path(tmp) / f"{sc.name}.toml"
-            profile.write_text(_profile_toml(sc))
-            # The fake robot's clock starts with its process; POLICY starts after discovery, sport-mode release
-            # and STAND, so a push is timed from the entries seen so far.
-            entry = float(np.median(entries)) if entries else 3.0
-            faults = [f"--fault={entry + p.at_s:.3f}:push:{p.force[0]},{p.force[1]},{p.force[2]}:{p.duration_s}"
-                      for p in sc.pushes]
-            cmd = [sys.executable, "-m", "masq_deploy.cli", "sim", "--robot", robot_name, "--iface", "lo", "--domain",
-                   str(domain), "--quiet", "--duration", str(sc.duration_s + 30.0), "--parent-pid", str(os.getpid()),
-                   *faults]
-            sim = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            rec = TraceRecorder(robot, contract)
-            reader = None
-            session = (1, "not started")
-            stack = contextlib.ExitStack()
-            try:
-                line = sim.stdout.readline()
-                if "ready" not in line:
-                    raise DriverError(f"the fake robot did not start: {line.strip() or 'no output'}")
-                # Real-time priority from before the first participant on this domain: CycloneDDS's receive
-                # threads start with it and inherit it, so the states reach the loop on time.
-                if realtime:
-                    stack.enter_context(realtime_priority())
-                reader = _SportStateReader(robot, domain, rec)
-
-                def on_tick(loop: ControlLoop, rd: _SportStateReader = reader, r: TraceRecorder = rec) -> None:
-                    rd.poll()
-                    r.on_tick(loop)
-
-                opts = RunOptions(robot=robot_name, policy=policy_path, interface="lo", domain=domain, auto=True,
-                                  profile=profile, run_root=root, realtime=realtime, keyboard=False,
-                                  use_remote=False)
-                with quiet_supervisor():
-                    result = run_session(opts, install_signals=False, on_tick=on_tick)
-                session = (result.exit_code, result.reason)
-            except MasqDeployError as exc:
-                # One scenario that cannot run (no fake robot, a refused start) fails its rows; the rest still run.
-                session = (1, f"{type(exc).__name__}: {exc}")
-            finally:
-                if reader is not None:
-                    reader.close()
-                stack.close()
-                if sim.poll() is None:
-                    sim.terminate()
-                try:
-                    sim.communicate(timeout=10)
-                except subprocess.TimeoutExpired:
-                    sim.kill()
-                    sim.communicate()
-            walls[sc.name] = time.perf_counter() - wall0
-            extra = {}
-            if rec.t_start is not None:
-                entries.append(rec.t_start)
-                if sc.pushes:
-                    extra["push_at_s"] = entry + sc.pushes[0].at_s - rec.t_start
-            trace = rec.trace(sc.duration_s, walls[sc.name])
-            if trace is not None:
-                traces[sc.name] = trace
-            rows.extend(_score(robot, contract, sc, trace, extra))
-            if session[0] != 0:
-                # A run that ended otherwise than by its profile (a fault, a lost link) is a failure of its own, and
-                # its reason belongs in the table.
-                rows.append(Row(scenario=sc.name, metric="session", value=float(session[0]),
-                                target=f"exit 0 ({session[1][:80]})", passed=False))
-            if progress is not None:
-                progress(sc.name)
-    return EvalReport(mode="hil", rows=rows, walls=walls, policy=str(policy_path), traces=traces)

@@ -37,13 +37,12 @@ from masq_deploy.errors import ExportError
 from masq_deploy.reference.dagger import (
     CommandRanges,
     EpisodeData,
-    EvalReport,
     Randomization,
-    evaluate_lockstep,
     run_episode,
     sample_episode,
 )
 from masq_deploy.reference.gait_controller import GaitController, GaitControllerConfig
+from masq_deploy.reference.scoring import EvalReport, evaluate_lockstep
 
 #: Episode walking time per wall-clock second of one collection worker on this machine (2 shared cores), with
 #: the student in the loop; :meth:`TrainConfig.for_budget` plans with it.

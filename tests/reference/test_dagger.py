@@ -16,12 +16,12 @@ from masq_deploy.reference.dagger import (  # noqa: E402
     CommandRanges,
     EpisodeSpec,
     Randomization,
-    evaluate_lockstep,
     run_episode,
     sample_episode,
 )
 from masq_deploy.reference.evaluate import Scenario, fell  # noqa: E402
 from masq_deploy.reference.gait_controller import GaitController, GaitControllerConfig  # noqa: E402
+from masq_deploy.reference.scoring import evaluate_lockstep  # noqa: E402
 from masq_deploy.reference.train import TrainConfig, build_student, reference_contract, train_reference  # noqa: E402
 from masq_deploy.runtime.onnx_policy import OnnxPolicy  # noqa: E402
 from masq_deploy.runtime.session import DEFAULT_POLICY  # noqa: E402
@@ -141,7 +141,7 @@ def test_shipped_default_policy_walks_forward_in_lockstep() -> None:
 
 @pytest.mark.slow
 def test_shipped_default_policy_walks_over_dds_measured_from_the_fake_robots_ground_truth() -> None:
-    from masq_deploy.reference.dagger import evaluate_hil
+    from masq_deploy.reference.hil import evaluate_hil
 
     walk = Scenario(name="trot_4s", gait="trot", command=(0.5, 0.0, 0.0), duration_s=4.0,
                     metrics=("forward_info",))

@@ -1,0 +1,237 @@
+"""The scenario table in real time over DDS: ``masq-deploy sim`` in its own process, the run path here.
+
+Each scenario starts a fresh fake robot, runs :func:`~masq_deploy.runtime.session.run_session` against it with
+the scenario as a command profile, and records what the loop measured beside the ground truth the fake robot
+publishes on rt/sportmodestate.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import random
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from masq_deploy.config import RobotConfig, load_robot_config
+from masq_deploy.reference.dagger import quiet_supervisor
+from masq_deploy.reference.evaluate import SCENARIOS, Row, Scenario, Trace
+from masq_deploy.reference.scoring import EvalReport, TraceRecorder, _score
+from masq_deploy.runtime.loop import ControlLoop
+
+
+def _profile_toml(sc: Scenario) -> str:
+    vx, vy, wz = (float(v) for v in sc.command)
+    return f'[[segment]]\nduration = {float(sc.duration_s)}\ngait = "{sc.gait}"\nvelocity = [{vx}, {vy}, {wz}]\n'
+
+
+class _SportStateReader:
+    """rt/sportmodestate on one DDS domain, decoded without the generic deserializer into a recorder."""
+
+    def __init__(self, robot: RobotConfig, domain: int, rec: TraceRecorder) -> None:
+        from cyclonedds.domain import DomainParticipant
+        from cyclonedds.sub import DataReader
+        from cyclonedds.topic import Topic
+
+        from masq_deploy.drivers.go2.codec import SportModeStateBuffer
+        from masq_deploy.drivers.go2.msgs import SportModeState_
+        from masq_deploy.drivers.go2.rpc import READER_QOS
+
+        self._dp = DomainParticipant(domain)
+        self._reader = DataReader(self._dp, Topic(self._dp, robot.dds.sportstate_topic, SportModeState_),
+                                  qos=READER_QOS)
+        self._buf = SportModeStateBuffer()
+        self._rec = rec
+
+    def poll(self) -> None:
+        """Take what arrived (never blocks)."""
+        from masq_deploy.drivers.go2.codec import FrameError, take_raw
+
+        for frame in take_raw(self._reader, 32):
+            try:
+                sp = self._buf.update(frame)
+            except FrameError:
+                continue
+            self._rec.truth(sp.stamp_sec + sp.stamp_nanosec * 1e-9, sp.position, sp.quaternion, sp.velocity)
+
+    def close(self) -> None:
+        self._reader = None
+        self._dp = None
+
+
+@dataclasses.dataclass
+class _Attempt:
+    """One scenario run against one fake robot."""
+
+    exit_code: int
+    reason: str
+    rec: TraceRecorder
+    wall_s: float
+    #: The fault that latched DAMPING (None after a clean run).
+    fault: Any = None
+    #: The fake robot's summary line (counters and stalls).
+    sim_summary: dict = dataclasses.field(default_factory=dict)
+
+
+def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract: Any, policy_path: Path,
+                  entry: float, realtime: bool, root: Path, tmp: Path) -> _Attempt:
+    from masq_deploy.errors import DriverError, MasqDeployError
+    from masq_deploy.runtime.clock import realtime as realtime_priority
+    from masq_deploy.runtime.session import RunOptions, run_session
+
+    wall0 = time.perf_counter()
+    domain = random.Random(os.getpid() ^ time.time_ns()).randrange(100, 230)
+    profile = tmp / f"{sc.name}.toml"
+    profile.write_text(_profile_toml(sc))
+    faults = [f"--fault={entry + p.at_s:.3f}:push:{p.force[0]},{p.force[1]},{p.force[2]}:{p.duration_s}"
+              for p in sc.pushes]
+    cmd = [sys.executable, "-m", "masq_deploy.cli", "sim", "--robot", robot_name, "--iface", "lo", "--domain",
+           str(domain), "--quiet", "--duration", str(sc.duration_s + 30.0), "--parent-pid", str(os.getpid()),
+           *faults]
+    # Its log goes to a file: a pipe nobody reads during the run could fill and block it.
+    err_file = tempfile.TemporaryFile(mode="w+")
+    sim = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err_file, text=True)
+    rec = TraceRecorder(robot, contract)
+    attempt = _Attempt(exit_code=1, reason="not started", rec=rec, wall_s=0.0)
+    reader = None
+    stack = contextlib.ExitStack()
+    try:
+        line = sim.stdout.readline()
+        if "ready" not in line:
+            raise DriverError(f"the fake robot did not start: {line.strip() or 'no output'}")
+        # Real-time priority from before the first participant on this domain: CycloneDDS's receive
+        # threads start with it and inherit it, so the states reach the loop on time.
+        if realtime:
+            stack.enter_context(realtime_priority())
+        reader = _SportStateReader(robot, domain, rec)
+
+        def on_tick(loop: ControlLoop, rd: _SportStateReader = reader, r: TraceRecorder = rec) -> None:
+            rd.poll()
+            r.on_tick(loop)
+
+        opts = RunOptions(robot=robot_name, policy=policy_path, interface="lo", domain=domain, auto=True,
+                          profile=profile, run_root=root, realtime=realtime, keyboard=False, use_remote=False)
+        with quiet_supervisor():
+            result = run_session(opts, install_signals=False, on_tick=on_tick)
+        attempt.exit_code, attempt.reason, attempt.fault = result.exit_code, result.reason, result.fault
+    except MasqDeployError as exc:
+        # One scenario that cannot run (no fake robot, a refused start) fails its rows; the rest still run.
+        attempt.reason = f"{type(exc).__name__}: {exc}"
+    finally:
+        if reader is not None:
+            reader.close()
+        stack.close()
+        if sim.poll() is None:
+            sim.terminate()
+        try:
+            out, _ = sim.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+            out, _ = sim.communicate()
+        err_file.close()
+    for text in out.splitlines():
+        if text.startswith("masq-deploy sim: stopped "):
+            with contextlib.suppress(ValueError):
+                attempt.sim_summary = json.loads(text.split("stopped ", 1)[1])
+    attempt.wall_s = time.perf_counter() - wall0
+    return attempt
+
+
+def host_stall(attempt: _Attempt, state_timeout_s: float) -> float | None:
+    """Length (ms) of the fake robot's own stall that ended this attempt through the state watchdog, or None."""
+    from masq_deploy.drivers.mujoco_sim.server import stall_behind
+
+    f = attempt.fault
+    if f is None or f.kind != "state_timeout":
+        return None
+    stall = stall_behind(attempt.sim_summary, f.t, state_timeout_s)
+    return None if stall is None else stall[1]
+
+
+def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENARIOS, *, robot_name: str = "go2",
+                 realtime: bool = True, run_root: Path | None = None, stall_reruns: int = 1,
+                 progress: Callable[[str], None] | None = None) -> EvalReport:
+    """The scenario table in real time over DDS: ``masq-deploy sim`` in its own process, the run path here.
+
+    Per scenario: start the fake robot on a fresh loopback domain (a push scenario schedules its push there, at
+    the simulator time POLICY is expected to start plus the push's ``at_s``), run
+    :func:`~masq_deploy.runtime.session.run_session` with the autopilot and a one-segment command profile
+    (stand, walk ``duration_s``, sit), and record the ground truth the fake robot publishes on
+    rt/sportmodestate beside what the loop measured.
+
+    A scenario whose run the state watchdog ended while the fake robot itself was stalled (its own record
+    shows its loop held up past the watchdog: the host did not run it) says nothing about the policy; it is run
+    again, up to ``stall_reruns`` times, and the table says so in a ``host_stall_rerun`` row.
+
+    Args:
+        policy_path: The ``.onnx`` file.
+        scenarios: Which scenarios; the evaluator's table by default.
+        robot_name: Robot config of both sides.
+        realtime: Ask for real-time priority for the control loop, as ``masq-deploy dry-run`` does.
+        run_root: Where the run directories go; a temporary directory when None.
+        stall_reruns: How many times a scenario ended by a stall of the fake robot is run again.
+        progress: Called with each finished scenario's name.
+
+    Returns:
+        The report. A push scenario adds the push's measured start after POLICY entry (``push_at_s``).
+    """
+    from masq_deploy.drivers.go2.transport import configure_cyclonedds
+    from masq_deploy.runtime.onnx_policy import OnnxPolicy
+
+    configure_cyclonedds("lo")
+    robot = load_robot_config(robot_name)
+    policy_path = Path(policy_path)
+    contract = OnnxPolicy.load(policy_path).contract
+    rows: list[Row] = []
+    walls: dict[str, float] = {}
+    traces: dict[str, Trace] = {}
+    entries: list[float] = []
+    with tempfile.TemporaryDirectory(prefix="masq-hil-") as tmp:
+        root = run_root if run_root is not None else Path(tmp)
+        for sc in scenarios:
+            # The fake robot's clock starts with its process; POLICY starts after discovery, sport-mode release
+            # and STAND, so a push is timed from the entries seen so far.
+            entry = float(np.median(entries)) if entries else 3.0
+            stalls: list[float] = []
+            wall = 0.0
+            while True:
+                att = _run_scenario(sc, robot=robot, robot_name=robot_name, contract=contract,
+                                    policy_path=policy_path, entry=entry, realtime=realtime, root=root,
+                                    tmp=Path(tmp))
+                wall += att.wall_s
+                stall = host_stall(att, robot.safety.state_timeout_s)
+                if stall is None or len(stalls) >= stall_reruns:
+                    break
+                stalls.append(stall)
+            walls[sc.name] = wall
+            rec = att.rec
+            extra = {}
+            if rec.t_start is not None:
+                entries.append(rec.t_start)
+                if sc.pushes:
+                    extra["push_at_s"] = entry + sc.pushes[0].at_s - rec.t_start
+            trace = rec.trace(sc.duration_s, wall)
+            if trace is not None:
+                traces[sc.name] = trace
+            rows.extend(_score(robot, contract, sc, trace, extra))
+            for ms in stalls:
+                rows.append(Row(scenario=sc.name, metric="host_stall_rerun", value=ms,
+                                target=f"(info) an earlier run ended by a {ms:.0f} ms stall of the fake robot: rerun",
+                                passed=True))
+            if att.exit_code != 0:
+                # A run that ended otherwise than by its profile (a fault, a lost link) is a failure of its own, and
+                # its reason belongs in the table.
+                rows.append(Row(scenario=sc.name, metric="session", value=float(att.exit_code),
+                                target=f"exit 0 ({att.reason[:80]})", passed=False))
+            if progress is not None:
+                progress(sc.name)
+    return EvalReport(mode="hil", rows=rows, walls=walls, policy=str(policy_path), traces=traces)

@@ -1,0 +1,232 @@
+"""Scoring a policy on the scenario table: the trace of one scenario, its rows, and the lockstep table.
+
+The scenarios and metrics are those of :mod:`masq_deploy.reference.evaluate`. Here they are scored on a trace
+recorded while an exported policy runs on the deployed loop: in lockstep (:func:`evaluate_lockstep`), or in
+real time over DDS (:func:`masq_deploy.reference.hil.evaluate_hil`). Ground truth comes from the simulator;
+the robot side (estimated velocity, contacts from the LowState foot forces) from the loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from masq_deploy.config import RobotConfig, load_robot_config
+from masq_deploy.contract import PolicyContract
+from masq_deploy.drivers.mujoco_sim.physics import CONTACT_FORCE_N, quat_to_rpy
+from masq_deploy.joints import JointMap
+from masq_deploy.reference.dagger import LockstepRig, quiet_supervisor
+from masq_deploy.reference.evaluate import (
+    SCENARIOS,
+    SCHEDULE_WARMUP_S,
+    LockstepEvaluator,
+    Row,
+    Scenario,
+    Trace,
+    format_table,
+)
+from masq_deploy.runtime.loop import ControlLoop
+from masq_deploy.safety.supervisor import Mode
+
+#: Seconds after a push's start over which the estimator's error counts as "while pushed".
+PUSH_WINDOW_S = 1.0
+
+
+def body_velocity(quat: np.ndarray, v_world: np.ndarray) -> np.ndarray:
+    """World-frame vectors in the body frame: ``R(q)^T v`` row by row.
+
+    Args:
+        quat: (N, 4) orientations (w, x, y, z).
+        v_world: (N, 3) vectors in the world frame.
+
+    Returns:
+        (N, 3) the vectors in the body frame.
+    """
+    q = np.asarray(quat, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, u = q[:, :1], -q[:, 1:]
+    v = np.asarray(v_world, dtype=np.float64)
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+class TraceRecorder:
+    """Records one scenario's POLICY phase: what the robot side measured each tick, and the ground truth.
+
+    The robot side comes from the loop (``on_tick``): the estimator's velocity, the LowState foot forces (contact
+    above :data:`~masq_deploy.drivers.mujoco_sim.physics.CONTACT_FORCE_N`, as the simulator's own contact test)
+    and the stance the gait clock asked for at the policy step that set the current targets. Ground truth
+    arrives separately (:meth:`truth`), timed on the simulator's clock, as LowState ticks are.
+
+    Args:
+        robot: Robot config (leg order of the foot forces).
+        contract: The policy's contract (leg order, gait table, policy dt).
+    """
+
+    def __init__(self, robot: RobotConfig, contract: PolicyContract) -> None:
+        self.contract = contract
+        self.leg_sdk = JointMap.build(robot, contract).leg_policy_to_sdk
+        #: Simulator time (s) of the state the first policy step used; None until POLICY.
+        self.t_start: float | None = None
+        self._ticks: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._truth: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.modes: list[str] = []
+
+    def on_tick(self, loop: ControlLoop) -> None:
+        """Call after every loop tick."""
+        if loop.sup.mode is not Mode.POLICY or loop.state is None:
+            return
+        st = loop.state
+        t = st.tick / 1000.0
+        if self.t_start is None:
+            self.t_start = t
+        g = loop.gait
+        # The clock advanced after the step that set the current targets: step back to its phases.
+        clock = (g.clock - self.contract.policy.dt * g.frequency) % 1.0
+        phases = (clock + np.asarray(self.contract.leg_phase_offsets(g.gait))) % 1.0
+        contact = np.asarray(st.foot_force, dtype=np.float64)[self.leg_sdk] > CONTACT_FORCE_N
+        self._ticks.append((t, loop.estimate.base_lin_vel.copy(), contact, phases < g.duration))
+
+    def truth(self, t: float, pos: np.ndarray, quat: np.ndarray, vel_world: np.ndarray) -> None:
+        """One ground-truth sample at simulator time ``t`` (s): trunk position, orientation, world velocity."""
+        self._truth.append((t, np.array(pos, dtype=np.float64), np.array(quat, dtype=np.float64),
+                            np.array(vel_world, dtype=np.float64)))
+
+    def trace(self, duration_s: float, wall_s: float) -> Trace | None:
+        """The evaluator's :class:`Trace` over ``duration_s`` of POLICY, at the ground truth's samples.
+
+        Returns:
+            None when POLICY never started or no ground truth arrived during it.
+        """
+        if self.t_start is None or not self._ticks:
+            return None
+        t0 = self.t_start
+        truth = [s for s in self._truth if t0 <= s[0] <= t0 + duration_s + 1e-9]
+        if not truth:
+            return None
+        tick_t = np.array([s[0] for s in self._ticks])
+        gt_t = np.array([s[0] for s in truth])
+        # Each ground-truth sample takes the newest tick at or before it.
+        idx = np.clip(np.searchsorted(tick_t, gt_t + 1e-6, side="right") - 1, 0, len(tick_t) - 1)
+        quat = np.stack([s[2] for s in truth])
+        rpy = np.stack([quat_to_rpy(q) for q in quat])
+        rpy[:, 2] = np.unwrap(rpy[:, 2])
+        return Trace(time=gt_t - t0, base_pos=np.stack([s[1] for s in truth]), rpy=rpy,
+                     est_lin_vel=np.stack([self._ticks[i][1] for i in idx]),
+                     true_lin_vel=body_velocity(quat, np.stack([s[3] for s in truth])),
+                     contact=np.stack([self._ticks[i][2] for i in idx]),
+                     expected_stance=np.stack([self._ticks[i][3] for i in idx]),
+                     foot_pos=np.full((len(truth), 4, 3), np.nan), wall_s=wall_s)
+
+
+def velocity_rms(trace: Trace, t_from: float, t_to: float) -> float:
+    """RMS of the estimator's planar velocity error against the ground truth over a time window (m/s)."""
+    keep = (trace.time >= t_from) & (trace.time <= t_to)
+    if not keep.any():
+        return float("nan")
+    err = trace.est_lin_vel[keep, :2] - trace.true_lin_vel[keep, :2]
+    return float(np.sqrt((err ** 2).sum(axis=1).mean()))
+
+
+def _info(scenario: str, metric: str, value: float, what: str) -> Row:
+    return Row(scenario=scenario, metric=metric, value=value, target=f"(info) {what}", passed=True)
+
+
+@dataclasses.dataclass(kw_only=True)
+class EvalReport:
+    """An evaluation of a policy over the scenario table."""
+
+    #: "lockstep" or "hil".
+    mode: str
+    rows: list[Row]
+    #: Scenario -> wall-clock seconds.
+    walls: dict[str, float]
+    #: The policy file evaluated.
+    policy: str
+    #: Scenario -> its recorded trace (absent when POLICY never started).
+    traces: dict[str, Trace] = dataclasses.field(default_factory=dict)
+
+    @property
+    def passed(self) -> bool:
+        """Every row passed."""
+        return all(r.passed for r in self.rows)
+
+    def table(self) -> str:
+        """The table, then a one-line summary."""
+        failed = sum(not r.passed for r in self.rows)
+        head = f"{self.mode} evaluation of {self.policy}"
+        return (f"{head}\n{format_table(self.rows, self.walls)}\n\n{len(self.rows) - failed}/{len(self.rows)} rows "
+                f"pass; {sum(self.walls.values()):.1f} s wall in all")
+
+
+def _score(robot: RobotConfig, contract: PolicyContract, sc: Scenario, trace: Trace | None,
+           extra: dict[str, float]) -> list[Row]:
+    """The scenario's metric rows (failed rows when there is no trace), then the estimator and push rows."""
+    if trace is None:
+        return [Row(scenario=sc.name, metric=m, value=float("nan"), target="no POLICY phase recorded", passed=False)
+                for m in sc.metrics]
+    rows = LockstepEvaluator(robot, contract).score(trace, sc)
+    if sc.pushes:
+        at = extra.get("push_at_s", sc.pushes[0].at_s)
+        if "push_at_s" in extra:
+            rows.append(_info(sc.name, "push_at_s", at, "push start after POLICY entry (s)"))
+        rows.append(_info(sc.name, "vel_rms_push", velocity_rms(trace, at, at + PUSH_WINDOW_S),
+                          f"estimator RMS planar velocity error, {PUSH_WINDOW_S:g} s from the push (m/s)"))
+    elif any(sc.command):
+        rows.append(_info(sc.name, "vel_rms_walk", velocity_rms(trace, SCHEDULE_WARMUP_S, sc.duration_s),
+                          "estimator RMS planar velocity error while walking (m/s)"))
+    return rows
+
+
+def evaluate_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENARIOS, *,
+                      robot: RobotConfig | None = None, progress: Callable[[str], None] | None = None) -> EvalReport:
+    """The scenario table with an exported policy on the deployed loop, in lockstep.
+
+    Args:
+        policy_path: The ``.onnx`` file, loaded through :class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy`.
+        scenarios: Which scenarios; the evaluator's table by default.
+        robot: Robot config; "go2" when None.
+        progress: Called with each finished scenario's name.
+
+    Returns:
+        The report.
+    """
+    from masq_deploy.runtime.onnx_policy import OnnxPolicy
+
+    robot = robot if robot is not None else load_robot_config("go2")
+    policy = OnnxPolicy.load(policy_path)
+    rows: list[Row] = []
+    walls: dict[str, float] = {}
+    traces: dict[str, Trace] = {}
+    for sc in scenarios:
+        wall0 = time.perf_counter()
+        rig = LockstepRig(robot, policy)
+        rec = TraceRecorder(robot, policy.contract)
+        pushes = deque(sorted(sc.pushes, key=lambda p: p.at_s))
+        with quiet_supervisor():
+            rig.start_policy(sc.gait, sc.command)
+            t0 = rig.sim.time
+            n_ticks = round(sc.duration_s / rig.period)
+            for k in range(n_ticks):
+                if k:
+                    rig.tick()
+                while pushes and pushes[0].at_s <= rig.sim.time - t0 + 1e-9:
+                    p = pushes.popleft()
+                    rig.sim.push(p.force, p.duration_s)
+                rec.on_tick(rig.loop)
+                gt = rig.sim.ground_truth()
+                rec.truth(gt.time_s, gt.base_pos, gt.base_quat, gt.lin_vel_world)
+            rig.close()
+        walls[sc.name] = time.perf_counter() - wall0
+        trace = rec.trace(sc.duration_s, walls[sc.name])
+        if trace is not None:
+            traces[sc.name] = trace
+        rows.extend(_score(robot, policy.contract, sc, trace, {}))
+        if progress is not None:
+            progress(sc.name)
+    return EvalReport(mode="lockstep", rows=rows, walls=walls, policy=str(policy_path), traces=traces)
