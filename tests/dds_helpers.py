@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import os
 import random
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 from masq_deploy.drivers.go2.transport import configure_cyclonedds
+from masq_deploy.drivers.mujoco_sim.process import SimProcess
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -25,8 +23,8 @@ def free_domain() -> int:
     return random.Random(os.getpid() ^ time.time_ns()).randrange(100, 230)
 
 
-class FakeRobotProcess:
-    """``masq-deploy sim`` in a separate process on loopback; stops by itself after ``duration`` s.
+class FakeRobotProcess(SimProcess):
+    """``masq-deploy sim`` in a separate process on loopback, started at once; stops by itself after ``duration`` s.
 
     Args:
         domain: DDS domain id.
@@ -35,41 +33,13 @@ class FakeRobotProcess:
     """
 
     def __init__(self, domain: int, *, duration: float = 30.0, extra: list[str] | None = None) -> None:
-        self.domain = domain
-        cmd = [
-            sys.executable,
-            "-m",
-            "masq_deploy.cli",
-            "sim",
-            "--iface",
-            "lo",
-            "--domain",
-            str(domain),
-            "--quiet",
-            "--duration",
-            str(duration),
-            *(extra or []),
-        ]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT)
-        self.ready_line = self.proc.stdout.readline().strip()
-        if "ready" not in self.ready_line:
-            out, err = self.proc.communicate(timeout=10)
-            raise RuntimeError(f"fake robot did not start: {self.ready_line} {out} {err}")
-        self.stats: dict[str, int] = {}
+        super().__init__(domain, args=extra or [], duration=duration, cwd=REPO_ROOT)
+        self.start()
 
-    def stop(self, timeout: float = 10.0) -> dict[str, int]:
-        """SIGTERM, wait, and return the fake robot's counters."""
-        if self.proc.poll() is None:
-            self.proc.terminate()
-        out, err = self.proc.communicate(timeout=timeout)
-        for line in out.splitlines():
-            if line.startswith("masq-deploy sim: stopped "):
-                self.stats = json.loads(line.split("stopped ", 1)[1])
-        self.stderr = err
-        return self.stats
+    @property
+    def stats(self) -> dict:
+        """The fake robot's summary (counters and stall record) once stopped."""
+        return self.summary
 
     def __enter__(self) -> FakeRobotProcess:
         return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()

@@ -4,20 +4,16 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import logging
 import os
 import random
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 from masq_deploy.cli import command
 from masq_deploy.cli.remote_cmd import add_robot_link_arguments, robot_link_from_args
-from masq_deploy.errors import DriverError
 
 
 def _velocity(text: str) -> tuple[float, float, float]:
@@ -136,61 +132,26 @@ def run(args: argparse.Namespace) -> int:
 )
 def dry_run(args: argparse.Namespace) -> int:
     """Start ``masq-deploy sim`` as a separate process, run against it, and stop it on every exit path."""
+    from masq_deploy.drivers.mujoco_sim.process import SimProcess
+
     domain = args.domain if args.domain is not None else random.Random(os.getpid() ^ time.time_ns()).randrange(100, 230)
-    cmd = [
-        sys.executable,
-        "-m",
-        "masq_deploy.cli",
-        "sim",
-        "--robot",
-        str(args.robot),
-        "--iface",
-        args.iface,
-        "--domain",
-        str(domain),
-        "--quiet",
-        "--parent-pid",
-        str(os.getpid()),
-        *args.sim_arg,
-    ]
-    # The fake robot's log goes to a file, not a pipe that nobody reads while the run lasts (a full pipe would
-    # block it).
-    err_file = tempfile.TemporaryFile(mode="w+")
-    sim = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=err_file, text=True, start_new_session=True
-    )  # the sim gets no Ctrl-C of its own: we stop it ourselves
+    # The fake robot gets no Ctrl-C of its own (its own session): this process stops it.
+    sim = SimProcess(
+        domain, robot=args.robot, interface=args.iface, args=args.sim_arg, parent_pid=os.getpid(), own_session=True
+    )
     result = None
     try:
-        line = sim.stdout.readline().strip()
-        if "ready" not in line:
-            sim.wait(timeout=10)
-            err_file.seek(0)
-            err = err_file.read().strip().splitlines()
-            raise DriverError(f"the fake robot did not start: {err[-1] if err else line or 'no output'}")
-        print(line, flush=True)
+        print(sim.start().ready_line, flush=True)
         result = _session(args, interface=args.iface, domain=domain, truth=True)
         return result.exit_code
     finally:
-        if sim.poll() is None:
-            sim.terminate()
-        try:
-            out, _ = sim.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            sim.kill()
-            out, _ = sim.communicate()
-        err_file.seek(0)
-        err = err_file.read()
-        err_file.close()
-        summary = {}
-        for text in out.splitlines():
-            if text.startswith("masq-deploy sim: stopped"):
-                print(text)
-                with contextlib.suppress(ValueError):
-                    summary = json.loads(text.split("stopped ", 1)[1])
-        if sim.returncode not in (0, -15) and err.strip():
-            print(f"fake robot: {err.strip().splitlines()[-1]}", file=sys.stderr)
+        sim.stop()
+        if sim.summary_line:
+            print(sim.summary_line)
+        if sim.failed and sim.stderr.strip():
+            print(f"fake robot: {sim.stderr.strip().splitlines()[-1]}", file=sys.stderr)
         if result is not None:
-            _explain(args, result, summary)
+            _explain(args, result, sim.summary)
 
 
 def _explain(args: argparse.Namespace, result: Any, summary: dict) -> None:

@@ -9,11 +9,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import os
 import random
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -84,7 +81,8 @@ class _Attempt:
 
 def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract: Any, policy_path: Path,
                   entry: float, realtime: bool, root: Path, tmp: Path) -> _Attempt:
-    from masq_deploy.errors import DriverError, MasqDeployError
+    from masq_deploy.drivers.mujoco_sim.process import SimProcess
+    from masq_deploy.errors import MasqDeployError
     from masq_deploy.runtime.clock import realtime as realtime_priority
     from masq_deploy.runtime.session import RunOptions, run_session
 
@@ -94,20 +92,13 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
     profile.write_text(_profile_toml(sc))
     faults = [f"--fault={entry + p.at_s:.3f}:push:{p.force[0]},{p.force[1]},{p.force[2]}:{p.duration_s}"
               for p in sc.pushes]
-    cmd = [sys.executable, "-m", "masq_deploy.cli", "sim", "--robot", robot_name, "--iface", "lo", "--domain",
-           str(domain), "--quiet", "--duration", str(sc.duration_s + 30.0), "--parent-pid", str(os.getpid()),
-           *faults]
-    # Its log goes to a file: a pipe nobody reads during the run could fill and block it.
-    err_file = tempfile.TemporaryFile(mode="w+")
-    sim = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err_file, text=True)
+    sim = SimProcess(domain, robot=robot_name, args=faults, duration=sc.duration_s + 30.0, parent_pid=os.getpid())
     rec = TraceRecorder(robot, contract)
     attempt = _Attempt(exit_code=1, reason="not started", rec=rec, wall_s=0.0)
     reader = None
     stack = contextlib.ExitStack()
     try:
-        line = sim.stdout.readline()
-        if "ready" not in line:
-            raise DriverError(f"the fake robot did not start: {line.strip() or 'no output'}")
+        sim.start()
         # Real-time priority from before the first participant on this domain: CycloneDDS's receive
         # threads start with it and inherit it, so the states reach the loop on time.
         if realtime:
@@ -130,18 +121,7 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
         if reader is not None:
             reader.close()
         stack.close()
-        if sim.poll() is None:
-            sim.terminate()
-        try:
-            out, _ = sim.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            sim.kill()
-            out, _ = sim.communicate()
-        err_file.close()
-    for text in out.splitlines():
-        if text.startswith("masq-deploy sim: stopped "):
-            with contextlib.suppress(ValueError):
-                attempt.sim_summary = json.loads(text.split("stopped ", 1)[1])
+        attempt.sim_summary = sim.stop()
     attempt.wall_s = time.perf_counter() - wall0
     return attempt
 

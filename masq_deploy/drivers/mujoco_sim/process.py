@@ -1,0 +1,134 @@
+"""``masq-deploy sim`` as a child process: started, waited for until it is ready, stopped, its summary read.
+
+The dry run, the HIL evaluator and the tests all run the fake robot this way, as a separate process on its own
+DDS participant, so the run path talks to it exactly as it talks to a robot.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from masq_deploy.errors import DriverError
+
+#: The fake robot's last line: this prefix, then its counters and stall record as JSON.
+SUMMARY_PREFIX = "masq-deploy sim: stopped "
+
+
+class SimProcess:
+    """One fake robot in its own process.
+
+    Args:
+        domain: DDS domain id.
+        robot: Robot config name or path.
+        interface: Network interface (loopback unless told otherwise).
+        args: More flags for ``masq-deploy sim`` (``--fault``, ``--no-sport-mode``...).
+        duration: Seconds after which it exits by itself, or None to run until stopped.
+        parent_pid: It exits when this process is gone (so it never outlives the run that started it).
+        own_session: Start it in a session of its own, so a Ctrl-C meant for the parent does not reach it.
+        cwd: Working directory of the child.
+    """
+
+    def __init__(
+        self,
+        domain: int,
+        *,
+        robot: str = "go2",
+        interface: str = "lo",
+        args: list[str] | tuple[str, ...] = (),
+        duration: float | None = None,
+        parent_pid: int | None = None,
+        own_session: bool = False,
+        cwd: str | Path | None = None,
+    ) -> None:
+        self.domain = domain
+        self.cmd = [
+            sys.executable,
+            "-m",
+            "masq_deploy.cli",
+            "sim",
+            "--robot",
+            str(robot),
+            "--iface",
+            interface,
+            "--domain",
+            str(domain),
+            "--quiet",
+        ]
+        if duration is not None:
+            self.cmd += ["--duration", str(duration)]
+        if parent_pid is not None:
+            self.cmd += ["--parent-pid", str(parent_pid)]
+        self.cmd += list(args)
+        self._own_session, self._cwd = own_session, cwd
+        self.proc: subprocess.Popen | None = None
+        #: The line it printed when ready.
+        self.ready_line = ""
+        #: Its summary (counters, ``stalls``, ``stall_max_ms``) once stopped; empty before, or if it printed none.
+        self.summary: dict = {}
+        #: That summary as it printed it.
+        self.summary_line = ""
+        #: What it wrote to stderr, once stopped.
+        self.stderr = ""
+        self.returncode: int | None = None
+        self._err = None
+
+    def start(self) -> SimProcess:
+        """Start it and wait for its ready line.
+
+        Raises:
+            DriverError: It exited or printed something else first; the message carries its last error line.
+        """
+        # Its log goes to a file: a pipe that nobody reads while the run lasts could fill up and block it.
+        self._err = tempfile.TemporaryFile(mode="w+")
+        self.proc = subprocess.Popen(
+            self.cmd,
+            stdout=subprocess.PIPE,
+            stderr=self._err,
+            text=True,
+            start_new_session=self._own_session,
+            cwd=self._cwd,
+        )
+        self.ready_line = self.proc.stdout.readline().strip()
+        if "ready" not in self.ready_line:
+            self.stop()
+            lines = self.stderr.strip().splitlines()
+            raise DriverError(f"the fake robot did not start: {lines[-1] if lines else self.ready_line or 'no output'}")
+        return self
+
+    def stop(self, timeout: float = 10.0) -> dict:
+        """SIGTERM, wait (SIGKILL after ``timeout`` s), and return its summary. Idempotent."""
+        if self.proc is None or self.returncode is not None:
+            return self.summary
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        try:
+            out, _ = self.proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, _ = self.proc.communicate()
+        self.returncode = self.proc.returncode
+        for line in out.splitlines():
+            if line.startswith(SUMMARY_PREFIX):
+                with contextlib.suppress(ValueError):
+                    self.summary = json.loads(line[len(SUMMARY_PREFIX) :])
+                self.summary_line = line
+        self._err.seek(0)
+        self.stderr = self._err.read()
+        self._err.close()
+        return self.summary
+
+    @property
+    def failed(self) -> bool:
+        """It ended otherwise than by being stopped or by its own ``--duration``."""
+        return self.returncode not in (None, 0, -15)
+
+    def __enter__(self) -> SimProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
