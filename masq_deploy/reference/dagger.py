@@ -58,17 +58,23 @@ FALL_TRIM_S = 0.5
 class CommandRanges:
     """Velocity commands of the collection episodes, resampled within an episode.
 
-    The ranges are the expert's trotting envelope on the deployed loop, measured with 8 s constant commands: it
-    falls at vx 1.0 m/s, vy -0.3 m/s (not +0.3) and |wz| 0.7 rad/s and more, and a fall teaches the student
-    nothing. The other gaits get a fraction of these ranges (``gait_scale``): bound and pronk fall at 0.4 m/s.
+    The ranges are the expert's trotting envelope on the deployed loop, measured with 8 s constant commands: one
+    axis at a time it walks vx -0.5..0.8 m/s, vy +-0.3 m/s and wz +-1.0 rad/s (it still falls at vx 1.0 m/s, after
+    about 7 s), and a fall teaches the student nothing. Commands on several axes at once are drawn from the ranges
+    times ``combined_scale``: forward with a turn falls at (0.5, 0.2, 0.5) and survives at half of the ranges. The
+    other gaits get a fraction of the ranges (``gait_scale``): pace walks 0.32 m/s, bound 0.3 (it falls at 0.32),
+    pronk 0.4 m/s forward; bound and pronk fall at 0.1-0.15 m/s sideways, and none of the three follows a yaw
+    command (pace follows it at about half the rate), so their draws past those points end in trimmed falls.
     """
 
     #: Forward velocity range (m/s).
     vx: tuple[float, float] = (-0.5, 0.8)
     #: Lateral velocity range (m/s).
-    vy: tuple[float, float] = (-0.2, 0.2)
+    vy: tuple[float, float] = (-0.3, 0.3)
     #: Yaw rate range (rad/s).
-    wz: tuple[float, float] = (-0.6, 0.6)
+    wz: tuple[float, float] = (-1.0, 1.0)
+    #: Factor on the three ranges for a command that moves along more than one axis.
+    combined_scale: float = 0.5
     #: How long one command holds (s), uniform in this range.
     hold_s: tuple[float, float] = (2.0, 5.0)
     #: Chance that a command is zero: standing in place is a scenario of its own.
@@ -79,7 +85,11 @@ class CommandRanges:
     axis_probs: tuple[float, float, float] = (0.55, 0.15, 0.3)
     #: Per gait, a factor on the three ranges; the evaluation asks the other gaits for 0.3 m/s.
     gait_scale: dict[str, float] = dataclasses.field(
-        default_factory=lambda: {"trot": 1.0, "pace": 0.5, "bound": 0.4, "pronk": 0.4})
+        default_factory=lambda: {"trot": 1.0, "pace": 0.4, "bound": 0.35, "pronk": 0.5})
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.combined_scale <= 1.0:
+            raise ValueError(f"CommandRanges.combined_scale must be in (0, 1], got {self.combined_scale}")
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -144,7 +154,8 @@ def _command(rng: np.random.Generator, c: CommandRanges, gait: str) -> tuple[flo
         out = [0.0, 0.0, 0.0]
         out[axis] = float(rng.uniform(*ranges[axis]))
         return tuple(out)
-    return tuple(float(rng.uniform(*r)) for r in ranges)
+    k = c.combined_scale
+    return tuple(float(rng.uniform(k * lo, k * hi)) for lo, hi in ranges)
 
 
 def sample_episode(seed: int, *, duration_s: float, beta: float, commands: CommandRanges | None = None,

@@ -24,7 +24,13 @@ the PD law produces the wanted torque.
 The gait comes from the phases alone (which legs move together, :func:`classify_gait`); a few parameters differ
 per gait (:attr:`GaitControllerConfig.gait_overrides`): a pace steps narrower, because its support line along one
 side would otherwise leave the centre of mass 0.14 m off it; a pronk and a bound raise their feet less, because
-their unsupported phases drop the trunk onto the feet.
+their unsupported phases drop the trunk onto the feet; a bound and a pace share no attitude torque out over
+their stance legs (:attr:`GaitControllerConfig.att_kp`), whose two-foot support lines cannot make it without
+fighting the gait's own rocking.
+
+In a trot the stance legs' vertical forces are shared out so that they level the trunk as well as carry it
+(:meth:`GaitController._stance_forces`), tangential stance forces carry a commanded turn that the soft legs'
+lag would lose, and the plan follows the velocity command through a rate limit.
 """
 
 from __future__ import annotations
@@ -76,9 +82,10 @@ class GaitControllerConfig:
     #: Proportional gain on the yaw-rate error in the stance sweep (1).
     yaw_gain: float = 1.0
     #: Integral gain on the yaw-rate error (1/s): holds the heading against a steady turning bias.
-    yaw_int: float = 3.0
-    #: Bound on the sweep's yaw-rate correction (rad/s).
-    yaw_max: float = 1.0
+    yaw_int: float = 1.0
+    #: Bound on the sweep's yaw-rate correction (rad/s). A larger one lets a lagging turn wind the sweep up to a
+    #: stride the legs cannot follow (the fall at |wz| >= 0.7 rad/s); :attr:`yaw_torque_gain` carries the turn.
+    yaw_max: float = 0.5
     #: Levelling gain (1): the level plan of a stance foot is turned into the body frame by the tilt minus
     #: (gain * tilt + rate_gain * rate). 0 holds any tilt, 1 holds the plan fixed in the body frame, above 1
     #: over-corrects, so the stance legs push the trunk back toward level.
@@ -100,14 +107,28 @@ class GaitControllerConfig:
     load_ramp: float = 0.15
     #: Lead of the plan (policy steps): a target held for a step is right at the middle of its interval.
     lead_steps: float = 0.5
+    #: Largest rate of change of the velocity command the plan follows: vx, vy (m/s^2) and wz (rad/s^2). A step
+    #: command from rest otherwise throws the first strides at full length and leaves a roll the gait never loses.
+    cmd_accel: tuple[float, float, float] = (1.5, 1.0, 2.0)
+    #: Attitude stiffness (N m/rad): the stance legs' vertical forces are shared out so that, besides carrying
+    #: the weight, they push the trunk level with this torque per radian of roll and pitch.
+    att_kp: float = 40.0
+    #: Attitude damping (N m s/rad) on the roll and pitch rates, in the same force sharing.
+    att_kd: float = 3.0
+    #: Centre of mass ahead of the trunk origin (m), about which the stance forces balance.
+    com_x: float = 0.0
+    #: Yaw torque per unit yaw-rate error (N m s/rad), pushed by tangential stance forces. The stance legs are too
+    #: soft at the contract's gains to follow a short tangential sweep; this carries the turn that their lag loses.
+    yaw_torque_gain: float = 30.0
 
     #: Per-gait changes of the fields above, keyed by the name :func:`classify_gait` gives the phases. The motor
     #: gains cannot change per gait: they are the contract's.
     gait_overrides: dict[str, dict[str, float]] = dataclasses.field(default_factory=lambda: {
         "pronk": {"swing_height": 0.05, "body_height": 0.32, "swing_tilt": 1.0, "tilt_gain": 1.5,
                   "tilt_rate_gain": 0.05, "start_ramp_s": 0.0},
-        "bound": {"swing_height": 0.05},
-        "pace": {"stance_width": 0.06, "swing_tilt": 0.0, "swing_height": 0.06, "start_ramp_s": 1.0},
+        "bound": {"swing_height": 0.05, "att_kp": 0.0, "att_kd": 0.0},
+        "pace": {"stance_width": 0.06, "swing_tilt": 0.0, "swing_height": 0.06, "start_ramp_s": 1.0, "att_kp": 0.0,
+                 "att_kd": 0.0},
     })
 
     def __post_init__(self) -> None:
@@ -283,6 +304,8 @@ class GaitController:
         self._v_int = np.zeros(3)
         self._wz_int = 0.0
         self._steps = 0
+        # The velocity command as the plan follows it, rate-limited (m/s, m/s, rad/s).
+        self._cmd = np.zeros(3)
 
     def contract_gains(self) -> dict[str, list[float]]:
         """The gains this controller is tuned for, as the contract's ``action.kp`` / ``action.kd`` values."""
@@ -314,7 +337,9 @@ class GaitController:
         dt = self.dt
         q = np.asarray(q, dtype=np.float64)
         omega = np.asarray(base_ang_vel, dtype=np.float64)
-        vx, vy, wz_cmd = (float(c) for c in command)
+        step_max = np.asarray(cfg.cmd_accel, dtype=np.float64) * dt
+        self._cmd += np.clip(np.asarray(command, dtype=np.float64) - self._cmd, -step_max, step_max)
+        vx, vy, wz_cmd = (float(c) for c in self._cmd)
         v_cmd = np.array([vx, vy, 0.0])
         phase = np.empty(4)
         phase[self._leg_sdk] = np.asarray(phases, dtype=np.float64) % 1.0
@@ -395,8 +420,23 @@ class GaitController:
         if total > 1e-6 and cfg.weight_ff > 0.0:
             # The ground pushes each stance foot up with its share f of the weight; the joints hold it with
             # tau = -J^T f.
-            f_body = (r_level.T @ np.array([0.0, 0.0, cfg.mass * G])) * cfg.weight_ff
-            forces = (share / total)[:, None] * f_body
+            fz = self._stance_forces(target, share / total, cfg.mass * G * cfg.weight_ff,
+                                     -cfg.att_kp * roll - cfg.att_kd * omega[0],
+                                     -cfg.att_kp * pitch - cfg.att_kd * omega[1], cfg.com_x)
+            f_level = np.zeros((4, 3))
+            f_level[:, 2] = fz
+            if cfg.yaw_torque_gain > 0.0:
+                # Tangential forces, each leg's share times its lever: together the torque, no net push.
+                w = share / total
+                arm = np.stack([-target[:, 1], target[:, 0]], axis=1)
+                inertia = float((w * (arm ** 2).sum(axis=1)).sum())
+                if inertia > 1e-6:
+                    # Bounded by the command itself: the trot's own yaw wobble is no error to push against
+                    # (pushing it throws a fast walk off its feet), a lagging turn is.
+                    lim_w = abs(wz_cmd)
+                    tau = cfg.yaw_torque_gain * min(lim_w, max(-lim_w, wz_cmd - float(omega[2])))
+                    f_level[:, :2] = (tau / inertia) * w[:, None] * arm
+            forces = f_level @ r_level
             extra -= np.einsum("lij,li->lj", jac, forces)
         if cfg.vel_ff > 0.0 and stance.any():
             v_body = -sweep @ r_stance
@@ -408,6 +448,37 @@ class GaitController:
                 extra[leg] += cfg.vel_ff * self.kd[3 * leg:3 * leg + 3] * dq_ref
         np.clip(q_ik.reshape(12) + extra.reshape(12) / self.kp, self._pos_min, self._pos_max, out=self.q_des)
         return self.q_des
+
+    @staticmethod
+    def _stance_forces(feet: np.ndarray, share: np.ndarray, weight: float, torque_x: float, torque_y: float,
+                       com_x: float) -> np.ndarray:
+        """(4,) vertical ground forces (N) on the feet that carry the weight and push the wanted roll/pitch torque.
+
+        The forces stay as close to the weight split by ``share`` as the constraints allow (least squares, each
+        leg's deviation weighted by its share, so a leg out of contact takes none): they sum to ``weight`` and
+        their moment about the centre of mass is the wanted torque, or its part that the stance feet can make
+        (two diagonal feet cannot turn the trunk about their own line).
+
+        Args:
+            feet: (4, 3) foot positions in the level frame (m).
+            share: (4,) each leg's share of the weight, summing to 1.
+            weight: Total vertical force (N).
+            torque_x: Wanted torque about the level x axis (N m); positive lifts the left side.
+            torque_y: Wanted torque about the level y axis (N m); positive lowers the nose.
+            com_x: Centre of mass ahead of the trunk origin (m).
+
+        Returns:
+            (4,) vertical forces (N), none below zero.
+        """
+        f0 = share * weight
+        if torque_x == 0.0 and torque_y == 0.0 and com_x == 0.0:
+            return f0
+        a = np.stack([np.ones(4), feet[:, 1], -(feet[:, 0] - com_x)])
+        b = np.array([weight, torque_x, torque_y])
+        aw = a * share
+        m = aw @ a.T + 1e-9 * np.eye(3)
+        f = f0 + aw.T @ np.linalg.lstsq(m, b - a @ f0, rcond=1e-6)[0]
+        return np.clip(f, 0.0, 2.0 * weight)
 
     @staticmethod
     def _load_share(phase: np.ndarray, duration: float, ramp: float) -> np.ndarray:

@@ -29,9 +29,11 @@ def contract() -> PolicyContract:
 
 
 def plain_config(**changes: object) -> GaitControllerConfig:
-    """A config whose targets are pure IK of the plan: no torque terms, no lead, no velocity feedback."""
+    """A config whose targets are pure IK of the plan: no torque terms, no lead, no velocity feedback, no command
+    rate limit."""
     base = dict(weight_ff=0.0, vel_ff=0.0, lead_steps=0.0, vel_gain=0.0, vel_int=0.0, yaw_gain=0.0, yaw_int=0.0,
-                start_ramp_s=0.0, touchdown_blend=0.0, gait_overrides={})
+                start_ramp_s=0.0, touchdown_blend=0.0, gait_overrides={}, cmd_accel=(1e9, 1e9, 1e9), att_kp=0.0,
+                att_kd=0.0, yaw_torque_gain=0.0)
     return GaitControllerConfig(**{**base, **changes})
 
 
@@ -215,3 +217,53 @@ def test_standing_still_scores_no_drift_and_a_failed_walk(robot: RobotConfig, co
     assert not rows["forward_4m"].passed
     with pytest.raises(ValueError, match="unknown metric"):
         evaluator.score(trace, dataclasses.replace(scenario, metrics=("nope",)))
+
+
+#: The expert's hardest envelope points (gait, command, largest tilt allowed in rad), a few seconds each in
+#: lockstep: the ones it fell at before the attitude forces, the yaw torque and the command rate limit.
+_ENVELOPE = [
+    ("trot", (0.0, -0.3, 0.0), 0.4),
+    ("trot", (0.0, 0.0, 1.0), 0.4),
+    ("trot", (0.0, 0.0, -1.0), 0.4),
+    ("trot", (0.8, 0.0, 0.0), 0.4),
+    ("pronk", (0.3, 0.0, 0.0), 0.4),
+    ("bound", (0.3, 0.0, 0.0), 0.4),
+]
+
+
+@pytest.mark.parametrize(("gait", "command", "max_tilt"), _ENVELOPE, ids=[f"{g}-{c}" for g, c, _ in _ENVELOPE])
+def test_lockstep_expert_envelope(robot: RobotConfig, contract: PolicyContract, gait: str,
+                                  command: tuple[float, float, float], max_tilt: float) -> None:
+    evaluator = LockstepEvaluator(robot, contract)
+    ctl = GaitController(robot, contract)
+    scenario = Scenario(name=f"{gait}_{command}", gait=gait, command=command, duration_s=4.0)
+    trace = evaluator.run(ctl, scenario)
+    assert not fell(trace)
+    assert float(np.abs(trace.rpy[:, :2]).max()) < max_tilt
+    if command[2]:
+        # The turn is carried, not just survived: at least 70 % of the commanded heading change (ramp included).
+        turned = trace.rpy[-1, 2] - trace.rpy[0, 2]
+        assert turned / (command[2] * scenario.duration_s) > 0.7
+
+
+def test_command_is_rate_limited_from_rest(robot: RobotConfig, contract: PolicyContract) -> None:
+    ctl = GaitController(robot, contract)
+    run_open_loop(ctl, robot, contract, (0.5, 0.0, 1.0), steps=1)
+    ax, _, aw = ctl.config.cmd_accel
+    np.testing.assert_allclose(ctl._cmd, [ax * ctl.dt, 0.0, aw * ctl.dt])
+    run_open_loop(ctl, robot, contract, (0.5, 0.0, 1.0), steps=99)
+    np.testing.assert_allclose(ctl._cmd, [0.5, 0.0, 1.0])
+
+
+def test_stance_forces_carry_the_weight_and_push_level() -> None:
+    feet = np.array([[0.19, -0.14, -0.28], [0.19, 0.14, -0.28], [-0.19, -0.14, -0.28], [-0.19, 0.14, -0.28]])
+    share = np.full(4, 0.25)
+    f = GaitController._stance_forces(feet, share, 150.0, -10.0, 0.0, 0.0)
+    assert f.sum() == pytest.approx(150.0)
+    # Negative torque about x (the left side up): more force on the right feet (SDK rows 0 and 2).
+    assert (feet[:, 1] * f).sum() == pytest.approx(-10.0)
+    assert f[0] > f[1] and f[2] > f[3]
+    # A diagonal pair cannot push about its own line: only the torque's part across it is made.
+    diag = np.array([1.0, 0.0, 0.0, 1.0]) * 0.5
+    f = GaitController._stance_forces(feet, diag, 150.0, -10.0, 0.0, 0.0)
+    assert f[1] == 0.0 and f[2] == 0.0 and f.sum() == pytest.approx(150.0)
