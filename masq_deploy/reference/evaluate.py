@@ -199,6 +199,17 @@ def _forward_info(trace: Trace, scenario: Scenario) -> tuple[float, str, bool]:
     return fwd, f"> 0 m (commanded {want:.1f})", fwd > 0.0
 
 
+@_metric("tracking")
+def _tracking(trace: Trace, scenario: Scenario) -> tuple[float, str, bool]:
+    """Distance along the one commanded axis (forward or left, start heading's frame) against the commanded."""
+    axis = 0 if scenario.command[0] else 1
+    got = float(_displacement_body0(trace)[axis])
+    want = scenario.command[axis] * scenario.duration_s
+    name = (("backward", "forward"), ("right", "left"))[axis][want > 0]
+    passed = got * want > 0 and abs(got) >= 0.5 * abs(want) and not fell(trace)
+    return got, f"{name} >= 50 % of {abs(want):.1f} m", passed
+
+
 @_metric("schedule")
 def _schedule(trace: Trace, scenario: Scenario) -> tuple[float, str, bool]:
     keep = trace.time >= SCHEDULE_WARMUP_S
@@ -226,6 +237,13 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario(name="pronk_0.3", gait="pronk", command=(0.3, 0.0, 0.0), metrics=(*_FALL, "forward_info")),
     Scenario(name="push_30N", gait="trot", command=(0.5, 0.0, 0.0),
              pushes=(Push(at_s=4.0, force=(0.0, 30.0, 0.0), duration_s=0.1),), metrics=(*_FALL, "lateral_drift")),
+    # The edges of the trained command ranges, one axis at a time.
+    Scenario(name="trot_0.8", gait="trot", command=(0.8, 0.0, 0.0), metrics=("tracking", *_FALL)),
+    Scenario(name="back_0.5", gait="trot", command=(-0.5, 0.0, 0.0), metrics=("tracking", *_FALL)),
+    Scenario(name="left_0.3", gait="trot", command=(0.0, 0.3, 0.0), metrics=("tracking", *_FALL)),
+    Scenario(name="right_0.3", gait="trot", command=(0.0, -0.3, 0.0), metrics=("tracking", *_FALL)),
+    Scenario(name="yaw_1.0", gait="trot", command=(0.0, 0.0, 1.0), metrics=("heading", *_FALL)),
+    Scenario(name="yaw_-1.0", gait="trot", command=(0.0, 0.0, -1.0), metrics=("heading", *_FALL)),
 )
 
 

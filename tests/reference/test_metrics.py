@@ -1,0 +1,53 @@
+"""The scenario metrics on traces whose answers are known by construction."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from masq_deploy.reference.evaluate import METRICS, Scenario, Trace
+
+
+def _trace(path: np.ndarray, yaw0: float = 0.0, height: float = 0.3) -> Trace:
+    n = len(path)
+    rpy = np.zeros((n, 3))
+    rpy[:, 2] = yaw0
+    pos = np.column_stack([path, np.full(n, height)])
+    z3, z4 = np.zeros((n, 3)), np.zeros((n, 4), dtype=bool)
+    return Trace(time=np.linspace(0.0, 10.0, n), base_pos=pos, rpy=rpy, est_lin_vel=z3, true_lin_vel=z3,
+                 contact=z4, expected_stance=z4, foot_pos=np.zeros((n, 4, 3)), wall_s=0.0)
+
+
+def _line(d_world: tuple[float, float], n: int = 101) -> np.ndarray:
+    return np.linspace(0.0, 1.0, n)[:, None] * np.asarray(d_world)[None, :]
+
+
+@pytest.mark.parametrize(
+    ("command", "yaw0", "moved", "passed", "target"),
+    [
+        ((0.3, 0.0, 0.0), 0.0, (2.0, 0.0), True, "forward >= 50 % of 3.0 m"),
+        ((0.3, 0.0, 0.0), 0.0, (1.2, 0.0), False, "forward >= 50 % of 3.0 m"),
+        ((-0.5, 0.0, 0.0), 0.0, (-4.0, 0.3), True, "backward >= 50 % of 5.0 m"),
+        ((0.0, 0.3, 0.0), 0.0, (0.0, -2.0), False, "left >= 50 % of 3.0 m"),  # the wrong way
+        # Facing +y, moving +x in the world is moving right of the start heading.
+        ((0.0, -0.3, 0.0), math.pi / 2, (2.5, 0.0), True, "right >= 50 % of 3.0 m"),
+    ],
+)
+def test_tracking_measures_along_the_commanded_axis_of_the_start_heading(
+    command: tuple[float, float, float], yaw0: float, moved: tuple[float, float], passed: bool, target: str
+) -> None:
+    sc = Scenario(name="t", command=command, metrics=("tracking",))
+    value, text, ok = METRICS["tracking"](_trace(_line(moved), yaw0), sc)
+    axis = 0 if command[0] else 1
+    c, s = math.cos(yaw0), math.sin(yaw0)
+    along = (c * moved[0] + s * moved[1], -s * moved[0] + c * moved[1])[axis]
+    assert value == pytest.approx(along) and ok is passed and text == target
+
+
+def test_tracking_fails_a_run_that_fell_even_if_it_got_far() -> None:
+    sc = Scenario(name="t", command=(0.3, 0.0, 0.0), metrics=("tracking",))
+    tr = _trace(_line((3.0, 0.0)))
+    tr.base_pos[50, 2] = 0.1  # the trunk down on the floor half way
+    assert METRICS["tracking"](tr, sc)[2] is False
