@@ -360,6 +360,60 @@ class EpisodeData:
     wall_s: float
 
 
+#: Observation terms whose y component (index 1) changes sign in the left-right mirror image.
+_MIRROR_Y_TERMS = ("projected_gravity", "base_lin_vel")
+#: Commands that change sign in the mirror image: sideways velocity, yaw rate, body roll.
+_MIRROR_COMMANDS = ("lin_vel_y", "ang_vel_yaw", "body_roll")
+#: Own-leg terms (hip, thigh, calf per leg): the hip, an abduction joint, changes sign.
+_MIRROR_HIP_TERMS = ("dof_pos", "dof_vel", "last_action", "last_last_action")
+
+
+def mirror_episode(obs: np.ndarray, labels: np.ndarray, contract: PolicyContract) -> tuple[np.ndarray, np.ndarray]:
+    """The left-right mirror image of one episode's observations and labels (multi-agent layout).
+
+    The Go2 and every gait of the table are left-right symmetric, so the mirror image of a recorded episode is an
+    episode the robot could have walked: each leg does what its mirror leg did, with the hip (abduction)
+    angles, sideways velocity, yaw rate and roll reversed. Each leg's director value moves with it: a trot or
+    a pace mirrored is the same gait half a cycle later, a bound or a pronk is unchanged. Agent ids stay with
+    the leg position. Training on both halves leaves the student no preferred turning direction, which it cannot
+    correct by itself: the 35-value layout observes no yaw rate.
+
+    Args:
+        obs: (T, 4, obs_dim) observations, agents in the contract's leg order.
+        labels: (T, 4, 3) normalized actions (hip, thigh, calf).
+        contract: The layout (term slices, leg order, command names).
+
+    Returns:
+        New (obs, labels) arrays.
+    """
+    legs = list(contract.policy.leg_order)
+    swap = {"FL": "FR", "FR": "FL", "RL": "RR", "RR": "RL"}
+    perm = [legs.index(swap[leg]) for leg in legs]
+    out = obs[:, perm].copy()
+    lab = labels[:, perm].copy()
+    lab[..., 0] *= -1.0
+    slices = contract.term_slices()
+    for term in _MIRROR_HIP_TERMS:
+        if term in slices:
+            out[..., slices[term].start] *= -1.0
+    for term in _MIRROR_Y_TERMS:
+        if term in slices:
+            out[..., slices[term].start + 1] *= -1.0
+    if "base_ang_vel" in slices:
+        # Roll and yaw rates reverse; pitch rate does not.
+        sl = slices["base_ang_vel"]
+        out[..., sl.start] *= -1.0
+        out[..., sl.start + 2] *= -1.0
+    if "commands" in slices:
+        names = contract.commands.names
+        for name in _MIRROR_COMMANDS:
+            if name in names:
+                out[..., slices["commands"].start + names.index(name)] *= -1.0
+    if "agent_id" in slices:
+        out[..., slices["agent_id"]] = obs[..., slices["agent_id"]]
+    return out, lab
+
+
 class DaggerAgent:
     """The collection loop's policy: the expert and the student side by side, one of them in control.
 

@@ -38,6 +38,7 @@ from masq_deploy.reference.dagger import (
     CommandRanges,
     EpisodeData,
     Randomization,
+    mirror_episode,
     run_episode,
     sample_episode,
 )
@@ -75,6 +76,10 @@ class TrainConfig:
     seq_len: int = 50
     #: Episodes per gradient batch (four leg sequences each).
     batch_episodes: int = 16
+    #: Chance that an episode enters a batch as its left-right mirror image
+    #: (:func:`~masq_deploy.reference.dagger.mirror_episode`), drawn each time: the student then has no
+    #: preferred turning direction, which it could not correct, seeing no yaw rate.
+    mirror_prob: float = 0.5
     lr: float = 1e-3
     #: Learning rate at the end of the final epochs (cosine decay from ``lr``).
     final_lr: float = 3e-5
@@ -234,7 +239,8 @@ def _sequence_loss(actor: Any, obs: Any, labels: Any, mask: Any, h: Any) -> tupl
 
 
 def train_epoch(actor: Any, optim: Any, data: Sequence[EpisodeData], cfg: TrainConfig, rng: np.random.Generator,
-                lr_at: Callable[[float], float], report: Callable[[float, float], None] | None = None) -> float:
+                lr_at: Callable[[float], float], report: Callable[[float, float], None] | None = None,
+                contract: PolicyContract | None = None) -> float:
     """One pass over the dataset: batches of episodes, truncated BPTT along each, the state carried across chunks.
 
     Args:
@@ -245,6 +251,7 @@ def train_epoch(actor: Any, optim: Any, data: Sequence[EpisodeData], cfg: TrainC
         rng: Shuffles the episodes.
         lr_at: Learning rate as a function of the epoch's progress in [0, 1).
         report: Called with (progress, mean loss so far) after each gradient step.
+        contract: The layout, for mirror images (``cfg.mirror_prob``); no mirroring when None.
 
     Returns:
         The epoch's mean loss, weighted by labelled steps.
@@ -273,8 +280,11 @@ def train_epoch(actor: Any, optim: Any, data: Sequence[EpisodeData], cfg: TrainC
         mask = np.zeros((length, n), np.float32)
         for k, e in enumerate(eps):
             t = len(e.obs)
-            obs[:t, 4 * k:4 * k + 4] = e.obs
-            lab[:t, 4 * k:4 * k + 4] = e.labels
+            e_obs, e_lab = e.obs, e.labels
+            if contract is not None and cfg.mirror_prob > 0.0 and rng.random() < cfg.mirror_prob:
+                e_obs, e_lab = mirror_episode(e_obs, e_lab, contract)
+            obs[:t, 4 * k:4 * k + 4] = e_obs
+            lab[:t, 4 * k:4 * k + 4] = e_lab
             mask[:t, 4 * k:4 * k + 4] = 1.0
         obs_t, lab_t, mask_t = torch.from_numpy(obs), torch.from_numpy(lab), torch.from_numpy(mask)
         h = torch.zeros(1, n, actor.rnn_hidden)
@@ -382,7 +392,8 @@ class TrainResult:
 
 
 def _train_iteration(actor: Any, optim: Any, data: Sequence[EpisodeData], cfg: TrainConfig,
-                     rng: np.random.Generator, it: int, beta: float, prog: Progress) -> float:
+                     rng: np.random.Generator, it: int, beta: float, prog: Progress,
+                     contract: PolicyContract | None = None) -> float:
     """The epochs after one iteration's collection; the last iteration adds the cosine-decayed final epochs."""
     last = it == cfg.iterations - 1
     epochs = cfg.epochs + (cfg.final_epochs if last else 0)
@@ -400,7 +411,7 @@ def _train_iteration(actor: Any, optim: Any, data: Sequence[EpisodeData], cfg: T
             prog.update(f"iter {it + 1}/{cfg.iterations} beta {beta:.2f} | train epoch {e + 1}/{epochs} "
                         f"{100 * frac:3.0f}% loss {mean:.4f}")
 
-        loss = train_epoch(actor, optim, data, cfg, rng, lr_at, report)
+        loss = train_epoch(actor, optim, data, cfg, rng, lr_at, report, contract=contract)
     return loss
 
 
@@ -469,7 +480,7 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
                             f"{cfg.steps_per_iteration} steps, {len(new)} episodes, {sum(e.fell for e in new)} falls")
             data.extend(e for e in new if len(e.obs))
             collect_s = time.perf_counter() - wall0
-            loss = _train_iteration(actor, optim, data, cfg, rng, it, beta, prog)
+            loss = _train_iteration(actor, optim, data, cfg, rng, it, beta, prog, contract=contract)
             steps = int(sum(e.steps for e in new))
             student_steps = int(sum((~e.expert_acted).sum() for e in new))
             row = {"iteration": it, "beta": beta, "episodes": len(new), "steps": steps,

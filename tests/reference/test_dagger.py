@@ -16,6 +16,7 @@ from masq_deploy.reference.dagger import (  # noqa: E402
     CommandRanges,
     EpisodeSpec,
     Randomization,
+    mirror_episode,
     run_episode,
     sample_episode,
 )
@@ -152,3 +153,41 @@ def test_shipped_default_policy_walks_over_dds_measured_from_the_fake_robots_gro
     assert trace.contact.any(axis=0).all() and not trace.contact.all(axis=0).any()
     assert next(r.value for r in report.rows if r.metric == "forward_info") >= 1.2, report.table()
     assert not fell(trace), report.table()
+
+
+def test_mirror_image_is_an_involution_that_flips_the_lateral_quantities() -> None:
+    contract = reference_contract(ROBOT)
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(7, 4, 35)).astype(np.float32)
+    obs[..., 34] = [0.0, 1.0, 2.0, 3.0]
+    lab = rng.normal(size=(7, 4, 3)).astype(np.float32)
+    m_obs, m_lab = mirror_episode(obs, lab, contract)
+    back_obs, back_lab = mirror_episode(m_obs, m_lab, contract)
+    assert np.array_equal(back_obs, obs) and np.array_equal(back_lab, lab)
+    # FL (agent 0) takes FR's (agent 1) row: hip angle, hip velocity and hip actions reversed, the rest kept.
+    fl, fr = 0, 1
+    assert m_obs[:, fl, 0].tolist() == (-obs[:, fr, 0]).tolist() and np.array_equal(m_obs[:, fl, 1:3], obs[:, fr, 1:3])
+    assert np.array_equal(m_obs[:, fl, [3, 6, 9]], -obs[:, fr, [3, 6, 9]])
+    assert m_obs[:, fl, 12].tolist() == obs[:, fr, 12].tolist()  # the director moves with the leg
+    flipped = [14, 17, 18, 27, 32]  # gravity y, commanded vy, wz and roll, estimated vy
+    assert np.array_equal(m_obs[:, fl, flipped], -obs[:, fr, flipped])
+    assert np.array_equal(m_obs[:, fl, [13, 15, 16, 19, 31, 33]], obs[:, fr, [13, 15, 16, 19, 31, 33]])
+    assert m_obs[..., 34].tolist() == obs[..., 34].tolist()  # agent ids stay with the position
+    assert np.array_equal(m_lab[:, fl], lab[:, fr] * np.array([-1.0, 1.0, 1.0], np.float32))
+
+
+def test_mirror_image_of_a_walked_episode_is_the_mirrored_walk() -> None:
+    # A pronk moves all legs together, so its mirror image needs no clock shift: sideways left, mirrored, is the
+    # same walk sideways right, step for step, through the whole deployed loop and the expert.
+    robot = dataclasses.replace(ROBOT, safety=dataclasses.replace(ROBOT.safety, stand_duration_s=0.2))
+    contract = reference_contract(robot)
+
+    def walk(vy: float, wz: float) -> object:
+        spec = EpisodeSpec(seed=1, gait="pronk", duration_s=1.0, commands=[(0.0, (0.2, vy, wz))], pushes=[], beta=1.0)
+        return run_episode(spec, robot, contract, expert_factory=GaitController)
+
+    left, right = walk(0.1, 0.3), walk(-0.1, -0.3)
+    m_obs, m_lab = mirror_episode(left.obs, left.labels, contract)
+    assert np.abs(left.obs - right.obs).max() > 0.05  # the two walks differ...
+    assert np.abs(m_obs - right.obs).max() < 2e-3  # ...by the mirror image
+    assert np.abs(m_lab - right.labels).max() < 2e-3
