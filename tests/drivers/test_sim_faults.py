@@ -120,6 +120,8 @@ def test_stall_behind_finds_only_a_stall_that_covers_the_watchdog_window() -> No
     # A trip long after any stall, or before one began, has another cause.
     assert stall_behind(summary, 250.0, 0.020) is None
     assert stall_behind(summary, 199.99, 0.020) is None
-    # A short stall that ended more than the watchdog's window before the trip explains nothing.
+    # A short stall explains nothing, inside the window or not: the rest of the silence had another cause.
     assert stall_behind(summary, 300.030, 0.020) is None
+    assert stall_behind(summary, 300.021, 0.020) is None
+    assert stall_behind({"stalls": [[400.0, 15.0]]}, 400.021, 0.020) == (400.0, 15.0)
     assert stall_behind({}, 1.0, 0.020) is None

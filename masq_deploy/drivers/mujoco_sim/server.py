@@ -35,6 +35,8 @@ NUM_JOINTS = 12
 MODE_FOC = 0x01
 #: A tick that starts this much after its deadline (s) is recorded as a stall of the fake robot.
 STALL_S = 0.005
+#: A stall explains a state-watchdog trip only if it lasted at least this share of the watchdog's limit.
+STALL_SHARE = 0.75
 #: How many of the latest stalls are kept.
 STALLS_KEPT = 64
 
@@ -443,10 +445,12 @@ def stall_behind(summary: dict, t: float, state_timeout_s: float) -> tuple[float
         state_timeout_s: The watchdog's limit (s).
 
     Returns:
-        ``(start, length_ms)`` of a stall that began before ``t`` and was still going ``state_timeout_s``
-        before it (so no state could have been sent in the watchdog's window), or None.
+        ``(start, length_ms)`` of a stall that began before ``t``, overlapped the watchdog's window and lasted
+        at least :data:`STALL_SHARE` of it (a shorter one leaves the rest of the silence to another cause, the
+        controller's own host among them), or None.
     """
     for start, ms in reversed(summary.get("stalls", [])):
-        if start <= t and start + ms / 1e3 >= t - state_timeout_s:
+        long_enough = ms / 1e3 >= STALL_SHARE * state_timeout_s
+        if long_enough and start <= t and start + ms / 1e3 >= t - state_timeout_s:
             return float(start), float(ms)
     return None
