@@ -38,8 +38,8 @@ def _sim_processes(parent: int) -> list[int]:
     return pids
 
 
-#: What the dry run prints when the fake robot's own stall, not the run, tripped the state watchdog.
-HOST_STALL_NOTE = "note: the fake robot itself was held up"
+#: What the dry run prints when the host, holding up the fake robot or the loop, tripped the state watchdog.
+HOST_STALL_NOTE = "itself was held up"
 
 
 def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_policy_path: Path) -> None:
@@ -87,7 +87,7 @@ def test_a_stalled_fake_robot_trips_the_watchdog_and_the_dry_run_names_the_cause
     )
     assert proc.returncode == 1, proc.stdout + proc.stderr
     assert "ended: damping: state_timeout" in proc.stdout
-    note = next(line for line in proc.stderr.splitlines() if line.startswith(HOST_STALL_NOTE))
+    note = next(line for line in proc.stderr.splitlines() if line.startswith("note: the fake robot itself was held up"))
     held_ms = float(note.split("held up ", 1)[1].split(" ms", 1)[0])
     assert 45.0 < held_ms < 70.0, note
     assert "check --latency" in note
@@ -95,9 +95,10 @@ def test_a_stalled_fake_robot_trips_the_watchdog_and_the_dry_run_names_the_cause
     assert summary["fault_stall"] == 1 and summary["stalls_over_state_timeout"] >= 1
 
 
-def test_ctrl_c_sits_then_exits_and_the_fake_robot_goes_with_it(tmp_path: Path, example_policy_path: Path) -> None:
+def _interrupted_dry_run(runs: Path, policy: Path) -> tuple[subprocess.Popen, str, str]:
+    """A dry run, Ctrl-C'd once it walks; returns the process and its output."""
     proc = subprocess.Popen(
-        _cli("dry-run", "--policy", str(example_policy_path), "--auto", "--runs", str(tmp_path)),
+        _cli("dry-run", "--policy", str(policy), "--auto", "--runs", str(runs)),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -116,6 +117,15 @@ def test_ctrl_c_sits_then_exits_and_the_fake_robot_goes_with_it(tmp_path: Path, 
     finally:
         if proc.poll() is None:
             proc.kill()
+    return proc, out, err
+
+
+def test_ctrl_c_sits_then_exits_and_the_fake_robot_goes_with_it(tmp_path: Path, example_policy_path: Path) -> None:
+    proc, out, err = _interrupted_dry_run(tmp_path, example_policy_path)
+    if proc.returncode == 1 and HOST_STALL_NOTE in err:
+        # The host held a side up past the watchdog before the Ctrl-C (the dry run says which): once more.
+        time.sleep(0.5)
+        proc, out, err = _interrupted_dry_run(tmp_path, example_policy_path)
     assert proc.returncode == 130, out + err
     assert "ended: interrupted" in out
     run_dir = Path(next(line.split(": ", 1)[1] for line in out.splitlines() if line.startswith("run directory:")))

@@ -155,19 +155,17 @@ def dry_run(args: argparse.Namespace) -> int:
 
 
 def _explain(args: argparse.Namespace, result: Any, summary: dict) -> None:
-    """Say so when the fake robot itself, not the run, caused a state-watchdog trip."""
+    """Say so when the host, holding up the fake robot or this loop, caused a state-watchdog trip."""
     from masq_deploy.config import load_robot_config
-    from masq_deploy.drivers.mujoco_sim.server import stall_behind
+    from masq_deploy.drivers.mujoco_sim.server import host_stall_behind
 
-    fault = result.fault
-    if fault is None or fault.kind != "state_timeout":
-        return
     limit = load_robot_config(args.robot).safety.state_timeout_s
-    stall = stall_behind(summary, fault.t, limit)
-    if stall is None:
+    found = host_stall_behind(result.fault, summary, limit)
+    if found is None:
         return
+    who, ms = found
     print(
-        f"note: the fake robot itself was held up {stall[1]:.1f} ms when the watchdog tripped: this host did not run "
-        "it on time (a busy or virtual machine), so it went silent. `masq-deploy check --latency` measures the host",
+        f"note: {who} itself was held up {ms:.1f} ms when the watchdog tripped: this host did not run it on time "
+        "(a busy or virtual machine). `masq-deploy check --latency` measures the host",
         file=sys.stderr,
     )

@@ -127,14 +127,12 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
 
 
 def host_stall(attempt: _Attempt, state_timeout_s: float) -> float | None:
-    """Length (ms) of the fake robot's own stall that ended this attempt through the state watchdog, or None."""
-    from masq_deploy.drivers.mujoco_sim.server import stall_behind
+    """Length (ms) of the host stall (of the fake robot or of the loop) that ended this attempt through the state
+    watchdog, or None."""
+    from masq_deploy.drivers.mujoco_sim.server import host_stall_behind
 
-    f = attempt.fault
-    if f is None or f.kind != "state_timeout":
-        return None
-    stall = stall_behind(attempt.sim_summary, f.t, state_timeout_s)
-    return None if stall is None else stall[1]
+    found = host_stall_behind(attempt.fault, attempt.sim_summary, state_timeout_s)
+    return None if found is None else found[1]
 
 
 def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENARIOS, *, robot_name: str = "go2",
@@ -148,9 +146,10 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENAR
     (stand, walk ``duration_s``, sit), and record the ground truth the fake robot publishes on
     rt/sportmodestate beside what the loop measured.
 
-    A scenario whose run the state watchdog ended while the fake robot itself was stalled (its own record
-    shows its loop held up past the watchdog: the host did not run it) says nothing about the policy; it is run
-    again, up to ``stall_reruns`` times, and the table says so in a ``host_stall_rerun`` row.
+    A scenario whose run the state watchdog ended while the host held up the fake robot (its own record shows a
+    stall covering the watchdog's window) or the control loop (the tripping tick started that late) says nothing
+    about the policy; it is run again, up to ``stall_reruns`` times, and the table says so in a
+    ``host_stall_rerun`` row.
 
     Args:
         policy_path: The ``.onnx`` file.
@@ -205,7 +204,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENAR
             rows.extend(_score(robot, contract, sc, trace, extra))
             for ms in stalls:
                 rows.append(Row(scenario=sc.name, metric="host_stall_rerun", value=ms,
-                                target=f"(info) an earlier run ended by a {ms:.0f} ms stall of the fake robot: rerun",
+                                target=f"(info) an earlier run ended by a {ms:.0f} ms host stall: rerun",
                                 passed=True))
             if att.exit_code != 0:
                 # A run that ended otherwise than by its profile (a fault, a lost link) is a failure of its own, and

@@ -170,7 +170,14 @@ class ControlLoop:
         t3 = clk.now()
         tm.section("policy", t3 - t2)
 
-        cmd = self.sup.tick(start, st, state_age=start - st.stamp, q_policy=self.q_policy, policy_ok=self._policy_ok)
+        cmd = self.sup.tick(
+            start,
+            st,
+            state_age=start - st.stamp,
+            q_policy=self.q_policy,
+            policy_ok=self._policy_ok,
+            tick_late_s=start - deadline,
+        )
         if self.sup.mode is not Mode.POLICY:
             self._policy_ok = True
         t4 = clk.now()

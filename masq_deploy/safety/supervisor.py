@@ -75,6 +75,8 @@ class SafetyEvent:
     kind: str
     reason: str
     mode: Mode
+    #: How late the tick that raised it started against its deadline (s): a loop the host held up shows here.
+    tick_late_s: float = 0.0
 
 
 def _smooth(alpha: float) -> float:
@@ -130,6 +132,7 @@ class Supervisor:
         self._interp_t0 = 0.0
         self._interp_T = 1.0
         self._now = 0.0
+        self._tick_late = 0.0
 
     # ---- inputs from other threads ----------------------------------------------------------------
     def request(self, action: str, reason: str = "operator") -> None:
@@ -150,7 +153,7 @@ class Supervisor:
             if last is not None and self._now - last < _EVENT_LOG_PERIOD:
                 return
             self._last_logged[kind] = self._now
-        ev = SafetyEvent(self._now, kind, reason, self.mode)
+        ev = SafetyEvent(self._now, kind, reason, self.mode, self._tick_late)
         self.events.append(ev)
         log.log(logging.INFO if kind == "transition" else logging.WARNING, "[%s] %s: %s", self.mode.value, kind, reason)
         if self.on_event is not None:
@@ -177,7 +180,7 @@ class Supervisor:
         """Latch DAMPING because of a fault (also callable by the loop, e.g. for a failed policy step)."""
         if self.mode is not Mode.DAMPING:
             self._enter(Mode.DAMPING, f"{kind}: {reason}", q)
-            self.latched = SafetyEvent(self._now, kind, reason, Mode.DAMPING)
+            self.latched = SafetyEvent(self._now, kind, reason, Mode.DAMPING, self._tick_late)
         self._event(kind, reason)
 
     def _start_interp(self, q_from: np.ndarray, q_to: np.ndarray, duration: float) -> None:
@@ -221,6 +224,7 @@ class Supervisor:
         state_age: float,
         q_policy: np.ndarray | None = None,
         policy_ok: bool = True,
+        tick_late_s: float = 0.0,
     ) -> JointCommand:
         """One command tick.
 
@@ -230,10 +234,12 @@ class Supervisor:
             state_age: Seconds since that state was received.
             q_policy: (12,) the policy's joint targets (SDK order), in POLICY.
             policy_ok: False when the observation or action held NaN/Inf this tick.
+            tick_late_s: How late this tick started (s); kept in the events it raises.
 
         Returns:
             The command to send (reused between ticks).
         """
+        self._tick_late = tick_late_s
         self.apply_requests(now, state)
         q, dq = state.q, state.dq
 
@@ -241,10 +247,11 @@ class Supervisor:
             if not (np.isfinite(q).all() and np.isfinite(dq).all() and np.isfinite(state.quat).all()):
                 self.fault("bad_state", "state holds NaN or Inf", np.nan_to_num(q))
             elif state_age > self.safety.state_timeout_s:
+                late = f"; this tick started {tick_late_s * 1e3:.1f} ms late" if tick_late_s > 0.001 else ""
                 self.fault(
                     "state_timeout",
                     f"no fresh LowState for {state_age * 1e3:.1f} ms "
-                    f"(limit {self.safety.state_timeout_s * 1e3:.0f} ms)",
+                    f"(limit {self.safety.state_timeout_s * 1e3:.0f} ms){late}",
                     q,
                 )
         if self.mode in (Mode.STAND, Mode.POLICY, Mode.SIT):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -10,8 +11,9 @@ from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
 
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.go2.go2 import Go2Driver
-from masq_deploy.drivers.mujoco_sim.server import ScheduledFault, stall_behind
+from masq_deploy.drivers.mujoco_sim.server import ScheduledFault, host_stall_behind, stall_behind
 from masq_deploy.errors import ConfigError
+from masq_deploy.safety.supervisor import Mode, SafetyEvent
 
 ROBOT = load_robot_config("go2")
 
@@ -125,3 +127,14 @@ def test_stall_behind_finds_only_a_stall_that_covers_the_watchdog_window() -> No
     assert stall_behind(summary, 300.021, 0.020) is None
     assert stall_behind({"stalls": [[400.0, 15.0]]}, 400.021, 0.020) == (400.0, 15.0)
     assert stall_behind({}, 1.0, 0.020) is None
+
+
+def test_host_stall_behind_names_the_side_the_host_held_up() -> None:
+    trip = SafetyEvent(t=200.021, kind="state_timeout", reason="no fresh LowState", mode=Mode.DAMPING)
+    assert host_stall_behind(trip, {"stalls": [[200.0, 30.0]]}, 0.020) == ("the fake robot", 30.0)
+    late = dataclasses.replace(trip, tick_late_s=0.018)
+    assert host_stall_behind(late, {"stalls": []}, 0.020) == ("the control loop", pytest.approx(18.0))
+    assert host_stall_behind(dataclasses.replace(trip, tick_late_s=0.004), {}, 0.020) is None
+    tilt = SafetyEvent(t=200.021, kind="tilt", reason="pitch", mode=Mode.DAMPING, tick_late_s=0.05)
+    assert host_stall_behind(tilt, {"stalls": [[200.0, 30.0]]}, 0.020) is None
+    assert host_stall_behind(None, {}, 0.020) is None

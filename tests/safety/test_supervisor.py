@@ -145,6 +145,15 @@ def test_the_fault_that_latched_damping_is_kept_not_the_ones_after_it() -> None:
     assert (rig.sup.latched.kind, rig.sup.latched.reason) == ("damping_request", "operator pressed damping")
 
 
+def test_a_late_tick_says_so_in_the_watchdog_trip_it_raises() -> None:
+    rig = Rig()
+    rig.stand()
+    rig.t += DT
+    rig.sup.tick(rig.t, rig.state, state_age=0.024, tick_late_s=0.018)
+    assert rig.sup.latched.kind == "state_timeout" and rig.sup.latched.tick_late_s == 0.018
+    assert rig.sup.latched.reason.endswith("(limit 20 ms); this tick started 18.0 ms late")
+
+
 def test_estop_from_another_thread_acts_on_next_tick() -> None:
     rig = Rig()
     rig.stand()

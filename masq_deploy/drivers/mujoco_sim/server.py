@@ -454,3 +454,27 @@ def stall_behind(summary: dict, t: float, state_timeout_s: float) -> tuple[float
         if long_enough and start <= t and start + ms / 1e3 >= t - state_timeout_s:
             return float(start), float(ms)
     return None
+
+
+def host_stall_behind(fault: object, summary: dict, state_timeout_s: float) -> tuple[str, float] | None:
+    """Which side the host held up when a state-watchdog trip ended a HIL run, if either.
+
+    Args:
+        fault: The event that latched DAMPING (:class:`~masq_deploy.safety.supervisor.SafetyEvent`), or None.
+        summary: The fake robot's summary, with its stalls.
+        state_timeout_s: The watchdog's limit (s).
+
+    Returns:
+        ``("the fake robot", ms)`` when its own stall covered the watchdog's window (:func:`stall_behind`),
+        ``("the control loop", ms)`` when the tick that tripped started at least :data:`STALL_SHARE` of the
+        limit late, or None: the trip had another cause.
+    """
+    if fault is None or getattr(fault, "kind", None) != "state_timeout":
+        return None
+    stall = stall_behind(summary, fault.t, state_timeout_s)
+    if stall is not None:
+        return "the fake robot", stall[1]
+    late = float(getattr(fault, "tick_late_s", 0.0))
+    if late >= STALL_SHARE * state_timeout_s:
+        return "the control loop", late * 1e3
+    return None
