@@ -120,6 +120,11 @@ class GaitControllerConfig:
     #: Yaw torque per unit yaw-rate error (N m s/rad), pushed by tangential stance forces. The stance legs are too
     #: soft at the contract's gains to follow a short tangential sweep; this carries the turn that their lag loses.
     yaw_torque_gain: float = 30.0
+    #: Largest distance (m) a stance foot's plan may run ahead of the measured foot along x; 0 leaves it
+    #: unbounded. At speed the soft legs lag the sweep, and an unbounded plan runs out past the leg's reach (the
+    #: calf at its stop by the end of every stance): the fall at vx 1.0 m/s. 0.06 walks 1.0 m/s at 0.9 m/s; the
+    #: bundled policy was distilled with it off.
+    stance_lead_max: float = 0.0
 
     #: Per-gait changes of the fields above, keyed by the name :func:`classify_gait` gives the phases. The motor
     #: gains cannot change per gait: they are the contract's.
@@ -376,6 +381,9 @@ class GaitController:
         sweep = v_ref + wz_ref * np.stack([-foot[:, 1], foot[:, 0], np.zeros(4)], axis=1)
         foot[stance, :2] -= sweep[stance, :2] * dt
         foot[stance, 2] = nominal[stance, 2]
+        if cfg.stance_lead_max > 0.0:
+            d = cfg.stance_lead_max
+            foot[stance, 0] = np.clip(foot[stance, 0], feet[stance, 0] - d, feet[stance, 0] + d)
 
         # Swing: from lift-off to the Raibert target, raised by the bump.
         swing = ~stance

@@ -246,6 +246,16 @@ def test_lockstep_expert_envelope(robot: RobotConfig, contract: PolicyContract, 
         assert turned / (command[2] * scenario.duration_s) > 0.7
 
 
+def test_a_stance_plan_held_near_the_measured_foot_walks_one_metre_per_second(
+        robot: RobotConfig, contract: PolicyContract) -> None:
+    evaluator = LockstepEvaluator(robot, contract)
+    scenario = Scenario(name="trot_1.0", gait="trot", command=(1.0, 0.0, 0.0), duration_s=10.0)
+    capped = evaluator.run(GaitController(robot, contract, GaitControllerConfig(stance_lead_max=0.06)), scenario)
+    assert not fell(capped) and float(np.abs(capped.rpy[:, :2]).max()) < 0.4
+    speed = (capped.base_pos[-1, 0] - capped.base_pos[0, 0]) / scenario.duration_s
+    assert speed > 0.8, f"{speed:.2f} m/s for 1.0 commanded"
+
+
 def test_command_is_rate_limited_from_rest(robot: RobotConfig, contract: PolicyContract) -> None:
     ctl = GaitController(robot, contract)
     run_open_loop(ctl, robot, contract, (0.5, 0.0, 1.0), steps=1)
