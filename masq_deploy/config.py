@@ -7,6 +7,7 @@ key and what was expected.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from pathlib import Path
 
@@ -160,6 +161,23 @@ class SafetySection:
 
 
 @dataclasses.dataclass(kw_only=True, frozen=True)
+class HeadingSection:
+    """Heading hold in POLICY (see :mod:`masq_deploy.runtime.heading`)."""
+
+    #: Hold the heading in POLICY. Off: the operator's yaw rate goes to the policy unchanged.
+    hold: bool = True
+    #: Yaw-rate correction per radian of heading error ((rad/s)/rad).
+    gain: float = dataclasses.field(default=1.0, metadata={"min": 0.0, "max": 10.0})
+    #: Largest correction added to the operator's yaw rate (rad/s).
+    max_correction: float = dataclasses.field(default=0.3, metadata={"min": 0.0, "max": 2.0})
+    #: Largest heading error kept (rad); the reference is pulled back to within it of the measured heading.
+    leash: float = dataclasses.field(default=0.3, metadata={"min": 0.0, "max": math.pi})
+
+    def __post_init__(self) -> None:
+        check(not self.hold or self.gain > 0.0, "gain", "a value > 0 while heading.hold is true")
+
+
+@dataclasses.dataclass(kw_only=True, frozen=True)
 class RobotConfig:
     """A whole firmware config file."""
 
@@ -170,6 +188,8 @@ class RobotConfig:
     rates: RatesSection
     dds: DdsSection
     safety: SafetySection
+    #: Heading hold; on with the defaults when the file has no [heading] table.
+    heading: HeadingSection = dataclasses.field(default_factory=HeadingSection)
     #: State estimator parameters (see :class:`masq_deploy.runtime.estimator.EstimatorConfig`).
     estimator: dict = dataclasses.field(default_factory=dict)
 

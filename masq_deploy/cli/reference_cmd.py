@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -50,12 +51,16 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
                    help="run only these scenarios (repeatable)")
     p.add_argument("--runs", type=Path, default=None, help="keep the HIL run directories here (default: discard)")
     p.add_argument("--no-rt", action="store_true", help="HIL: do not ask for real-time priority")
+    p.add_argument("--robot", default="go2", help="robot config name or .toml path (default go2)")
+    p.add_argument("--no-heading-hold", action="store_true",
+                   help="pass the scenario's yaw-rate command to the policy unchanged (default: the config's hold)")
 
 
 @command("evaluate", help="score a policy on the reference scenario table (lockstep, or HIL with --hil)",
          add_arguments=_add_eval)
 def evaluate(args: argparse.Namespace) -> int:
     """Run the table, print it; exit 1 if any row fails."""
+    from masq_deploy.config import load_robot_config
     from masq_deploy.errors import ConfigError
     from masq_deploy.reference.evaluate import SCENARIOS
     from masq_deploy.reference.hil import evaluate_hil
@@ -73,9 +78,14 @@ def evaluate(args: argparse.Namespace) -> int:
         print(f"  {name} done", file=sys.stderr, flush=True)
 
     scenarios = [table[n] for n in names]
+    robot = load_robot_config(args.robot)
+    if args.no_heading_hold:
+        robot = dataclasses.replace(robot, heading=dataclasses.replace(robot.heading, hold=False))
     if args.hil:
-        report = evaluate_hil(policy, scenarios, realtime=not args.no_rt, run_root=args.runs, progress=progress)
+        report = evaluate_hil(policy, scenarios, robot_name=args.robot, robot=robot, realtime=not args.no_rt,
+                              run_root=args.runs, progress=progress)
     else:
-        report = evaluate_lockstep(policy, scenarios, progress=progress)
+        report = evaluate_lockstep(policy, scenarios, robot=robot, progress=progress)
+    print(f"heading hold: {'on' if robot.heading.hold else 'off'}")
     print(report.table())
     return 0 if report.passed else 1

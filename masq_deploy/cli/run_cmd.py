@@ -39,6 +39,14 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--duration", type=float, default=None, help="run this long (s), then SIT and exit 0")
     p.add_argument(
+        "--no-heading-hold",
+        dest="heading_hold",
+        action="store_const",
+        const=False,
+        default=None,
+        help="pass the yaw-rate command to the policy unchanged (default: the config's [heading] hold)",
+    )
+    p.add_argument(
         "--commands",
         type=Path,
         default=None,
@@ -99,6 +107,7 @@ def _session(args: argparse.Namespace, *, interface: str | None, domain: int | N
         run_root=args.runs,
         realtime=not args.no_rt,
         cpu=args.cpu,
+        heading_hold=args.heading_hold,
     )
     link = robot_link_from_args(args)
     remote = {} if link is None else {"operator": link.operator, "sinks": [link.sink], "on_tick": link.on_tick}

@@ -112,7 +112,7 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
         opts = RunOptions(robot=robot_name, policy=policy_path, interface="lo", domain=domain, auto=True,
                           profile=profile, run_root=root, realtime=realtime, keyboard=False, use_remote=False)
         with quiet_supervisor():
-            result = run_session(opts, install_signals=False, on_tick=on_tick)
+            result = run_session(opts, robot=robot, install_signals=False, on_tick=on_tick)
         attempt.exit_code, attempt.reason, attempt.fault = result.exit_code, result.reason, result.fault
     except MasqDeployError as exc:
         # One scenario that cannot run (no fake robot, a refused start) fails its rows; the rest still run.
@@ -136,7 +136,7 @@ def host_stall(attempt: _Attempt, state_timeout_s: float) -> float | None:
 
 
 def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENARIOS, *, robot_name: str = "go2",
-                 realtime: bool = True, run_root: Path | None = None, stall_reruns: int = 1,
+                 robot: RobotConfig | None = None, realtime: bool = True, run_root: Path | None = None, stall_reruns: int = 1,
                  progress: Callable[[str], None] | None = None) -> EvalReport:
     """The scenario table in real time over DDS: ``masq-deploy sim`` in its own process, the run path here.
 
@@ -155,6 +155,8 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENAR
         policy_path: The ``.onnx`` file.
         scenarios: Which scenarios; the evaluator's table by default.
         robot_name: Robot config of both sides.
+        robot: The control side's config, when it differs from ``robot_name``'s (the fake robot still loads
+            ``robot_name``): e.g. with the heading hold switched off.
         realtime: Ask for real-time priority for the control loop, as ``masq-deploy dry-run`` does.
         run_root: Where the run directories go; a temporary directory when None.
         stall_reruns: How many times a scenario ended by a stall of the fake robot is run again.
@@ -167,7 +169,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENAR
     from masq_deploy.runtime.onnx_policy import OnnxPolicy
 
     configure_cyclonedds("lo")
-    robot = load_robot_config(robot_name)
+    robot = robot if robot is not None else load_robot_config(robot_name)
     policy_path = Path(policy_path)
     contract = OnnxPolicy.load(policy_path).contract
     rows: list[Row] = []

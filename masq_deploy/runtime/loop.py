@@ -18,6 +18,7 @@ from masq_deploy.drivers.base import Driver, RobotState
 from masq_deploy.errors import DriverError
 from masq_deploy.runtime.clock import Clock, MonotonicClock
 from masq_deploy.runtime.gait import Commands, GaitClock
+from masq_deploy.runtime.heading import HeadingHold
 from masq_deploy.runtime.observation import ActionDecoder, ObservationBuilder, ObsInputs
 from masq_deploy.runtime.operator import OperatorInput, RemoteMapper
 from masq_deploy.runtime.timing import LoopTiming
@@ -81,6 +82,7 @@ class ControlLoop:
             self.gait = GaitClock(c)
             self.commands = Commands(c)
             self.commands.apply_gait(self.gait.gait)
+            self.heading = HeadingHold(robot.heading, c.policy.dt)
             self._actions = np.zeros((c.num_agents, c.act_dim), dtype=np.float32)
         self._epoch = 0
         self._policy_phase = 0
@@ -94,6 +96,7 @@ class ControlLoop:
         self.inputs.last_action[:] = 0.0
         self.inputs.last_last_action[:] = 0.0
         self.gait.reset()
+        self.heading.reset()
         self._policy_phase = tick % self.decimation
         self.q_policy = None
         log.info("policy started (hidden state reset)")
@@ -108,10 +111,8 @@ class ControlLoop:
             except ValueError as exc:
                 log.warning("%s", exc)
                 self.operator.set_gait(self.gait.gait)
-        if self.operator_lost:
-            self.commands.set_velocity(0.0, 0.0, 0.0)
-        else:
-            self.commands.set_velocity(snap.vx, snap.vy, snap.wz)
+        vx, vy, wz = (0.0, 0.0, 0.0) if self.operator_lost else (snap.vx, snap.vy, snap.wz)
+        self.commands.set_velocity(vx, vy, self.heading.update(float(st.rpy[2]), wz))
         x.q[:] = st.q
         x.dq[:] = st.dq
         x.projected_gravity[:] = est.projected_gravity
@@ -221,6 +222,7 @@ class ControlLoop:
         }
         if self.policy is not None:
             rec["velocity"] = self.commands.velocity()
+            rec["heading_correction"] = self.heading.correction
             rec["gait"] = self.gait.gait
             rec["expected_stance"] = self.gait.expected_stance()
             rec["phases"] = self.gait.phases()

@@ -54,6 +54,8 @@ class RunOptions:
     use_remote: bool = True
     #: Give up waiting for SIT to finish after Ctrl-C, then damp (s).
     sit_timeout_s: float = 6.0
+    #: Heading hold on or off for this run; None keeps the robot config's [heading] hold.
+    heading_hold: bool | None = None
 
 
 @dataclasses.dataclass
@@ -116,6 +118,8 @@ def run_session(
     from masq_deploy.runtime.estimator import StateEstimator
 
     robot = robot or load_robot_config(opts.robot)
+    if opts.heading_hold is not None:
+        robot = dataclasses.replace(robot, heading=dataclasses.replace(robot.heading, hold=opts.heading_hold))
     policy = policy if policy is not None else load_policy(opts.policy)
     checks.check_contract(policy.contract, robot)
     profile = load_profile(opts.profile) if opts.profile else None

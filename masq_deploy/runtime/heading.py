@@ -1,0 +1,73 @@
+"""Heading hold: closes the yaw loop around a policy that cannot see its own heading.
+
+The paper's per-leg observation carries no yaw and no yaw rate, so a MASQ policy walking "straight" turns by
+whatever its gait's small asymmetries add up to: a few hundredths of a radian per second, which over ten
+seconds at 0.5 m/s moves the robot tens of centimetres sideways. The robot does know its heading: the IMU
+reports yaw. Heading hold keeps a reference heading that advances at the operator's yaw-rate command and feeds
+the policy that command plus a bounded correction toward the reference, as legged_gym's heading command does.
+
+- The reference starts at the measured heading when POLICY starts (:meth:`HeadingHold.reset`).
+- Each policy step: ``ref += wz_cmd * dt``; the error ``ref - yaw`` (wrapped to [-pi, pi]) is bounded by
+  ``leash``, and the reference is pulled back with it, so a turn the robot cannot keep up with, or a push that
+  spins it, never winds up into a long correction; the policy sees
+  ``wz_cmd + clip(gain * error, +-max_correction)``.
+- A yaw reading that is not finite skips the correction for that step (the operator's command goes through).
+
+The correction is visible in the command the policy observes and in telemetry (``velocity``), not hidden.
+"""
+
+from __future__ import annotations
+
+import math
+
+from masq_deploy.config import HeadingSection
+
+
+def wrap_angle(a: float) -> float:
+    """``a`` wrapped to [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class HeadingHold:
+    """The heading reference and its yaw-rate correction, updated once per policy step.
+
+    Args:
+        config: The robot's [heading] table.
+        dt: Policy period (s).
+    """
+
+    def __init__(self, config: HeadingSection, dt: float) -> None:
+        self.config = config
+        self.dt = dt
+        #: Reference heading (rad, unwrapped as the reference advances); None until the first update.
+        self.reference: float | None = None
+        #: The last correction added (rad/s).
+        self.correction = 0.0
+
+    def reset(self) -> None:
+        """Forget the reference: the next update starts it at the measured heading."""
+        self.reference = None
+        self.correction = 0.0
+
+    def update(self, yaw: float, wz_cmd: float) -> float:
+        """The yaw rate to command this step.
+
+        Args:
+            yaw: Measured heading (rad), the IMU's yaw.
+            wz_cmd: The operator's yaw-rate command (rad/s).
+
+        Returns:
+            ``wz_cmd`` plus the correction; ``wz_cmd`` alone when the hold is off or ``yaw`` is not finite.
+        """
+        c = self.config
+        if not c.hold or not math.isfinite(yaw):
+            self.correction = 0.0
+            return wz_cmd
+        if self.reference is None:
+            self.reference = yaw
+        error = wrap_angle(self.reference - yaw)
+        error = min(max(error, -c.leash), c.leash)
+        self.correction = min(max(c.gain * error, -c.max_correction), c.max_correction)
+        # Advance the reference from the bounded error so it never runs more than a leash from the robot.
+        self.reference = yaw + error + wz_cmd * self.dt
+        return wz_cmd + self.correction
