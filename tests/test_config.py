@@ -61,6 +61,9 @@ def test_go2_config_loads_with_expected_figures() -> None:
             r"estimator.contact_off_n: expected a value below contact_on_n",
         ),
         (r"^gravity = 9.81", "gravity = 9.81\ngravty = 1.0", r"estimator.gravty: expected one of the known keys"),
+        (r"^gain = 1.0", "gain = 0.0", r"heading.gain: expected a value > 0 while heading.hold is true"),
+        (r"^hold = true", "hold = 1", r"heading.hold: expected true or false, got int 1"),
+        (r"^leash = 0.3", "leash = 4.0", r"heading.leash: expected a value <= 3.14"),
     ],
 )
 def test_bad_config_gives_one_line_naming_file_and_key(tmp_path: Path, old: str, new: str, message: str) -> None:

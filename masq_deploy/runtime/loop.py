@@ -222,7 +222,6 @@ class ControlLoop:
         }
         if self.policy is not None:
             rec["velocity"] = self.commands.velocity()
-            rec["heading_correction"] = self.heading.correction
             rec["gait"] = self.gait.gait
             rec["expected_stance"] = self.gait.expected_stance()
             rec["phases"] = self.gait.phases()
