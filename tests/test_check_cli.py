@@ -20,6 +20,17 @@ def test_check_prints_the_joint_map_and_sources(example_policy_path, capsys: pyt
     assert main(["check", "--policy", str(example_policy_path)]) == 0
     out = capsys.readouterr().out
     assert "fits robot go2" in out and "FL_hip->3" in out and "base_lin_vel       the state estimator" in out
+    assert "heading hold: on" in out
+
+
+def test_check_reports_a_heading_hold_switched_off(example_policy_path, tmp_path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from masq_deploy.config import CONFIG_DIR
+
+    cfg = tmp_path / "go2_nohold.toml"
+    cfg.write_text((CONFIG_DIR / "go2.toml").read_text().replace("hold = true", "hold = false"))
+    assert main(["check", "--policy", str(example_policy_path), "--robot", str(cfg)]) == 0
+    assert "heading hold: off" in capsys.readouterr().out
 
 
 def test_check_refuses_a_file_that_is_not_a_policy(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:

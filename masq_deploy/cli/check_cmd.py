@@ -65,6 +65,14 @@ def run(args: argparse.Namespace) -> int:
     print("  observation sources:")
     for term, sl in zip(c.observation, c.term_slices().values(), strict=True):
         print(f"    [{sl.start:2d}:{sl.stop:2d}] {term.term:18s} {SOURCES[term.term]}")
+    h = robot.heading
+    if "ang_vel_yaw" not in c.commands.names or not any(t.term == "commands" for t in c.observation):
+        print("  heading hold: nothing to act on (the policy observes no yaw-rate command)")
+    elif h.hold:
+        print(f"  heading hold: on; the yaw-rate command carries up to {h.max_correction:g} rad/s toward the "
+              f"reference heading (IMU yaw, gain {h.gain:g}, leash {h.leash:g} rad)")
+    else:
+        print("  heading hold: off; the operator's yaw rate goes to the policy unchanged")
     if args.latency is None:
         return 0
     return _latency(args.latency, robot)

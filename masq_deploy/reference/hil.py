@@ -136,8 +136,8 @@ def host_stall(attempt: _Attempt, state_timeout_s: float) -> float | None:
 
 
 def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENARIOS, *, robot_name: str = "go2",
-                 robot: RobotConfig | None = None, realtime: bool = True, run_root: Path | None = None, stall_reruns: int = 1,
-                 progress: Callable[[str], None] | None = None) -> EvalReport:
+                 robot: RobotConfig | None = None, realtime: bool = True, run_root: Path | None = None,
+                 stall_reruns: int = 1, progress: Callable[[str], None] | None = None) -> EvalReport:
     """The scenario table in real time over DDS: ``masq-deploy sim`` in its own process, the run path here.
 
     Per scenario: start the fake robot on a fresh loopback domain (a push scenario schedules its push there, at
