@@ -184,7 +184,10 @@ class Supervisor:
         self._event(kind, reason)
 
     def _start_interp(self, q_from: np.ndarray, q_to: np.ndarray, duration: float) -> None:
+        # From the measured pose brought inside the clamp: a joint resting just past it (the Go2 lying on its
+        # calves' stops) starts there, instead of every target of the first stretch being clamped and counted.
         self._interp_from[:] = q_from
+        self.limits.clamp_position(self._interp_from)
         self._interp_to[:] = q_to
         self._interp_t0 = self._now
         self._interp_T = max(duration, 1e-6)

@@ -68,6 +68,22 @@ def test_stand_interpolates_from_measured_pose_to_default() -> None:
     assert [e.reason.split(":")[0] for e in rig.events if e.kind == "transition"] == ["PASSIVE -> STAND"]
 
 
+def test_stand_from_joints_resting_past_the_clamp_starts_inside_it_without_clamping() -> None:
+    # The Go2 lying on its calves' stops: the calves 0.03 rad past the clamp (pos_min + margin), inside the limit.
+    lo = np.array(ROBOT.joints.pos_min) + ROBOT.safety.joint_margin
+    q = np.array(ROBOT.joints.lying_pos)
+    calves = [2, 5, 8, 11]
+    q[calves] = lo[calves] - 0.03
+    rig = Rig()
+    rig.state = _state(q)
+    rig.sup.request("stand")
+    first = rig.tick().q.copy()
+    np.testing.assert_allclose(first[calves], lo[calves], atol=1e-3)
+    rig.tick(int(ROBOT.safety.stand_duration_s / DT) + 5)
+    assert np.allclose(rig.state.q, ROBOT.joints.default_pos)
+    assert "joint_limit" not in rig.sup.counts and "rate_limit" not in rig.sup.counts
+
+
 def test_policy_only_after_stand_and_resets_the_policy_epoch() -> None:
     rig = Rig()
     rig.sup.request("policy")

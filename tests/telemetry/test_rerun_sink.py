@@ -51,19 +51,38 @@ class Capture:
         self.summary = summary
 
 
+class OneWildStep:
+    """A real policy whose step ``at`` asks a hip to go far past its limit: a clamp the run must log as a warning."""
+
+    def __init__(self, inner: OnnxPolicy, at: int) -> None:
+        self.inner, self.contract, self.at, self.steps = inner, inner.contract, at, 0
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def step(self, obs: np.ndarray) -> np.ndarray:
+        self.steps += 1
+        act = self.inner.step(obs)
+        if self.steps == self.at:
+            act = act.copy()
+            act[0, 0] = 50.0
+        return act
+
+
 def _transitions(events) -> list[str]:
     return [e for e in events if e.kind == "transition"]
 
 
 @pytest.fixture(scope="module")
 def lockstep_run(tmp_path_factory, example_policy_path):
-    """One 4 s auto run in lockstep (stand, policy, sit), recorded."""
+    """One 4 s auto run in lockstep (stand, policy with one wild step, sit), recorded."""
     cap = Capture()
     clock = FakeClock(100.0)
     opts = RunOptions(auto=True, duration=4, run_root=tmp_path_factory.mktemp("runs"), realtime=False,
                       keyboard=False, command=(0.4, 0.0, 0.0))
     result = run_session(opts, driver=SimDriver(ROBOT, clock=clock.now), clock=clock, install_signals=False,
-                         policy=OnnxPolicy.load(example_policy_path), sinks=[rerun_sink_factory(), lambda *a: cap])
+                         policy=OneWildStep(OnnxPolicy.load(example_policy_path), at=20),
+                         sinks=[rerun_sink_factory(), lambda *a: cap])
     return result, cap, Recording.load(result.run_dir / "telemetry.rrd")
 
 
