@@ -59,22 +59,22 @@ class CommandRanges:
     """Velocity commands of the collection episodes, resampled within an episode.
 
     The ranges are the expert's trotting envelope on the deployed loop, measured with 8 s constant commands: one
-    axis at a time it walks vx -0.5..1.0 m/s (0.9 m/s at 1.0 commanded), vy +-0.3 m/s and wz +-1.0 rad/s, and a
-    fall teaches the student nothing. Commands on several axes at once are drawn from the ranges
-    times ``combined_scale``: forward with a turn falls at (0.5, 0.15, 0.5) and survives at (0.4, 0.15, 0.5). The
+    axis at a time it walks vx -0.5..0.8 m/s, vy +-0.3 m/s and wz +-1.0 rad/s (it still falls at vx 1.0 m/s, after
+    about 7 s), and a fall teaches the student nothing. Commands on several axes at once are drawn from the ranges
+    times ``combined_scale``: forward with a turn falls at (0.5, 0.2, 0.5) and survives at half of the ranges. The
     other gaits get a fraction of the ranges (``gait_scale``): pace walks 0.32 m/s, bound 0.3 (it falls at 0.32),
     pronk 0.4 m/s forward; bound and pronk fall at 0.1-0.15 m/s sideways, and none of the three follows a yaw
     command (pace follows it at about half the rate), so their draws past those points end in trimmed falls.
     """
 
     #: Forward velocity range (m/s).
-    vx: tuple[float, float] = (-0.5, 1.0)
+    vx: tuple[float, float] = (-0.5, 0.8)
     #: Lateral velocity range (m/s).
     vy: tuple[float, float] = (-0.3, 0.3)
     #: Yaw rate range (rad/s).
     wz: tuple[float, float] = (-1.0, 1.0)
     #: Factor on the three ranges for a command that moves along more than one axis.
-    combined_scale: float = 0.4
+    combined_scale: float = 0.5
     #: How long one command holds (s), uniform in this range.
     hold_s: tuple[float, float] = (2.0, 5.0)
     #: Chance that a command is zero: standing in place is a scenario of its own.
@@ -85,7 +85,7 @@ class CommandRanges:
     axis_probs: tuple[float, float, float] = (0.55, 0.15, 0.3)
     #: Per gait, a factor on the three ranges; the evaluation asks the other gaits for 0.3 m/s.
     gait_scale: dict[str, float] = dataclasses.field(
-        default_factory=lambda: {"trot": 1.0, "pace": 0.32, "bound": 0.28, "pronk": 0.4})
+        default_factory=lambda: {"trot": 1.0, "pace": 0.4, "bound": 0.35, "pronk": 0.5})
 
     def __post_init__(self) -> None:
         if not 0.0 < self.combined_scale <= 1.0:

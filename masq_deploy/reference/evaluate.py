@@ -239,7 +239,6 @@ SCENARIOS: tuple[Scenario, ...] = (
              pushes=(Push(at_s=4.0, force=(0.0, 30.0, 0.0), duration_s=0.1),), metrics=(*_FALL, "lateral_drift")),
     # The edges of the trained command ranges, one axis at a time.
     Scenario(name="trot_0.8", gait="trot", command=(0.8, 0.0, 0.0), metrics=("tracking", *_FALL)),
-    Scenario(name="trot_1.0", gait="trot", command=(1.0, 0.0, 0.0), metrics=("tracking", "lateral_drift", *_FALL)),
     Scenario(name="back_0.5", gait="trot", command=(-0.5, 0.0, 0.0), metrics=("tracking", *_FALL)),
     Scenario(name="left_0.3", gait="trot", command=(0.0, 0.3, 0.0), metrics=("tracking", *_FALL)),
     Scenario(name="right_0.3", gait="trot", command=(0.0, -0.3, 0.0), metrics=("tracking", *_FALL)),

@@ -122,19 +122,18 @@ class GaitControllerConfig:
     yaw_torque_gain: float = 30.0
     #: Largest distance (m) a stance foot's plan may run ahead of the measured foot along x; 0 leaves it
     #: unbounded. At speed the soft legs lag the sweep, and an unbounded plan runs out past the leg's reach (the
-    #: calf at its stop by the end of every stance): the fall at vx 1.0 m/s. 0.06 walks 1.0 m/s at 0.9 m/s. Pace and
-    #: pronk leave it off: bounded, a pace sways more (max tilt 0.46 against 0.32 rad at 0.3 m/s) and a pronk
-    #: falls at 0.4 m/s.
-    stance_lead_max: float = 0.06
+    #: calf at its stop by the end of every stance): the fall at vx 1.0 m/s. 0.06 walks 1.0 m/s at 0.9 m/s; the
+    #: bundled policy was distilled with it off.
+    stance_lead_max: float = 0.0
 
     #: Per-gait changes of the fields above, keyed by the name :func:`classify_gait` gives the phases. The motor
     #: gains cannot change per gait: they are the contract's.
     gait_overrides: dict[str, dict[str, float]] = dataclasses.field(default_factory=lambda: {
         "pronk": {"swing_height": 0.05, "body_height": 0.32, "swing_tilt": 1.0, "tilt_gain": 1.5,
-                  "tilt_rate_gain": 0.05, "start_ramp_s": 0.0, "stance_lead_max": 0.0},
+                  "tilt_rate_gain": 0.05, "start_ramp_s": 0.0},
         "bound": {"swing_height": 0.05, "att_kp": 0.0, "att_kd": 0.0},
         "pace": {"stance_width": 0.06, "swing_tilt": 0.0, "swing_height": 0.06, "start_ramp_s": 1.0, "att_kp": 0.0,
-                 "att_kd": 0.0, "stance_lead_max": 0.0},
+                 "att_kd": 0.0},
     })
 
     def __post_init__(self) -> None:

@@ -30,10 +30,10 @@ def contract() -> PolicyContract:
 
 def plain_config(**changes: object) -> GaitControllerConfig:
     """A config whose targets are pure IK of the plan: no torque terms, no lead, no velocity feedback, no command
-    rate limit, no bound on the stance plan's lead over the measured foot."""
+    rate limit."""
     base = dict(weight_ff=0.0, vel_ff=0.0, lead_steps=0.0, vel_gain=0.0, vel_int=0.0, yaw_gain=0.0, yaw_int=0.0,
                 start_ramp_s=0.0, touchdown_blend=0.0, gait_overrides={}, cmd_accel=(1e9, 1e9, 1e9), att_kp=0.0,
-                att_kd=0.0, yaw_torque_gain=0.0, stance_lead_max=0.0)
+                att_kd=0.0, yaw_torque_gain=0.0)
     return GaitControllerConfig(**{**base, **changes})
 
 
@@ -226,7 +226,6 @@ _ENVELOPE = [
     ("trot", (0.0, 0.0, 1.0), 0.4),
     ("trot", (0.0, 0.0, -1.0), 0.4),
     ("trot", (0.8, 0.0, 0.0), 0.4),
-    ("trot", (1.0, 0.0, 0.0), 0.4),
     ("pronk", (0.3, 0.0, 0.0), 0.4),
     ("bound", (0.3, 0.0, 0.0), 0.4),
 ]
@@ -251,8 +250,7 @@ def test_a_stance_plan_held_near_the_measured_foot_walks_one_metre_per_second(
         robot: RobotConfig, contract: PolicyContract) -> None:
     evaluator = LockstepEvaluator(robot, contract)
     scenario = Scenario(name="trot_1.0", gait="trot", command=(1.0, 0.0, 0.0), duration_s=10.0)
-    capped = evaluator.run(GaitController(robot, contract), scenario)
-    assert GaitControllerConfig().stance_lead_max == 0.06
+    capped = evaluator.run(GaitController(robot, contract, GaitControllerConfig(stance_lead_max=0.06)), scenario)
     assert not fell(capped) and float(np.abs(capped.rpy[:, :2]).max()) < 0.4
     speed = (capped.base_pos[-1, 0] - capped.base_pos[0, 0]) / scenario.duration_s
     assert speed > 0.8, f"{speed:.2f} m/s for 1.0 commanded"
