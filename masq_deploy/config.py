@@ -172,6 +172,9 @@ class HeadingSection:
     max_correction: float = dataclasses.field(default=0.3, metadata={"min": 0.0, "max": 2.0})
     #: Largest heading error kept (rad); the reference is pulled back to within it of the measured heading.
     leash: float = dataclasses.field(default=0.3, metadata={"min": 0.0, "max": math.pi})
+    #: Gaits (names of the policy's gait table) the hold acts in; in any other the yaw rate goes through, and the
+    #: reference starts afresh on the way back. Only gaits that follow a yaw command belong here.
+    gaits: list[str] = dataclasses.field(default_factory=lambda: ["trot"])
 
     def __post_init__(self) -> None:
         check(not self.hold or self.gain > 0.0, "gain", "a value > 0 while heading.hold is true")

@@ -69,8 +69,9 @@ def run(args: argparse.Namespace) -> int:
     if "ang_vel_yaw" not in c.commands.names or not any(t.term == "commands" for t in c.observation):
         print("  heading hold: nothing to act on (the policy observes no yaw-rate command)")
     elif h.hold:
-        print(f"  heading hold: on; the yaw-rate command carries up to {h.max_correction:g} rad/s toward the "
-              f"reference heading (IMU yaw, gain {h.gain:g}, leash {h.leash:g} rad)")
+        print(f"  heading hold: on in {', '.join(h.gaits) or 'no gait'}; the yaw-rate command carries up to "
+              f"{h.max_correction:g} rad/s toward the reference heading "
+              f"(IMU yaw, gain {h.gain:g}, leash {h.leash:g} rad)")
     else:
         print("  heading hold: off; the operator's yaw rate goes to the policy unchanged")
     if args.latency is None:

@@ -89,6 +89,10 @@ class TrainConfig:
     segment_steps: int = 25
     #: STAND time before each collection episode (s); the robot starts standing, so a short one does.
     stand_s: float = 0.5
+    #: The robot config's heading hold in the collection loop. Off, as the bundled policy was distilled: the
+    #: student learns to hold its heading from its gait alone, and the hold closes the loop when it is deployed
+    #: (the final evaluation runs with the robot config's setting).
+    heading_hold: bool = False
     #: Collection worker processes; 0 collects in this process. Changes speed only.
     workers: int = PLAN_WORKERS
     #: torch threads for training. One: on two shared cores a second thread made an epoch 15 times slower here,
@@ -436,8 +440,9 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
     out.mkdir(parents=True, exist_ok=True)
     prog = progress if progress is not None else Progress()
     base_robot = robot if robot is not None else load_robot_config("go2")
-    rig_robot = dataclasses.replace(base_robot, safety=dataclasses.replace(base_robot.safety,
-                                                                           stand_duration_s=cfg.stand_s))
+    rig_robot = dataclasses.replace(base_robot,
+                                    safety=dataclasses.replace(base_robot.safety, stand_duration_s=cfg.stand_s),
+                                    heading=dataclasses.replace(base_robot.heading, hold=cfg.heading_hold))
     expert_cfg = GaitControllerConfig()
     contract = reference_contract(base_robot, expert_cfg)
     pool = None

@@ -49,17 +49,23 @@ class HeadingHold:
         self.reference = None
         self.correction = 0.0
 
-    def update(self, yaw: float, wz_cmd: float) -> float:
+    def update(self, yaw: float, wz_cmd: float, gait: str | None = None) -> float:
         """The yaw rate to command this step.
 
         Args:
             yaw: Measured heading (rad), the IMU's yaw.
             wz_cmd: The operator's yaw-rate command (rad/s).
+            gait: The gait walked now; outside ``config.gaits`` the hold rests and forgets its reference. None:
+                hold whatever the gait.
 
         Returns:
-            ``wz_cmd`` plus the correction; ``wz_cmd`` alone when the hold is off or ``yaw`` is not finite.
+            ``wz_cmd`` plus the correction; ``wz_cmd`` alone when the hold is off or resting, or ``yaw`` is not
+            finite.
         """
         c = self.config
+        if gait is not None and gait not in c.gaits:
+            self.reset()
+            return wz_cmd
         if not c.hold or not math.isfinite(yaw):
             self.correction = 0.0
             return wz_cmd

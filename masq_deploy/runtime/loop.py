@@ -112,7 +112,7 @@ class ControlLoop:
                 log.warning("%s", exc)
                 self.operator.set_gait(self.gait.gait)
         vx, vy, wz = (0.0, 0.0, 0.0) if self.operator_lost else (snap.vx, snap.vy, snap.wz)
-        self.commands.set_velocity(vx, vy, self.heading.update(float(st.rpy[2]), wz))
+        self.commands.set_velocity(vx, vy, self.heading.update(float(st.rpy[2]), wz, self.gait.gait))
         x.q[:] = st.q
         x.dq[:] = st.dq
         x.projected_gravity[:] = est.projected_gravity

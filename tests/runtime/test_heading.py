@@ -68,6 +68,16 @@ def test_off_or_without_a_finite_yaw_the_command_goes_through() -> None:
     assert on.update(0.1, 0.0) == 0.0
 
 
+def test_outside_its_gaits_the_hold_rests_and_starts_afresh_on_the_way_back() -> None:
+    hold = HeadingHold(HeadingSection(gaits=["trot"]), DT)
+    hold.update(0.0, 0.0, "trot")
+    assert hold.update(0.2, 0.0, "trot") == pytest.approx(-0.2)
+    # A bound does not follow a yaw command: the operator's goes through and the reference is dropped.
+    assert hold.update(0.5, 0.1, "bound") == 0.1 and hold.reference is None and hold.correction == 0.0
+    # Back in trot the heading it has now is the one held.
+    assert hold.update(0.9, 0.0, "trot") == 0.0 and hold.reference == pytest.approx(0.9)
+
+
 def _yaw_after_a_spin(hold: bool) -> tuple[float, float]:
     """Trot at 0.3 m/s in the deployed loop on the lockstep fake robot; 2 s in, a 12 N m yaw couple acts for
     0.2 s. Returns the heading change (rad) just after the couple and 5 s later."""
