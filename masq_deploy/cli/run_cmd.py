@@ -37,7 +37,9 @@ def _common(p: argparse.ArgumentParser) -> None:
         metavar="VX,VY,WZ",
         help="constant velocity command (m/s, m/s, rad/s)",
     )
-    p.add_argument("--duration", type=float, default=None, help="run this long (s), then SIT and exit 0")
+    p.add_argument(
+        "--duration", type=float, default=None, help="run this long (s), then stop walking for 1 s, SIT and exit 0"
+    )
     p.add_argument(
         "--no-heading-hold",
         dest="heading_hold",

@@ -1,4 +1,7 @@
-"""Unattended runs: stand up, walk by a constant command or a timed profile, sit down, finish.
+"""Unattended runs: stand up, walk by a constant command or a timed profile, stop, sit down, finish.
+
+When the time is up in POLICY the velocity command goes to zero and the policy walks to a halt for
+``stop_s`` before SIT: sitting down from a fast trot throws the robot over its own momentum.
 
 A command profile is a TOML file of segments run in order once the policy is active::
 
@@ -70,6 +73,7 @@ class AutoPilot:
         velocity: Constant (vx, vy, wz) command while walking.
         gait: Gait to select when walking starts.
         profile: Timed segments, overriding ``velocity``/``gait`` while they last.
+        stop_s: Time (s) the policy gets at zero velocity to come to a halt before SIT.
     """
 
     def __init__(
@@ -82,6 +86,7 @@ class AutoPilot:
         velocity: tuple[float, float, float] = (0.0, 0.0, 0.0),
         gait: str | None = None,
         profile: CommandProfile | None = None,
+        stop_s: float = 1.0,
     ) -> None:
         self.op, self.sup = op, supervisor
         self.duration_s = duration_s
@@ -89,10 +94,12 @@ class AutoPilot:
         self.velocity = velocity
         self.gait = gait
         self.profile = profile
+        self.stop_s = stop_s
         self.phase = "start"
         self.done = False
         self._t0: float | None = None
         self._t_walk: float | None = None
+        self._t_stop: float | None = None
 
     def _time_up(self, now: float) -> bool:
         if self.duration_s is not None and now - self._t0 >= self.duration_s:
@@ -130,6 +137,10 @@ class AutoPilot:
                         self.op.set_gait(seg.gait)
             if self._time_up(now):
                 self.op.set_velocity(0.0, 0.0, 0.0)
+                self.phase, self._t_stop = "stopping", now
+        elif self.phase == "stopping":
+            self.op.set_velocity(0.0, 0.0, 0.0)
+            if mode is not Mode.POLICY or now - self._t_stop >= self.stop_s:
                 self._sit()
         elif self.phase == "sitting" and mode is Mode.PASSIVE:
             self.phase, self.done = "finished", True

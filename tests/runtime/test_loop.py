@@ -65,9 +65,29 @@ def test_auto_run_stands_enters_policy_sits_and_exits_clean(example_policy_path,
     for name in ("config.json", "contract.json", "events.jsonl", "timing.json", "summary.json"):
         assert (result.run_dir / name).exists(), name
     assert result.timing["ticks"] > 2000 and "policy" in result.timing["sections"]
-    # the policy ran at the contract's rate: one step per 10 ticks during the ~2 s in POLICY
-    assert 80 <= policy.steps <= 110 and policy.resets == 1
+    # the policy ran at the contract's rate: one step per 10 ticks during the ~2 s in POLICY and the 1 s stop
+    assert 130 <= policy.steps <= 160 and policy.resets == 1
     assert driver.lifecycle.value == "finalized"
+
+
+def test_an_auto_run_stops_walking_before_it_sits(tmp_path) -> None:
+    from masq_deploy.runtime.session import DEFAULT_POLICY
+
+    seen: list[tuple[str, float]] = []
+
+    def on_tick(loop) -> None:
+        if loop.sup.mode.value == "POLICY":
+            seen.append((loop.sup.mode.value, loop.commands.velocity()[0]))
+
+    # Sitting straight out of a 0.8 m/s trot can throw the robot over (a 10 s profile at 0.8 m/s with the heading
+    # hold did: tilt, DAMPING); after a 1 s stop it sits.
+    result, _ = _run(OnnxPolicy.load(DEFAULT_POLICY), tmp_path, duration=9.0, command=(0.8, 0.0, 0.0),
+                     on_tick=on_tick)
+    assert result.exit_code == 0 and result.final_mode == "PASSIVE", result.reason
+    vx = np.array([v for _, v in seen])
+    assert vx.max() == pytest.approx(0.8)
+    # The last second of POLICY is spent at zero velocity.
+    assert np.all(vx[-round(1.0 / PERIOD) + 10:] == 0.0) and vx[-round(1.0 / PERIOD) - 10] == pytest.approx(0.8)
 
 
 def test_nan_action_damps_on_that_tick(example_policy_path, tmp_path) -> None:
