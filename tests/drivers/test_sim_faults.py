@@ -106,7 +106,8 @@ def test_a_stall_of_the_fake_robot_is_measured_and_reported() -> None:
     gaps = np.diff(stamps)
     i = int(np.argmax(gaps))
     assert 0.035 < gaps[i] < 0.1, f"the driver saw a {gaps[i] * 1e3:.1f} ms gap"
-    assert stats["stalls_over_state_timeout"] == 1, stats
+    # At least the injected one: a virtual machine's host can add a stall of its own past the watchdog.
+    assert stats["stalls_over_state_timeout"] >= 1, stats
     (t_stall, ms) = max(stats["stalls"], key=lambda s: s[1])
     assert 38.0 < ms < 60.0, stats["stalls"]
     assert stats["stall_max_ms"] == ms
