@@ -111,8 +111,9 @@ def test_a_stall_of_the_fake_robot_is_measured_and_reported() -> None:
     (t_stall, ms) = max(stats["stalls"], key=lambda s: s[1])
     assert 38.0 < ms < 60.0, stats["stalls"]
     assert stats["stall_max_ms"] == ms
-    # Both clocks are this host's monotonic clock: the stall begins where the driver's silence does.
-    assert abs(t_stall - stamps[i]) < 0.01, (t_stall, stamps[i])
+    # Both clocks are this host's monotonic clock: the stall begins where the driver's silence does, within the
+    # delivery delay of a busy host (13 ms seen here) and well inside the 40 ms stall.
+    assert abs(t_stall - stamps[i]) < 0.02, (t_stall, stamps[i])
     assert "held up" in robot.stderr and "state watchdog" in robot.stderr
 
 
