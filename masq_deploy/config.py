@@ -221,6 +221,10 @@ class RobotConfig:
             # Raised inside RobotConfig's own validation, which names the file: drop the empty source.
             raise ConfigError(str(exc).removeprefix(": ")) from None
 
+    def with_heading_hold(self, hold: bool) -> RobotConfig:
+        """This config with the heading hold switched on or off, everything else as it is."""
+        return dataclasses.replace(self, heading=dataclasses.replace(self.heading, hold=hold))
+
     def to_dict(self) -> dict:
         """Plain values, as they would be written back to TOML."""
         return to_dict(self)

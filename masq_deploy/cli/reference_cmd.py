@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -80,7 +79,7 @@ def evaluate(args: argparse.Namespace) -> int:
     scenarios = [table[n] for n in names]
     robot = load_robot_config(args.robot)
     if args.no_heading_hold:
-        robot = dataclasses.replace(robot, heading=dataclasses.replace(robot.heading, hold=False))
+        robot = robot.with_heading_hold(False)
     if args.hil:
         report = evaluate_hil(policy, scenarios, robot_name=args.robot, robot=robot, realtime=not args.no_rt,
                               run_root=args.runs, progress=progress)

@@ -440,9 +440,8 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
     out.mkdir(parents=True, exist_ok=True)
     prog = progress if progress is not None else Progress()
     base_robot = robot if robot is not None else load_robot_config("go2")
-    rig_robot = dataclasses.replace(base_robot,
-                                    safety=dataclasses.replace(base_robot.safety, stand_duration_s=cfg.stand_s),
-                                    heading=dataclasses.replace(base_robot.heading, hold=cfg.heading_hold))
+    rig_robot = dataclasses.replace(base_robot.with_heading_hold(cfg.heading_hold),
+                                    safety=dataclasses.replace(base_robot.safety, stand_duration_s=cfg.stand_s))
     expert_cfg = GaitControllerConfig()
     contract = reference_contract(base_robot, expert_cfg)
     pool = None

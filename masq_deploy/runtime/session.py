@@ -119,7 +119,7 @@ def run_session(
 
     robot = robot or load_robot_config(opts.robot)
     if opts.heading_hold is not None:
-        robot = dataclasses.replace(robot, heading=dataclasses.replace(robot.heading, hold=opts.heading_hold))
+        robot = robot.with_heading_hold(opts.heading_hold)
     policy = policy if policy is not None else load_policy(opts.policy)
     checks.check_contract(policy.contract, robot)
     profile = load_profile(opts.profile) if opts.profile else None

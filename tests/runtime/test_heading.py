@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -85,8 +84,7 @@ def _yaw_after_a_spin(hold: bool) -> tuple[float, float]:
     from masq_deploy.runtime.onnx_policy import OnnxPolicy
     from masq_deploy.runtime.session import DEFAULT_POLICY
 
-    robot = load_robot_config("go2")
-    robot = dataclasses.replace(robot, heading=dataclasses.replace(robot.heading, hold=hold))
+    robot = load_robot_config("go2").with_heading_hold(hold)
     rig = LockstepRig(robot, OnnxPolicy.load(DEFAULT_POLICY))
     yaws = []
     with quiet_supervisor():
