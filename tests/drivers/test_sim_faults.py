@@ -40,6 +40,7 @@ def test_bad_fault_specs_are_one_line_errors(text: str, message: str) -> None:
 
 
 def _receive_for(drv: Go2Driver, seconds: float) -> list[tuple[float, int]]:
+    """``(stamp, tick)`` of each new state the driver read, polled every 0.5 ms for ``seconds``."""
     seen, last = [], -1
     t0 = time.monotonic()
     while time.monotonic() - t0 < seconds:
@@ -59,14 +60,19 @@ def test_drop_rate_and_latency_reach_the_driver() -> None:
         domain, duration=20, extra=["--no-sport-mode", "--drop-rate", "0.5", "--latency", "0.05", "--seed", "3"]
     ) as robot:
         with Go2Driver(ROBOT, interface="lo", domain=domain, release_sport_mode=False) as drv:
+            drv.read()
+            valid0 = drv.stats["states_valid"]
             seen = _receive_for(drv, 2.0)
+            valid = drv.stats["states_valid"] - valid0
         stats = robot.stop()
-    # about half the 500 states per second arrive
-    rate = len(seen) / 2.0
-    assert 150 < rate < 350, rate
+    # About half the states the fake robot made in that window reached the driver: every frame is counted
+    # (the reader keeps 64), so a poll the host delayed loses none. The robot makes one state per 2 ms tick.
+    ticks = np.array([t for _, t in seen])
+    made = (ticks[-1] - ticks[0]) / 2 + 1
+    assert made > 500, made
+    assert 0.35 < valid / made < 0.65, (valid, made)
     assert 0.35 < stats["lowstate_dropped"] / (stats["lowstate_dropped"] + stats["lowstate_sent"]) < 0.65
     # ticks advance 2 ms per state; with drops, gaps are multiples of 2 ms
-    ticks = np.array([t for _, t in seen])
     assert np.all(np.diff(ticks) % 2 == 0) and np.diff(ticks).max() >= 4
 
 
@@ -111,6 +117,9 @@ def test_a_stall_of_the_fake_robot_is_measured_and_reported() -> None:
     (t_stall, ms) = max(stats["stalls"], key=lambda s: s[1])
     assert 38.0 < ms < 60.0, stats["stalls"]
     assert stats["stall_max_ms"] == ms
+    # It starts where the fault fired, on the fake robot's own clock: the tick after the frozen one is late.
+    (kind, fired, sim_t), = stats["faults_fired"]
+    assert kind == "stall" and sim_t == pytest.approx(1.0, abs=0.003) and 0.0 <= t_stall - fired < 0.005
     # Both clocks are this host's monotonic clock: the stall begins where the driver's silence does, within the
     # delivery delay of a busy host (13 ms seen here) and well inside the 40 ms stall.
     assert abs(t_stall - stamps[i]) < 0.02, (t_stall, stamps[i])

@@ -158,6 +158,9 @@ class SimServer:
         #: The latest stalls, ``[monotonic start (s), length (s)]``; see :meth:`run`.
         self.stalls: collections.deque[list[float]] = collections.deque(maxlen=STALLS_KEPT)
         self.stall_max_s = 0.0
+        #: Each scheduled fault as it fired: ``[kind, monotonic time (s), simulator time (s)]``, so a test or an
+        #: evaluator can put the controller's reaction on the same clock as the fault.
+        self.fired: list[list] = []
 
     # ---- DDS --------------------------------------------------------------------------------------
     def open(self) -> None:
@@ -333,7 +336,9 @@ class SimServer:
     def step(self, now: float, k: int) -> None:
         """One 2 ms tick: commands in, physics, state out."""
         while self.schedule and self.schedule[0].t <= self.sim.time:
-            self._apply_fault(self.schedule.pop(0))
+            f = self.schedule.pop(0)
+            self.fired.append([f.kind, round(now, 4), round(self.sim.time, 4)])
+            self._apply_fault(f)
         self._expire_faults()
         self._take_commands()
         self.sim.step(self.substeps)
@@ -402,10 +407,11 @@ class SimServer:
 
     def timing_report(self) -> dict:
         """The stall record, for the summary line: count, largest (ms) and the latest stalls as
-        ``[monotonic start (s), length (ms)]``."""
+        ``[monotonic start (s), length (ms)]``; and the faults that fired, as :attr:`fired`."""
         return {
             "stall_max_ms": round(self.stall_max_s * 1e3, 2),
             "stalls": [[round(t, 4), round(lag * 1e3, 2)] for t, lag in self.stalls],
+            "faults_fired": list(self.fired),
         }
 
     def stop(self) -> None:
