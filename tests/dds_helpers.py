@@ -2,15 +2,46 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import random
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
+import pytest
+
+from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.go2.transport import configure_cyclonedds
 from masq_deploy.drivers.mujoco_sim.process import SimProcess
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+
+_GO2 = load_robot_config("go2")
+#: The Go2 config for real-time tests of anything but the state watchdog itself: a 100 ms watchdog. The test
+#: machines are shared virtual machines whose host takes the CPU away for 20-50 ms at times; that must not read
+#: as a lost robot in a test about walking, standing or recording. The watchdog's own tests keep the real 20 ms.
+PATIENT = dataclasses.replace(_GO2, safety=dataclasses.replace(_GO2.safety, state_timeout_s=0.1))
+
+T = TypeVar("T")
+
+
+def on_a_quiet_host(attempt: Callable[[int], T], spoiled: Callable[[T], str | None], attempts: int = 3) -> T:
+    """Run a real-time ``attempt(i)`` until ``spoiled`` finds no sign that the host held it up; return that run.
+
+    ``spoiled`` looks at the run's own timing record (the fake robot's stalls and fault times, the loop's late
+    ticks) and says what the host did, or returns None. Only such a run is repeated, at most ``attempts``
+    times in all; a run that failed for another reason is returned to the test's assertions at once.
+    """
+    why = []
+    for i in range(attempts):
+        run = attempt(i)
+        reason = spoiled(run)
+        if reason is None:
+            return run
+        why.append(reason)
+    pytest.fail(f"the host held up all {attempts} attempts: " + "; ".join(why))
 
 
 def loopback_dds() -> None:

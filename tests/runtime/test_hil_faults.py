@@ -6,13 +6,12 @@ does, so scheduled faults fire a few seconds in, while the robot stands or walks
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import re
 import time
 
 import pytest
-from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
+from dds_helpers import PATIENT, FakeRobotProcess, free_domain, loopback_dds, on_a_quiet_host
 
 from masq_deploy.cli import main
 from masq_deploy.config import load_robot_config
@@ -27,11 +26,6 @@ ROBOT = load_robot_config("go2")
 def _events(run_dir) -> list[dict]:
     return [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
 
-
-#: The robot config for tests of other reactions than the state watchdog. The test machine is shared: a
-#: scheduling hiccup of the test process there must not read as a lost robot. The watchdog's own test below
-#: keeps the real 20 ms.
-PATIENT = dataclasses.replace(ROBOT, safety=dataclasses.replace(ROBOT.safety, state_timeout_s=0.1))
 
 
 def _hil(tmp_path, policy_path, *, sim_args=(), duration=8.0, robot_config=PATIENT, **kw):
@@ -53,13 +47,40 @@ def _hil(tmp_path, policy_path, *, sim_args=(), duration=8.0, robot_config=PATIE
     return result, stats
 
 
+def _fired(stats: dict, kind: str) -> float | None:
+    """When the fake robot fired its first ``kind`` fault (monotonic s), from its summary."""
+    return next((t for k, t, _ in stats.get("faults_fired", []) if k == kind), None)
+
+
 def test_state_stream_stop_damps_within_25_ms(tmp_path, example_policy_path) -> None:
-    result, stats = _hil(tmp_path, example_policy_path, sim_args=["--fault", "4.5:stop_state"], robot_config=ROBOT)
+    # The real 20 ms watchdog on a shared machine. A run whose watchdog the host tripped before the fault fired,
+    # or whose tripping tick started late, measured the host: it is run again.
+    def attempt(i: int):
+        return _hil(tmp_path / f"try{i}", example_policy_path, sim_args=["--fault", "4.5:stop_state"],
+                    robot_config=ROBOT)
+
+    def spoiled(run) -> str | None:
+        result, stats = run
+        trip, fired = result.fault, _fired(stats, "stop_state")
+        if trip is None or trip.kind != "state_timeout" or fired is None:
+            return None
+        if trip.t < fired:
+            return f"tripped {(fired - trip.t) * 1e3:.1f} ms before the fault fired ({trip.reason})"
+        if trip.tick_late_s > 0.005:
+            return f"the tripping tick started {trip.tick_late_s * 1e3:.1f} ms late"
+        return None
+
+    result, stats = on_a_quiet_host(attempt, spoiled)
     assert result.final_mode == "DAMPING" and result.exit_code == 1
+    assert result.fault is not None and result.fault.kind == "state_timeout", result.fault
     ev = next(e for e in _events(result.run_dir) if e["kind"] == "state_timeout")
     silence_ms = float(re.search(r"for ([0-9.]+) ms", ev["reason"]).group(1))
     assert 20.0 < silence_ms <= 25.0, ev
     assert stats["lowstate_withheld"] > 0
+    # On the one monotonic clock: the last state went out one 2 ms tick before the fault, so the loop damps
+    # 18-25 ms after it.
+    reaction = result.fault.t - _fired(stats, "stop_state")
+    assert 0.015 < reaction <= 0.025, reaction
 
 
 def test_push_past_the_tilt_limit_damps(tmp_path, example_policy_path) -> None:
