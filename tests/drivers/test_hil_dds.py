@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
+from dds_helpers import PATIENT, FakeRobotProcess, free_domain, loopback_dds
 
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.go2.codec import LowCmdBuffer, LowStateBuffer, SportModeStateBuffer, take_raw, write_raw
@@ -40,7 +40,7 @@ def test_driver_releases_sport_mode_stands_the_robot_and_holds_it() -> None:
             drv.activate()
             assert drv.released_modes == ["normal"]  # the release went through the motion_switcher RPC
             reader, sport = _sport_reader(drv), SportModeStateBuffer()
-            sup = Supervisor(ROBOT)
+            sup = Supervisor(PATIENT)  # a stand, not the 20 ms watchdog, on a shared machine
             sup.request("stand")
             t0 = time.monotonic()
             k = 0

@@ -9,6 +9,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from dds_helpers import PATIENT  # noqa: E402
+
 from masq_deploy.config import load_robot_config  # noqa: E402
 from masq_deploy.contract import MASQ_DEFAULT_OBS, load_policy_spec  # noqa: E402
 from masq_deploy.export.checkpoint import load_checkpoint  # noqa: E402
@@ -146,10 +148,12 @@ def test_shipped_default_policy_walks_over_dds_measured_from_the_fake_robots_gro
 
     walk = Scenario(name="trot_4s", gait="trot", command=(0.5, 0.0, 0.0), duration_s=4.0,
                     metrics=("forward_info",))
-    report = evaluate_hil(DEFAULT_POLICY, [walk], realtime=False)
+    # The subject is the walk, not the 20 ms state watchdog: a host that takes the CPU away must not end it.
+    report = evaluate_hil(DEFAULT_POLICY, [walk], robot=PATIENT, realtime=False)
+    assert all(r.passed for r in report.rows if r.metric == "session"), report.table()
     trace = report.traces["trot_4s"]
     # rt/sportmodestate arrives at 100 Hz over the whole walk, and the LowState foot forces show steps.
-    assert trace.time[-1] > 3.9 and 300 <= len(trace.time) <= 410
+    assert trace.time[-1] > 3.9 and 300 <= len(trace.time) <= 410, report.table()
     assert trace.contact.any(axis=0).all() and not trace.contact.all(axis=0).any()
     assert next(r.value for r in report.rows if r.metric == "forward_info") >= 1.2, report.table()
     assert not fell(trace), report.table()

@@ -11,7 +11,7 @@ import textwrap
 
 import numpy as np
 import pytest
-from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
+from dds_helpers import PATIENT, FakeRobotProcess, free_domain, loopback_dds
 
 from masq_deploy.cli import main
 from masq_deploy.config import load_robot_config
@@ -346,7 +346,7 @@ def test_hil_dry_run_records_over_dds_with_ground_truth(tmp_path, example_policy
     with FakeRobotProcess(domain, duration=40) as robot:
         opts = RunOptions(interface="lo", domain=domain, auto=True, duration=4.0, run_root=tmp_path, realtime=False,
                           keyboard=False, policy=example_policy_path, command=(0.3, 0.0, 0.0))
-        result = run_session(opts, install_signals=False,
+        result = run_session(opts, install_signals=False, robot=PATIENT,
                              sinks=[rerun_sink_factory(ground_truth=GroundTruth(domain, "lo")), lambda *a: cap])
         robot.stop()
     assert result.exit_code == 0, result.reason
