@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from dds_helpers import on_a_quiet_host
 
 REPO = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
@@ -44,11 +45,13 @@ HOST_STALL_NOTE = "itself was held up"
 
 def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_policy_path: Path) -> None:
     args = _cli("dry-run", "--policy", str(example_policy_path), "--auto", "--duration", "8", "--runs", str(tmp_path))
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=90, cwd=REPO)
-    if proc.returncode == 1 and HOST_STALL_NOTE in proc.stderr:
-        # A shared or virtual host can hold the fake robot up past the 20 ms watchdog (see `masq-deploy check
-        # --latency`); the dry run says so, and that run tells nothing about the run path: run it once more.
-        proc = subprocess.run(args, capture_output=True, text=True, timeout=90, cwd=REPO)
+    # A shared or virtual host can hold the fake robot or the loop up past the 20 ms watchdog (see `masq-deploy
+    # check --latency`); the dry run says so, and that run tells nothing about the run path: it is run again.
+    proc = on_a_quiet_host(
+        lambda i: subprocess.run(args, capture_output=True, text=True, timeout=90, cwd=REPO),
+        lambda p: next((line for line in p.stderr.splitlines() if HOST_STALL_NOTE in line), None)
+        if p.returncode == 1 else None,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     out = proc.stdout
     assert "timing summary:" in out and "period error" in out and "overruns" in out
@@ -121,11 +124,12 @@ def _interrupted_dry_run(runs: Path, policy: Path) -> tuple[subprocess.Popen, st
 
 
 def test_ctrl_c_sits_then_exits_and_the_fake_robot_goes_with_it(tmp_path: Path, example_policy_path: Path) -> None:
-    proc, out, err = _interrupted_dry_run(tmp_path, example_policy_path)
-    if proc.returncode == 1 and HOST_STALL_NOTE in err:
-        # The host held a side up past the watchdog before the Ctrl-C (the dry run says which): once more.
-        time.sleep(0.5)
-        proc, out, err = _interrupted_dry_run(tmp_path, example_policy_path)
+    # The host can hold a side up past the watchdog before the Ctrl-C (the dry run says which): run it again.
+    proc, out, err = on_a_quiet_host(
+        lambda i: _interrupted_dry_run(tmp_path / f"try{i}", example_policy_path),
+        lambda run: next((line for line in run[2].splitlines() if HOST_STALL_NOTE in line), None)
+        if run[0].returncode == 1 else None,
+    )
     assert proc.returncode == 130, out + err
     assert "ended: interrupted" in out
     run_dir = Path(next(line.split(": ", 1)[1] for line in out.splitlines() if line.startswith("run directory:")))
