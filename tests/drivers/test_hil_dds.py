@@ -53,6 +53,7 @@ def test_driver_releases_sport_mode_stands_the_robot_and_holds_it() -> None:
                 time.sleep(max(0.0, t0 + k * 0.002 - time.monotonic()))
             assert sup.mode is Mode.STAND, list(sup.events)
             assert drv.stats["crc_errors"] == 0 and drv.stats["states_valid"] > 2000
+            sent = drv.stats["commands_sent"]
         stats = robot.stop()
     h = np.array(heights)
     assert h[0, 1] < 0.2, "the fake robot starts lying down"
@@ -60,7 +61,11 @@ def test_driver_releases_sport_mode_stands_the_robot_and_holds_it() -> None:
     assert len(up) and up[0, 0] <= 3.0, f"trunk never reached 0.25 m within 3 s: {h[::50]}"
     hold = h[h[:, 0] >= 3.0]
     assert hold[:, 1].min() >= 0.25 and hold[-1, 0] - 3.0 >= 1.9, "did not hold the stand for 2 s"
-    assert stats["lowcmd_applied"] > 2000 and stats.get("lowcmd_bad_crc", 0) == 0
+    # The commands reached the robot intact. Its reader keeps the latest 10, as the robot's does, so a fake robot
+    # the host stalls for 50 ms misses some; how many it applied depends on the host too (two commands within
+    # one of its ticks are one).
+    assert sent > 1000 and stats["lowcmd_valid"] >= 0.8 * sent, (sent, stats)
+    assert stats.get("lowcmd_bad_crc", 0) == 0 and stats["lowcmd_applied"] > 0
 
 
 def test_bad_crc_lowcmd_is_ignored_by_the_fake_robot_and_bad_lowstate_dropped_by_the_driver() -> None:
@@ -82,7 +87,7 @@ def test_bad_crc_lowcmd_is_ignored_by_the_fake_robot_and_bad_lowstate_dropped_by
             bad.kp[:12] = 100.0
             frame = bytearray(bad.encode())
             frame[-1] ^= 0x5A
-            drv.transport.write_lowcmd(bytes(frame))
+            frame = bytes(frame)
             # A LowState with a wrong CRC on the robot's own topic: the driver must drop it and count it.
             dp = drv.transport._dp
             writer = DataWriter(dp, Topic(dp, ROBOT.dds.lowstate_topic, LowState_), qos=WRITER_QOS)
@@ -91,13 +96,17 @@ def test_bad_crc_lowcmd_is_ignored_by_the_fake_robot_and_bad_lowstate_dropped_by
             corrupt = bytearray(ls.encode())
             corrupt[40] ^= 0x01
             deadline = time.monotonic() + 3.0
+            # Both are sent again and again: discovery on a loaded host can take longer than one write.
             while drv.stats["crc_errors"] == 0 and time.monotonic() < deadline:
                 write_raw(writer, bytes(corrupt))
+                drv.transport.write_lowcmd(frame)
                 time.sleep(0.01)
                 drv.read()
             assert drv.stats["crc_errors"] >= 1
             assert not np.any(drv.read().q == 9.0)
-            time.sleep(0.2)
+            for _ in range(20):
+                drv.transport.write_lowcmd(frame)
+                time.sleep(0.01)
         stats = robot.stop()
     assert stats.get("lowcmd_bad_crc", 0) >= 1
     assert stats.get("lowcmd_applied", 0) == 0, "a bad-CRC command was followed"
