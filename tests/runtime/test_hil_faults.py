@@ -62,8 +62,11 @@ def test_state_stream_stop_damps_within_25_ms(tmp_path, example_policy_path) -> 
     def spoiled(run) -> str | None:
         result, stats = run
         trip, fired = result.fault, _fired(stats, "stop_state")
-        if trip is None or trip.kind != "state_timeout" or fired is None:
+        if trip is None or trip.kind != "state_timeout":
             return None
+        if fired is None:
+            # The run ended on the trip, and the fake robot with it, before the fault was due.
+            return f"tripped before the fault was due ({trip.reason})"
         if trip.t < fired:
             return f"tripped {(fired - trip.t) * 1e3:.1f} ms before the fault fired ({trip.reason})"
         if trip.tick_late_s > 0.005:
