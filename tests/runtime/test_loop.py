@@ -73,18 +73,18 @@ def test_auto_run_stands_enters_policy_sits_and_exits_clean(example_policy_path,
 def test_an_auto_run_stops_walking_before_it_sits(tmp_path) -> None:
     from masq_deploy.runtime.session import DEFAULT_POLICY
 
-    seen: list[tuple[str, float]] = []
+    seen: list[float] = []  # the commanded vx of each tick in POLICY
 
     def on_tick(loop) -> None:
         if loop.sup.mode.value == "POLICY":
-            seen.append((loop.sup.mode.value, loop.commands.velocity()[0]))
+            seen.append(loop.commands.velocity()[0])
 
     # Sitting straight out of a 0.8 m/s trot can throw the robot over (a 10 s profile at 0.8 m/s with the heading
     # hold did: tilt, DAMPING); after a 1 s stop it sits.
     result, _ = _run(OnnxPolicy.load(DEFAULT_POLICY), tmp_path, duration=9.0, command=(0.8, 0.0, 0.0),
                      on_tick=on_tick)
     assert result.exit_code == 0 and result.final_mode == "PASSIVE", result.reason
-    vx = np.array([v for _, v in seen])
+    vx = np.array(seen)
     assert vx.max() == pytest.approx(0.8)
     # The last second of POLICY is spent at zero velocity.
     assert np.all(vx[-round(1.0 / PERIOD) + 10:] == 0.0) and vx[-round(1.0 / PERIOD) - 10] == pytest.approx(0.8)
