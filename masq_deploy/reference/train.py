@@ -19,13 +19,14 @@ MASQ paper's trained weights.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
 import multiprocessing
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -343,6 +344,28 @@ def _collect(task: tuple[Any, int, dict | None, int]) -> EpisodeData:
     return run_episode(spec, _WORKER["robot"], _WORKER["contract"], expert_factory=_expert, student=student)
 
 
+def _episodes_in_order(pool: Any, task: Callable[[int], tuple], window: int) -> Iterator[EpisodeData]:
+    """Collection episodes 0, 1, 2, ... in order, ``window`` of them running at a time on ``pool``.
+
+    The caller stops when it has enough, so the data is the shortest run of episodes in seed order that reaches
+    the target, whatever the number of workers. A worker that finishes takes the next episode at once (no
+    batch waits for its longest episode); the few still running when the caller stops are left to finish and
+    dropped.
+    """
+    if pool is None:
+        k = 0
+        while True:
+            yield _collect(task(k))
+            k += 1
+    running: collections.deque = collections.deque()
+    k = 0
+    while True:
+        while len(running) < max(1, window):
+            running.append(pool.apply_async(_collect, (task(k),)))
+            k += 1
+        yield running.popleft().get()
+
+
 class Progress:
     """One status line on stderr, rewritten in place on a terminal, printed every ``every_s`` otherwise."""
 
@@ -463,25 +486,23 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
         for it, beta in enumerate(cfg.betas()):
             wall0 = time.perf_counter()
             weights = None if it == 0 else {k: v.detach().numpy().copy() for k, v in actor.state_dict().items()}
+
+            def task(k: int, it: int = it, beta: float = beta, weights: dict | None = weights) -> tuple:
+                spec = sample_episode(cfg.seed * 1_000_003 + it * 10_007 + k, duration_s=cfg.episode_s, beta=beta,
+                                      commands=cfg.commands, randomization=cfg.randomization,
+                                      decimation=decimation)
+                return (spec, it, weights, cfg.hidden)
+
             new: list[EpisodeData] = []
-            got, k = 0, 0
-            while got < cfg.steps_per_iteration:
-                # Episodes run a batch at a time and are kept in seed order until the target is met; the rest of
-                # the last batch is dropped, so the dataset does not depend on the number of workers.
-                batch = max(1, 2 * cfg.workers)
-                specs = [sample_episode(cfg.seed * 1_000_003 + it * 10_007 + k + j, duration_s=cfg.episode_s,
-                                        beta=beta, commands=cfg.commands, randomization=cfg.randomization,
-                                        decimation=decimation) for j in range(batch)]
-                k += batch
-                tasks = [(spec, it, weights, cfg.hidden) for spec in specs]
-                for ep in (pool.map(_collect, tasks) if pool is not None else map(_collect, tasks)):
-                    if got >= cfg.steps_per_iteration:
-                        break
-                    new.append(ep)
-                    got += ep.steps
-                shown = min(got, cfg.steps_per_iteration)
-                prog.update(f"iter {it + 1}/{cfg.iterations} beta {beta:.2f} | collect {shown}/"
-                            f"{cfg.steps_per_iteration} steps, {len(new)} episodes, {sum(e.fell for e in new)} falls")
+            got = 0
+            for ep in _episodes_in_order(pool, task, 2 * cfg.workers):
+                new.append(ep)
+                got += ep.steps
+                prog.update(f"iter {it + 1}/{cfg.iterations} beta {beta:.2f} | collect "
+                            f"{min(got, cfg.steps_per_iteration)}/{cfg.steps_per_iteration} steps, {len(new)} "
+                            f"episodes, {sum(e.fell for e in new)} falls")
+                if got >= cfg.steps_per_iteration:
+                    break
             data.extend(e for e in new if len(e.obs))
             collect_s = time.perf_counter() - wall0
             loss = _train_iteration(actor, optim, data, cfg, rng, it, beta, prog, contract=contract)

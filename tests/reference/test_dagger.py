@@ -120,7 +120,8 @@ def test_a_run_is_determined_by_its_seed_not_by_the_number_of_workers(tmp_path) 
         result = train_reference(tmp_path / name, cfg, robot=ROBOT, evaluate=False)
         return torch.load(result.actor_path, weights_only=True)
 
-    a, b = run(4, 0, "a"), run(4, 1, "b")
+    # Two workers with four episodes running: they finish out of order, and the run must not see it.
+    a, b = run(4, 0, "a"), run(4, 2, "b")
     assert all(torch.equal(a[k], b[k]) for k in a)
     # The weights moved from their seeded start: the equality above is not two untouched initializations.
     assert not torch.equal(a["rnn.rnn.weight_hh_l0"], build_student(H, 4).state_dict()["rnn.rnn.weight_hh_l0"])
