@@ -33,6 +33,20 @@ def test_check_reports_a_heading_hold_switched_off(example_policy_path, tmp_path
     assert "heading hold: off" in capsys.readouterr().out
 
 
+def test_check_warns_of_a_hold_gait_the_policy_lacks(example_policy_path, tmp_path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    from masq_deploy.config import CONFIG_DIR
+
+    cfg = tmp_path / "go2_typo.toml"
+    cfg.write_text((CONFIG_DIR / "go2.toml").read_text().replace('gaits = ["trot"]', 'gaits = ["trott"]'))
+    assert main(["check", "--policy", str(example_policy_path), "--robot", str(cfg)]) == 0
+    out = capsys.readouterr().out
+    assert "heading hold: on in trott" in out
+    assert "warning: heading hold: [heading] gaits 'trott' not in the policy's gait table" in out
+    assert main(["check", "--policy", str(example_policy_path)]) == 0
+    assert "warning" not in capsys.readouterr().out
+
+
 def test_check_refuses_a_file_that_is_not_a_policy(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
     bad = tmp_path / "policy.onnx"
     bad.write_text("not a model")

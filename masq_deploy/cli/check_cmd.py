@@ -42,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
     """Load both, run the startup checks that need no robot, print the observation's sources."""
     from masq_deploy.config import load_robot_config
     from masq_deploy.joints import JointMap
+    from masq_deploy.runtime.heading import gaits_unknown
     from masq_deploy.runtime.session import load_policy
     from masq_deploy.safety.checks import check_contract
 
@@ -72,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"  heading hold: on in {', '.join(h.gaits) or 'no gait'}; the yaw-rate command carries up to "
               f"{h.max_correction:g} rad/s toward the reference heading "
               f"(IMU yaw, gain {h.gain:g}, leash {h.leash:g} rad)")
+        if warning := gaits_unknown(h, c.gait.table):
+            print(f"  warning: {warning}")
     else:
         print("  heading hold: off; the operator's yaw rate goes to the policy unchanged")
     if args.latency is None:

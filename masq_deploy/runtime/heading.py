@@ -19,6 +19,7 @@ The correction is visible in the command the policy observes and in telemetry (`
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 from masq_deploy.config import HeadingSection
 
@@ -26,6 +27,21 @@ from masq_deploy.config import HeadingSection
 def wrap_angle(a: float) -> float:
     """``a`` wrapped to [-pi, pi)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def gaits_unknown(config: HeadingSection, table: Iterable[str]) -> str | None:
+    """A warning when the hold is on but some of its gaits are not in the policy's gait table, else None.
+
+    The hold acts only in the gaits it names, so a name the policy lacks (a typo, or a policy with other gaits)
+    leaves it resting there without a word. That is not an error: the default config names trot, and a policy
+    without a trot runs as well, only unheld.
+    """
+    names = sorted(set(table))
+    missing = [g for g in config.gaits if g not in names]
+    if not config.hold or not missing:
+        return None
+    return (f"heading hold: [heading] gaits {', '.join(repr(g) for g in missing)} not in the policy's gait table "
+            f"({', '.join(names) or 'empty'}); the hold never acts in {'it' if len(missing) == 1 else 'them'}")
 
 
 class HeadingHold:

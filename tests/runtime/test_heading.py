@@ -9,7 +9,7 @@ import pytest
 
 from masq_deploy.config import HeadingSection, load_robot_config
 from masq_deploy.drivers.mujoco_sim.physics import quat_to_rpy
-from masq_deploy.runtime.heading import HeadingHold, wrap_angle
+from masq_deploy.runtime.heading import HeadingHold, gaits_unknown, wrap_angle
 
 DT = 0.02
 
@@ -111,3 +111,36 @@ def test_heading_hold_turns_the_robot_back_after_a_spin() -> None:
     # ... without the hold it walks on in the new direction; with it, it turns back.
     assert abs(end_off) > 0.8 * spun_off
     assert abs(end_on) < 0.1 and abs(end_on) < 0.3 * abs(end_off)
+
+
+def test_a_hold_gait_the_policy_lacks_is_named_in_a_warning() -> None:
+    table = ["bound", "pace", "pronk", "trot"]
+    assert gaits_unknown(HeadingSection(), table) is None
+    warning = gaits_unknown(HeadingSection(gaits=["trott", "pace"]), table)
+    assert warning is not None and "'trott'" in warning and "'pace'" not in warning
+    assert "(bound, pace, pronk, trot)" in warning and "never acts in it" in warning
+    assert "never acts in them" in gaits_unknown(HeadingSection(gaits=["a", "b"]), table)
+    # Off, the hold acts in no gait: nothing to warn about.
+    assert gaits_unknown(HeadingSection(hold=False, gaits=["trott"]), table) is None
+
+
+def test_the_control_loop_warns_at_start_of_a_hold_gait_the_policy_lacks(example_policy_path, tmp_path,
+                                                                         caplog: pytest.LogCaptureFixture) -> None:
+    from masq_deploy.config import CONFIG_DIR
+    from masq_deploy.runtime.loop import ControlLoop
+    from masq_deploy.runtime.onnx_policy import OnnxPolicy
+
+    policy = OnnxPolicy.load(example_policy_path)
+
+    def start(robot) -> list[str]:
+        # The loop is built as a run builds it; the warning comes before the first tick.
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="masq_deploy.runtime.loop"):
+            ControlLoop(None, robot, None, None, policy=policy)
+        return [r.getMessage() for r in caplog.records if "heading hold" in r.getMessage()]
+
+    assert start(load_robot_config("go2")) == []
+    typo = tmp_path / "go2_typo.toml"
+    typo.write_text((CONFIG_DIR / "go2.toml").read_text().replace('gaits = ["trot"]', 'gaits = ["trott"]'))
+    (warning,) = start(load_robot_config(str(typo)))
+    assert "'trott' not in the policy's gait table" in warning
