@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from masq_deploy.config import RobotConfig, load_robot_config
-from masq_deploy.contract import ActionSection, PolicyContract, PolicySection, load_policy_spec
+from masq_deploy.contract import ActionSection, CommandsSection, PolicyContract, PolicySection, load_policy_spec
 from masq_deploy.errors import ExportError
 from masq_deploy.reference.dagger import (
     CommandRanges,
@@ -135,17 +135,28 @@ class TrainConfig:
         return dataclasses.replace(cfg, steps_per_iteration=500 * lo)
 
 
-def reference_contract(robot: RobotConfig, expert: GaitControllerConfig | None = None) -> PolicyContract:
+def reference_contract(robot: RobotConfig, expert: GaitControllerConfig | None = None,
+                       commands: CommandRanges | None = None) -> PolicyContract:
     """The reference policy's contract: the paper's 35-value layout, the expert's gains, the default gait table.
+
+    The velocity commands' ranges are those the policy is trained on, not the wider defaults of the layout: the
+    runtime clips every command to the contract's range, so no operator can drive the policy past what it was
+    taught.
 
     Args:
         robot: Robot config (the default pose the actions are offsets from).
         expert: The expert's config (kp, kd); its defaults when None.
+        commands: The training's command ranges; their defaults when None.
 
     Returns:
         The contract, without a network section (export adds it).
     """
     cfg = expert if expert is not None else GaitControllerConfig()
+    trained = commands if commands is not None else CommandRanges()
+    section = CommandsSection()
+    for name, (lo, hi) in (("lin_vel_x", trained.vx), ("lin_vel_y", trained.vy), ("ang_vel_yaw", trained.wz)):
+        i = section.names.index(name)
+        section.min[i], section.max[i] = float(lo), float(hi)
     q0 = dict(zip(robot.robot.joint_names, robot.joints.default_pos, strict=True))
     default_pos = {leg: [float(q0[f"{leg}_{j}_joint"]) for j in ("hip", "thigh", "calf")]
                    for leg in ("FL", "FR", "RL", "RR")}
@@ -156,6 +167,7 @@ def reference_contract(robot: RobotConfig, expert: GaitControllerConfig | None =
                                          "Not the MASQ paper's trained weights."),
         action=ActionSection(scale=0.25, hip_scale_reduction=1.0, clip=100.0, kp=[float(k) for k in cfg.kp],
                              kd=[float(k) for k in cfg.kd], default_pos=default_pos),
+        commands=section,
     )
 
 
@@ -466,7 +478,7 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
     rig_robot = dataclasses.replace(base_robot.with_heading_hold(cfg.heading_hold),
                                     safety=dataclasses.replace(base_robot.safety, stand_duration_s=cfg.stand_s))
     expert_cfg = GaitControllerConfig()
-    contract = reference_contract(base_robot, expert_cfg)
+    contract = reference_contract(base_robot, expert_cfg, cfg.commands)
     pool = None
     if cfg.workers > 0:
         # Forked before this process runs any torch operation (so no OpenMP pool is copied half-alive), and

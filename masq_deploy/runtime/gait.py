@@ -97,6 +97,15 @@ class Commands:
             if name in self._index:
                 self.set(name, v)
 
+    def beyond_range(self, vx: float, vy: float, wz: float) -> dict[str, tuple[float, float, float]]:
+        """The velocity commands outside the contract's ranges: name -> (value, min, max). They are clipped."""
+        out = {}
+        for name, v in (("lin_vel_x", vx), ("lin_vel_y", vy), ("ang_vel_yaw", wz)):
+            i = self._index.get(name)
+            if i is not None and not self.low[i] <= v <= self.high[i]:
+                out[name] = (float(v), float(self.low[i]), float(self.high[i]))
+        return out
+
     def velocity(self) -> tuple[float, float, float]:
         """(vx, vy, wz) currently commanded."""
         return tuple(self.get(n) if n in self._index else 0.0 for n in ("lin_vel_x", "lin_vel_y", "ang_vel_yaw"))

@@ -91,6 +91,7 @@ class ControlLoop:
         self._policy_phase = 0
         self._last_seq = -1
         self._policy_ok = True
+        self._beyond: set[str] = set()
 
     # ---- policy -----------------------------------------------------------------------------------
     def _enter_policy(self, tick: int) -> None:
@@ -115,6 +116,15 @@ class ControlLoop:
                 log.warning("%s", exc)
                 self.operator.set_gait(self.gait.gait)
         vx, vy, wz = (0.0, 0.0, 0.0) if self.operator_lost else (snap.vx, snap.vy, snap.wz)
+        beyond = self.commands.beyond_range(vx, vy, wz)
+        if beyond.keys() != self._beyond:
+            # Once each time the operator's command leaves the policy's ranges (the heading hold's own
+            # correction is clipped too, but is not the operator's doing).
+            for name in beyond.keys() - self._beyond:
+                v, lo, hi = beyond[name]
+                log.warning("command %s %.2f is beyond the policy's range [%g, %g]: clipped to %g", name, v, lo, hi,
+                            min(max(v, lo), hi))
+            self._beyond = set(beyond)
         self.commands.set_velocity(vx, vy, self.heading.update(float(st.rpy[2]), wz, self.gait.gait))
         x.q[:] = st.q
         x.dq[:] = st.dq

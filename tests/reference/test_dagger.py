@@ -70,6 +70,21 @@ def test_episode_draw_is_deterministic_and_inside_the_ranges() -> None:
         assert 0.8 <= spec.friction_scale <= 1.2 and spec.delay_ticks <= 3
 
 
+def test_the_reference_contract_carries_the_trained_command_ranges() -> None:
+    def ranges(c) -> dict[str, tuple[float, float]]:
+        return {n: (lo, hi) for n, lo, hi in zip(c.commands.names, c.commands.min, c.commands.max, strict=True)}
+
+    trained = ranges(reference_contract(ROBOT))
+    assert trained["lin_vel_x"] == (-0.5, 0.8) and trained["lin_vel_y"] == (-0.3, 0.3)
+    assert trained["ang_vel_yaw"] == (-1.0, 1.0)
+    narrow = ranges(reference_contract(ROBOT, commands=CommandRanges(vx=(-0.2, 0.4), vy=(-0.1, 0.1))))
+    assert narrow["lin_vel_x"] == (-0.2, 0.4) and narrow["lin_vel_y"] == (-0.1, 0.1)
+    # The gait commands keep the layout's ranges; the bundled spec is exactly this contract's.
+    assert narrow["gait_frequency"] == trained["gait_frequency"] == (1.5, 4.0)
+    bundled = load_policy_spec(DEFAULT_POLICY.parent / "reference_spec.toml")
+    assert ranges(bundled) == trained
+
+
 def test_student_in_control_is_labelled_by_the_expert(tmp_path) -> None:
     robot = dataclasses.replace(ROBOT, safety=dataclasses.replace(ROBOT.safety, stand_duration_s=0.2))
     contract = reference_contract(robot)
