@@ -66,6 +66,12 @@ def run(args: argparse.Namespace) -> int:
     print("  observation sources:")
     for term, sl in zip(c.observation, c.term_slices().values(), strict=True):
         print(f"    [{sl.start:2d}:{sl.stop:2d}] {term.term:18s} {SOURCES[term.term]}")
+    cs = c.commands
+    velocity = [(n, u) for n, u in (("lin_vel_x", "m/s"), ("lin_vel_y", "m/s"), ("ang_vel_yaw", "rad/s"))
+                if n in cs.names]
+    if velocity:
+        spans = ", ".join(f"{n} {cs.min[cs.names.index(n)]:g}..{cs.max[cs.names.index(n)]:g} {u}" for n, u in velocity)
+        print(f"  velocity commands: {spans} (the loop clips to these)")
     h = robot.heading
     if "ang_vel_yaw" not in c.commands.names or not any(t.term == "commands" for t in c.observation):
         print("  heading hold: nothing to act on (the policy observes no yaw-rate command)")
