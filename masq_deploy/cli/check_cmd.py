@@ -42,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
     """Load both, run the startup checks that need no robot, print the observation's sources."""
     from masq_deploy.config import load_robot_config
     from masq_deploy.joints import JointMap
+    from masq_deploy.runtime.gait import VELOCITY_COMMANDS
     from masq_deploy.runtime.heading import gaits_unknown
     from masq_deploy.runtime.session import load_policy
     from masq_deploy.safety.checks import check_contract
@@ -67,8 +68,7 @@ def run(args: argparse.Namespace) -> int:
     for term, sl in zip(c.observation, c.term_slices().values(), strict=True):
         print(f"    [{sl.start:2d}:{sl.stop:2d}] {term.term:18s} {SOURCES[term.term]}")
     cs = c.commands
-    velocity = [(n, u) for n, u in (("lin_vel_x", "m/s"), ("lin_vel_y", "m/s"), ("ang_vel_yaw", "rad/s"))
-                if n in cs.names]
+    velocity = [(n, u) for n, u in zip(VELOCITY_COMMANDS, ("m/s", "m/s", "rad/s"), strict=True) if n in cs.names]
     if velocity:
         spans = ", ".join(f"{n} {cs.min[cs.names.index(n)]:g}..{cs.max[cs.names.index(n)]:g} {u}" for n, u in velocity)
         print(f"  velocity commands: {spans} (the loop clips to these)")

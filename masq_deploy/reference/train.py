@@ -45,6 +45,7 @@ from masq_deploy.reference.dagger import (
 )
 from masq_deploy.reference.gait_controller import GaitController, GaitControllerConfig
 from masq_deploy.reference.scoring import EvalReport, evaluate_lockstep
+from masq_deploy.runtime.gait import VELOCITY_COMMANDS
 
 #: Episode walking time per wall-clock second of one collection worker on this machine (2 shared cores), with
 #: the student in the loop; :meth:`TrainConfig.for_budget` plans with it.
@@ -154,7 +155,7 @@ def reference_contract(robot: RobotConfig, expert: GaitControllerConfig | None =
     cfg = expert if expert is not None else GaitControllerConfig()
     trained = commands if commands is not None else CommandRanges()
     section = CommandsSection()
-    for name, (lo, hi) in (("lin_vel_x", trained.vx), ("lin_vel_y", trained.vy), ("ang_vel_yaw", trained.wz)):
+    for name, (lo, hi) in zip(VELOCITY_COMMANDS, (trained.vx, trained.vy, trained.wz), strict=True):
         i = section.names.index(name)
         section.min[i], section.max[i] = float(lo), float(hi)
     q0 = dict(zip(robot.robot.joint_names, robot.joints.default_pos, strict=True))

@@ -64,6 +64,10 @@ class GaitClock:
         return self.phases() < self.duration
 
 
+#: The velocity commands (m/s, m/s, rad/s) by name, in (vx, vy, wz) order.
+VELOCITY_COMMANDS = ("lin_vel_x", "lin_vel_y", "ang_vel_yaw")
+
+
 class Commands:
     """The command vector in the contract's order, clipped to its ranges.
 
@@ -93,14 +97,14 @@ class Commands:
 
     def set_velocity(self, vx: float, vy: float, wz: float) -> None:
         """Body velocity command (m/s, m/s, rad/s); names that the contract lacks are skipped."""
-        for name, v in (("lin_vel_x", vx), ("lin_vel_y", vy), ("ang_vel_yaw", wz)):
+        for name, v in zip(VELOCITY_COMMANDS, (vx, vy, wz), strict=True):
             if name in self._index:
                 self.set(name, v)
 
     def beyond_range(self, vx: float, vy: float, wz: float) -> dict[str, tuple[float, float, float]]:
         """The velocity commands outside the contract's ranges: name -> (value, min, max). They are clipped."""
         out = {}
-        for name, v in (("lin_vel_x", vx), ("lin_vel_y", vy), ("ang_vel_yaw", wz)):
+        for name, v in zip(VELOCITY_COMMANDS, (vx, vy, wz), strict=True):
             i = self._index.get(name)
             if i is not None and not self.low[i] <= v <= self.high[i]:
                 out[name] = (float(v), float(self.low[i]), float(self.high[i]))
@@ -108,7 +112,7 @@ class Commands:
 
     def velocity(self) -> tuple[float, float, float]:
         """(vx, vy, wz) currently commanded."""
-        return tuple(self.get(n) if n in self._index else 0.0 for n in ("lin_vel_x", "lin_vel_y", "ang_vel_yaw"))
+        return tuple(self.get(n) if n in self._index else 0.0 for n in VELOCITY_COMMANDS)
 
     def apply_gait(self, name: str) -> None:
         """Write a gait's parameters into the gait commands."""
