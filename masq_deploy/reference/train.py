@@ -74,6 +74,11 @@ class TrainConfig:
     #: learning rate decaying): the fit keeps improving for tens of passes, the data is what DAgger adds.
     epochs: int = 3
     final_epochs: int = 12
+    #: Least data an iteration's epochs pass over, in iterations' worth (``steps_per_iteration`` each): the early
+    #: iterations, with little data, get more epochs (15, 8, 5, 4, then ``epochs``). With 3 epochs on the first
+    #: iteration's data the first student fitted to a loss of 0.033 and its 17 % of the next iteration's segments
+    #: felled 30 of 40 episodes (13 of 13 trots); with 15 epochs, a loss of 0.008 and 11 of 40 (1 of 13 trots).
+    min_passes: int = 15
     #: Truncated-BPTT length (policy steps): 50 steps are 1 s, two cycles of a 2 Hz gait.
     seq_len: int = 50
     #: Episodes per gradient batch (four leg sequences each).
@@ -103,6 +108,10 @@ class TrainConfig:
     commands: CommandRanges = dataclasses.field(default_factory=CommandRanges)
     randomization: Randomization = dataclasses.field(default_factory=Randomization)
 
+    def epochs_at(self, it: int) -> int:
+        """Epochs after iteration ``it``'s collection, the final epochs of the last iteration not included."""
+        return max(self.epochs, math.ceil(self.min_passes / (it + 1)))
+
     def betas(self) -> list[float]:
         """beta of each iteration."""
         span = max(1, self.iterations - 2)
@@ -113,7 +122,7 @@ class TrainConfig:
         dt = 0.02
         collect = self.iterations * self.steps_per_iteration * dt / (SIM_S_PER_WALL_S * PLAN_WORKERS)
         width = (self.hidden / 128.0) ** 2
-        passes = sum((i + 1) * (self.epochs + (self.final_epochs if i == self.iterations - 1 else 0))
+        passes = sum((i + 1) * (self.epochs_at(i) + (self.final_epochs if i == self.iterations - 1 else 0))
                      for i in range(self.iterations))
         train = passes * self.steps_per_iteration * 4 * width / TRAIN_STEPS_PER_WALL_S
         return collect + train + 90.0
@@ -436,15 +445,16 @@ def _train_iteration(actor: Any, optim: Any, data: Sequence[EpisodeData], cfg: T
                      contract: PolicyContract | None = None) -> float:
     """The epochs after one iteration's collection; the last iteration adds the cosine-decayed final epochs."""
     last = it == cfg.iterations - 1
-    epochs = cfg.epochs + (cfg.final_epochs if last else 0)
+    plain = cfg.epochs_at(it)
+    epochs = plain + (cfg.final_epochs if last else 0)
     loss = float("nan")
     for e in range(epochs):
-        final = last and e >= cfg.epochs
+        final = last and e >= plain
 
         def lr_at(frac: float, e: int = e, final: bool = final) -> float:
             if not final:
                 return cfg.lr
-            x = (e - cfg.epochs + frac) / cfg.final_epochs
+            x = (e - plain + frac) / cfg.final_epochs
             return cfg.final_lr + 0.5 * (cfg.lr - cfg.final_lr) * (1.0 + math.cos(math.pi * x))
 
         def report(frac: float, mean: float, e: int = e) -> None:
@@ -521,7 +531,9 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
             loss = _train_iteration(actor, optim, data, cfg, rng, it, beta, prog, contract=contract)
             steps = int(sum(e.steps for e in new))
             student_steps = int(sum((~e.expert_acted).sum() for e in new))
-            row = {"iteration": it, "beta": beta, "episodes": len(new), "steps": steps,
+            row = {"iteration": it, "beta": beta, "epochs": cfg.epochs_at(it) + (cfg.final_epochs if
+                                                                            it == cfg.iterations - 1 else 0),
+                   "episodes": len(new), "steps": steps,
                    "student_fraction": student_steps / max(1, steps), "falls": int(sum(e.fell for e in new)),
                    "tracking_err": float(np.mean([e.tracking_err for e in new])), "loss": loss,
                    "dataset_steps": int(sum(len(e.obs) for e in data)), "collect_s": collect_s,

@@ -115,6 +115,9 @@ def test_tiny_dagger_run_writes_a_mappo_checkpoint_that_exports_with_parity(tmp_
     assert ckpt.spec.layout == "mappo_rnn" and tuple(ckpt.spec.hidden) == (H, H) and ckpt.spec.recurrent_n == 1
     assert result.parity <= 1e-5
     assert [h["beta"] for h in result.history] == [1.0, 0.0]
+    # One epoch asked for, but the first student's data is one iteration's: it passes over it min_passes times,
+    # the second over its two iterations' worth 8 times (ceil(15 / 2)), then the final epoch.
+    assert [h["epochs"] for h in result.history] == [15, 9]
     assert result.history[0]["student_fraction"] == 0.0 and result.history[1]["student_fraction"] == 1.0
 
     spec = load_policy_spec(result.spec_path)
@@ -125,6 +128,16 @@ def test_tiny_dagger_run_writes_a_mappo_checkpoint_that_exports_with_parity(tmp_
         assert sorted(c.gait.table) == ["bound", "pace", "pronk", "trot"]
         assert "Not the MASQ paper's trained weights" in c.policy.description
     assert policy.recurrent and policy.obs_dim == 35 and policy.contract.network.rnn_hidden == H
+
+
+def test_the_budget_plan_counts_the_early_iterations_extra_epochs() -> None:
+    lean = TrainConfig.for_budget(50.0, min_passes=1)
+    full = TrainConfig.for_budget(50.0)
+    assert [full.epochs_at(i) for i in range(full.iterations)] == [15, 8, 5, 4, 3, 3, 3, 3]
+    assert [lean.epochs_at(i) for i in range(lean.iterations)] == [3] * lean.iterations
+    # The extra epochs cost training time, which the same budget takes out of the collection.
+    assert full.steps_per_iteration < lean.steps_per_iteration
+    assert full.estimate_s() <= 50 * 60 and lean.estimate_s() <= 50 * 60
 
 
 def test_a_run_is_determined_by_its_seed_not_by_the_number_of_workers(tmp_path) -> None:
