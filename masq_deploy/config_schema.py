@@ -13,6 +13,7 @@ Unknown keys, missing keys, wrong types and wrong lengths all raise :class:`Conf
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 import types
 import typing
@@ -110,6 +111,9 @@ def _convert(ctx: _Ctx, key: str, tp: Any, value: Any, meta: typing.Mapping[str,
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             ctx.fail(key, "a number", value)
         value = float(value)
+        if not math.isfinite(value):
+            # TOML reads nan and inf as floats; no setting means either.
+            ctx.fail(key, "a finite number", value)
     elif tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             ctx.fail(key, "an integer", value)

@@ -173,3 +173,11 @@ def test_unknown_flag_is_a_one_line_usage_error() -> None:
     proc = subprocess.run(_cli("dry-run", "--bogus"), capture_output=True, text=True, timeout=30, cwd=REPO)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "unrecognized arguments: --bogus" in proc.stderr
+
+
+@pytest.mark.parametrize("text", ["nan,0,0", "0,inf,0", "0.5,0"])
+def test_a_velocity_command_that_is_not_three_finite_numbers_is_a_usage_error(text: str) -> None:
+    proc = subprocess.run(_cli("dry-run", "--command", text), capture_output=True, text=True, timeout=30, cwd=REPO)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "argument --command: expected" in proc.stderr
+    assert repr(text) in proc.stderr

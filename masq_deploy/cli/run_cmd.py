@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import math
 import os
 import random
 import sys
@@ -21,6 +22,8 @@ def _velocity(text: str) -> tuple[float, float, float]:
         vx, vy, wz = (float(v) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected VX,VY,WZ (m/s, m/s, rad/s), got {text!r}") from None
+    if not all(math.isfinite(v) for v in (vx, vy, wz)):
+        raise argparse.ArgumentTypeError(f"expected three finite numbers VX,VY,WZ, got {text!r}")
     return vx, vy, wz
 
 

@@ -10,8 +10,12 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import logging
+import math
 import struct
 import threading
+
+log = logging.getLogger(__name__)
 
 #: Requests an operator may make; they go to the supervisor (or, for gait, to the gait clock).
 ACTIONS = ("stand", "policy", "sit", "damping", "reset")
@@ -41,13 +45,22 @@ class OperatorInput:
         # Protects the snapshot fields: writers are input threads, the reader is the control thread.
         self._lock = threading.Lock()
         self._snap = OperatorSnapshot()
+        self._nonfinite = False  # the last velocity given was not finite (warned once per run of them)
         self._requests: collections.deque[tuple[str, str]] = collections.deque()
         self._estops: collections.deque[str] = collections.deque()
 
     def set_velocity(self, vx: float, vy: float, wz: float, now: float | None = None) -> None:
-        """Body velocity command (m/s, m/s, rad/s)."""
+        """Body velocity command (m/s, m/s, rad/s). One that is not finite (NaN, inf) commands zero."""
+        v = (float(vx), float(vy), float(wz))
+        bad = not all(math.isfinite(x) for x in v)
+        if bad:
+            # A clip would pass NaN through (min and max keep it) and turn inf into full speed.
+            if not self._nonfinite:
+                log.warning("operator velocity (%s, %s, %s) is not finite: commanding zero", *v)
+            v = (0.0, 0.0, 0.0)
         with self._lock:
-            self._snap.vx, self._snap.vy, self._snap.wz = float(vx), float(vy), float(wz)
+            self._nonfinite = bad
+            self._snap.vx, self._snap.vy, self._snap.wz = v
             if now is not None:
                 self._snap.last_heard = now
 
@@ -189,6 +202,7 @@ class RemoteMapper:
                 self.op.set_gait(gait)
 
         def db(v: float) -> float:
-            return 0.0 if abs(v) < self.deadband else max(-1.0, min(1.0, v))
+            # A NaN stick would pass the clip as full deflection (min(1.0, nan) is 1.0): it reads as centred.
+            return 0.0 if not math.isfinite(v) or abs(v) < self.deadband else max(-1.0, min(1.0, v))
 
         self.op.set_velocity(db(rs.ly) * self.max[0], -db(rs.lx) * self.max[1], -db(rs.rx) * self.max[2], now=now)

@@ -45,6 +45,29 @@ def test_remote_acts_on_presses_not_on_held_keys() -> None:
     assert op.snapshot().gait == "trot"
 
 
+def test_a_nan_stick_reads_as_centred_not_as_full_deflection() -> None:
+    op = OperatorInput()
+    raw = bytearray(encode_remote(set(), lx=0.5, rx=0.5, ly=0.5))
+    struct.pack_into("<f", raw, 20, float("nan"))  # ly, the forward stick
+    RemoteMapper(op).update(bytes(raw), now=1.0)
+    snap = op.snapshot()
+    assert snap.vx == 0.0 and snap.vy == pytest.approx(-0.15) and snap.wz == pytest.approx(-0.5)
+
+
+def test_a_velocity_that_is_not_finite_commands_zero_with_one_warning(caplog: pytest.LogCaptureFixture) -> None:
+    op = OperatorInput()
+    op.set_velocity(0.4, 0.1, 0.2)
+    with caplog.at_level("WARNING", logger="masq_deploy.runtime.operator"):
+        for bad in [(float("nan"), 0.0, 0.0), (0.0, float("inf"), 0.0), (0.3, 0.0, float("-inf"))]:
+            op.set_velocity(*bad, now=2.0)
+            snap = op.snapshot()
+            assert (snap.vx, snap.vy, snap.wz, snap.last_heard) == (0.0, 0.0, 0.0, 2.0)
+        op.set_velocity(0.3, 0.0, 0.0)
+        op.set_velocity(float("nan"), 0.0, 0.0)
+    assert [r.getMessage() for r in caplog.records] == [
+        "operator velocity (nan, 0.0, 0.0) is not finite: commanding zero"] * 2
+
+
 def test_no_remote_paired_means_no_input() -> None:
     op = OperatorInput()
     RemoteMapper(op).update(bytes(40), now=1.0)
@@ -73,4 +96,8 @@ def test_command_profile_loads_and_rejects_bad_files(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("[[segment]]\nduration = 1.0\nvelocity = [0.3, 0.0]\n")
     with pytest.raises(ConfigError, match=r"bad.toml: segment\[0\].velocity: expected a list of 3 values"):
+        load_profile(bad)
+    bad.write_text("[[segment]]\nduration = 1.0\nvelocity = [nan, 0.0, 0.0]\n")
+    # TOML has nan and inf literals; no setting takes them.
+    with pytest.raises(ConfigError, match=r"bad.toml: segment\[0\].velocity\[0\]: expected a finite number, got float"):
         load_profile(bad)
