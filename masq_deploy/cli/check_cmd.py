@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from masq_deploy.config import load_robot_config
     from masq_deploy.joints import JointMap
     from masq_deploy.runtime.gait import VELOCITY_COMMANDS
-    from masq_deploy.runtime.heading import gaits_unknown
+    from masq_deploy.runtime.heading import gaits_unknown, observes_yaw_command
     from masq_deploy.runtime.session import load_policy
     from masq_deploy.safety.checks import check_contract
 
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
         spans = ", ".join(f"{n} {cs.min[cs.names.index(n)]:g}..{cs.max[cs.names.index(n)]:g} {u}" for n, u in velocity)
         print(f"  velocity commands: {spans} (the loop clips to these)")
     h = robot.heading
-    if "ang_vel_yaw" not in c.commands.names or not any(t.term == "commands" for t in c.observation):
+    if not observes_yaw_command(c):
         print("  heading hold: nothing to act on (the policy observes no yaw-rate command)")
     elif h.hold:
         print(f"  heading hold: on in {', '.join(h.gaits) or 'no gait'}; the yaw-rate command carries up to "

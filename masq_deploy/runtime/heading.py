@@ -22,6 +22,12 @@ import math
 from collections.abc import Iterable
 
 from masq_deploy.config import HeadingSection
+from masq_deploy.contract import PolicyContract
+
+
+def observes_yaw_command(contract: PolicyContract) -> bool:
+    """Whether the policy observes a yaw-rate command: the only way the hold reaches it."""
+    return "ang_vel_yaw" in contract.commands.names and any(t.term == "commands" for t in contract.observation)
 
 
 def wrap_angle(a: float) -> float:

@@ -18,7 +18,7 @@ from masq_deploy.drivers.base import Driver, RobotState
 from masq_deploy.errors import DriverError
 from masq_deploy.runtime.clock import Clock, MonotonicClock
 from masq_deploy.runtime.gait import Commands, GaitClock
-from masq_deploy.runtime.heading import HeadingHold, gaits_unknown
+from masq_deploy.runtime.heading import HeadingHold, gaits_unknown, observes_yaw_command
 from masq_deploy.runtime.observation import ActionDecoder, ObservationBuilder, ObsInputs
 from masq_deploy.runtime.operator import OperatorInput, RemoteMapper
 from masq_deploy.runtime.timing import LoopTiming
@@ -83,8 +83,7 @@ class ControlLoop:
             self.commands = Commands(c)
             self.commands.apply_gait(self.gait.gait)
             self.heading = HeadingHold(robot.heading, c.policy.dt)
-            observes_wz = "ang_vel_yaw" in c.commands.names and any(t.term == "commands" for t in c.observation)
-            if observes_wz and (warning := gaits_unknown(robot.heading, c.gait.table)):
+            if observes_yaw_command(c) and (warning := gaits_unknown(robot.heading, c.gait.table)):
                 log.warning(warning)
             self._actions = np.zeros((c.num_agents, c.act_dim), dtype=np.float32)
         self._epoch = 0

@@ -9,7 +9,7 @@ import pytest
 
 from masq_deploy.config import HeadingSection, load_robot_config
 from masq_deploy.drivers.mujoco_sim.physics import quat_to_rpy
-from masq_deploy.runtime.heading import HeadingHold, gaits_unknown, wrap_angle
+from masq_deploy.runtime.heading import HeadingHold, gaits_unknown, observes_yaw_command, wrap_angle
 
 DT = 0.02
 
@@ -122,6 +122,21 @@ def test_a_hold_gait_the_policy_lacks_is_named_in_a_warning() -> None:
     assert "never acts in them" in gaits_unknown(HeadingSection(gaits=["a", "b"]), table)
     # Off, the hold acts in no gait: nothing to warn about.
     assert gaits_unknown(HeadingSection(hold=False, gaits=["trott"]), table) is None
+
+
+def test_the_hold_reaches_a_policy_only_through_an_observed_yaw_command() -> None:
+    import dataclasses
+
+    from masq_deploy.contract import load_policy_spec
+    from masq_deploy.runtime.session import DEFAULT_POLICY
+
+    spec = load_policy_spec(DEFAULT_POLICY.parent / "reference_spec.toml")
+    assert observes_yaw_command(spec)
+    blind = dataclasses.replace(spec, observation=[t for t in spec.observation if t.term != "commands"])
+    assert not observes_yaw_command(blind)
+    names = [n if n != "ang_vel_yaw" else "heading" for n in spec.commands.names]
+    assert not observes_yaw_command(dataclasses.replace(spec, commands=dataclasses.replace(spec.commands,
+                                                                                           names=names)))
 
 
 def test_the_control_loop_warns_at_start_of_a_hold_gait_the_policy_lacks(example_policy_path, tmp_path,
