@@ -86,6 +86,11 @@ class CommandRanges:
     #: Per gait, a factor on the three ranges; the evaluation asks the other gaits for 0.3 m/s.
     gait_scale: dict[str, float] = dataclasses.field(
         default_factory=lambda: {"trot": 1.0, "pace": 0.4, "bound": 0.35, "pronk": 0.5})
+    #: Chance that a command of the other gaits (not trot) is straight ahead in ``cruise_vx``, where the
+    #: evaluation walks them (0.3 m/s from standing). Drawn from the ranges alone, a bound got such a command in
+    #: about 1 of 20 draws, and a student distilled so fell at the start of its 0.3 m/s bound and pace.
+    cruise_prob: float = 0.25
+    cruise_vx: tuple[float, float] = (0.2, 0.3)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.combined_scale <= 1.0:
@@ -184,7 +189,10 @@ def sample_episode(seed: int, *, duration_s: float, beta: float, commands: Comma
     gait = names[int(rng.choice(len(names), p=p / p.sum()))]
     schedule, t = [], 0.0
     while t < duration_s:
-        schedule.append((t, _command(rng, c, gait)))
+        if gait != "trot" and rng.random() < c.cruise_prob:
+            schedule.append((t, (float(rng.uniform(*c.cruise_vx)), 0.0, 0.0)))
+        else:
+            schedule.append((t, _command(rng, c, gait)))
         t += float(rng.uniform(*c.hold_s))
     pushes = []
     if rng.random() < r.push_prob:

@@ -60,14 +60,23 @@ def test_episode_draw_is_deterministic_and_inside_the_ranges() -> None:
     b = sample_episode(17, duration_s=30.0, beta=0.5)
     assert a == b and a != sample_episode(18, duration_s=30.0, beta=0.5)
     ranges = CommandRanges()
+    cruise = 0
     for seed in range(40):
         spec = sample_episode(seed, duration_s=30.0, beta=1.0)
         k = ranges.gait_scale[spec.gait]
         assert spec.commands[0][0] == 0.0 and len(spec.commands) >= 6
         for _, (vx, vy, wz) in spec.commands:
+            if spec.gait != "trot" and vy == wz == 0.0 and ranges.cruise_vx[0] <= vx <= ranges.cruise_vx[1]:
+                cruise += 1  # a cruise command (or a range draw that looks like one)
+                continue
             assert k * ranges.vx[0] <= vx <= k * ranges.vx[1]
             assert abs(vy) <= k * ranges.vy[1] and abs(wz) <= k * ranges.wz[1]
         assert 0.8 <= spec.friction_scale <= 1.2 and spec.delay_ticks <= 3
+    # Bound's range ends at 0.28 m/s forward: its commands above that are cruise commands.
+    assert cruise > 20
+    assert any(vx > ranges.gait_scale["bound"] * ranges.vx[1]
+               for seed in range(40) if (spec := sample_episode(seed, duration_s=30.0, beta=1.0)).gait == "bound"
+               for _, (vx, _, _) in spec.commands)
 
 
 def test_the_reference_contract_carries_the_trained_command_ranges() -> None:
