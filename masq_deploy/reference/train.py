@@ -112,6 +112,10 @@ class TrainConfig:
         """Epochs after iteration ``it``'s collection, the final epochs of the last iteration not included."""
         return max(self.epochs, math.ceil(self.min_passes / (it + 1)))
 
+    def epochs_after(self, it: int) -> int:
+        """All epochs after iteration ``it``'s collection: :meth:`epochs_at`, plus the final ones after the last."""
+        return self.epochs_at(it) + (self.final_epochs if it == self.iterations - 1 else 0)
+
     def betas(self) -> list[float]:
         """beta of each iteration."""
         span = max(1, self.iterations - 2)
@@ -122,8 +126,7 @@ class TrainConfig:
         dt = 0.02
         collect = self.iterations * self.steps_per_iteration * dt / (SIM_S_PER_WALL_S * PLAN_WORKERS)
         width = (self.hidden / 128.0) ** 2
-        passes = sum((i + 1) * (self.epochs_at(i) + (self.final_epochs if i == self.iterations - 1 else 0))
-                     for i in range(self.iterations))
+        passes = sum((i + 1) * self.epochs_after(i) for i in range(self.iterations))
         train = passes * self.steps_per_iteration * 4 * width / TRAIN_STEPS_PER_WALL_S
         return collect + train + 90.0
 
@@ -446,7 +449,7 @@ def _train_iteration(actor: Any, optim: Any, data: Sequence[EpisodeData], cfg: T
     """The epochs after one iteration's collection; the last iteration adds the cosine-decayed final epochs."""
     last = it == cfg.iterations - 1
     plain = cfg.epochs_at(it)
-    epochs = plain + (cfg.final_epochs if last else 0)
+    epochs = cfg.epochs_after(it)
     loss = float("nan")
     for e in range(epochs):
         final = last and e >= plain
@@ -531,9 +534,7 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
             loss = _train_iteration(actor, optim, data, cfg, rng, it, beta, prog, contract=contract)
             steps = int(sum(e.steps for e in new))
             student_steps = int(sum((~e.expert_acted).sum() for e in new))
-            row = {"iteration": it, "beta": beta, "epochs": cfg.epochs_at(it) + (cfg.final_epochs if
-                                                                            it == cfg.iterations - 1 else 0),
-                   "episodes": len(new), "steps": steps,
+            row = {"iteration": it, "beta": beta, "epochs": cfg.epochs_after(it), "episodes": len(new), "steps": steps,
                    "student_fraction": student_steps / max(1, steps), "falls": int(sum(e.fell for e in new)),
                    "tracking_err": float(np.mean([e.tracking_err for e in new])), "loss": loss,
                    "dataset_steps": int(sum(len(e.obs) for e in data)), "collect_s": collect_s,
