@@ -181,3 +181,25 @@ def test_a_velocity_command_that_is_not_three_finite_numbers_is_a_usage_error(te
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "argument --command: expected" in proc.stderr
     assert repr(text) in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("profile", "expected"),
+    [
+        ("[[segment]]\nduration = 1.0\nvelocity = [nan, 0.0, 0.0]\n", "segment[0].velocity[0]: expected a finite"),
+        ('[[segment]]\nduration = 1.0\ngait = "gallop"\n', "profile.toml: a segment's gait 'gallop' is not in"),
+    ],
+)
+def test_a_bad_command_profile_is_refused_before_the_fake_robot_starts(
+    tmp_path: Path, example_policy_path: Path, profile: str, expected: str
+) -> None:
+    path = tmp_path / "profile.toml"
+    path.write_text(profile)
+    args = _cli("dry-run", "--policy", str(example_policy_path), "--auto", "--commands", str(path), "--runs",
+                str(tmp_path / "runs"))
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert proc.stderr.strip().count("\n") == 0 and expected in proc.stderr
+    # Nothing started: no fake robot's ready line or summary, no run directory.
+    assert "masq-deploy sim" not in proc.stdout and "fake robot" not in proc.stdout + proc.stderr
+    assert not (tmp_path / "runs").exists()

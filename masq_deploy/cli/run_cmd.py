@@ -92,14 +92,14 @@ def _add_dry(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _session(args: argparse.Namespace, *, interface: str | None, domain: int | None, truth: bool = False) -> Any:
-    from masq_deploy.runtime.session import RunOptions, run_session
-    from masq_deploy.telemetry.rerun_sink import GroundTruth, rerun_sink_factory
+def _options(args: argparse.Namespace, *, interface: str | None, domain: int | None) -> Any:
+    """The run's options from the flags (and the log level from -v)."""
+    from masq_deploy.runtime.session import RunOptions
 
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )
-    opts = RunOptions(
+    return RunOptions(
         robot=args.robot,
         policy=args.policy,
         interface=interface,
@@ -114,6 +114,14 @@ def _session(args: argparse.Namespace, *, interface: str | None, domain: int | N
         cpu=args.cpu,
         heading_hold=args.heading_hold,
     )
+
+
+def _session(args: argparse.Namespace, opts: Any, checked: Any, *, truth: bool = False) -> Any:
+    """Run the session on inputs :func:`~masq_deploy.runtime.session.preflight` checked, and print how it ended."""
+    from masq_deploy.runtime.session import run_session
+    from masq_deploy.telemetry.rerun_sink import GroundTruth, rerun_sink_factory
+
+    domain, interface = opts.domain, opts.interface
     link = robot_link_from_args(args)
     remote = {} if link is None else {"operator": link.operator, "sinks": [link.sink], "on_tick": link.on_tick}
     with link if link is not None else contextlib.nullcontext():
@@ -121,7 +129,7 @@ def _session(args: argparse.Namespace, *, interface: str | None, domain: int | N
         if args.view is not None or not args.no_record:
             gt = GroundTruth(domain, interface or "lo") if truth and domain is not None else None
             sinks.insert(0, rerun_sink_factory(live=args.view, record=not args.no_record, ground_truth=gt))
-        result = run_session(opts, sinks=sinks, **remote)
+        result = run_session(opts, sinks=sinks, checked=checked, **remote)
     from masq_deploy.runtime.timing import LoopTiming
 
     print(f"run directory: {result.run_dir}")
@@ -138,7 +146,11 @@ def _session(args: argparse.Namespace, *, interface: str | None, domain: int | N
 @command("run", help="run a policy on the robot over DDS", add_arguments=_add_run)
 def run(args: argparse.Namespace) -> int:
     """The robot."""
-    return _session(args, interface=args.iface, domain=args.domain).exit_code
+    from masq_deploy.runtime.session import preflight
+
+    opts = _options(args, interface=args.iface, domain=args.domain)
+    # A bad config, policy or profile ends here, before the robot link or the zenoh link opens.
+    return _session(args, opts, preflight(opts)).exit_code
 
 
 @command(
@@ -147,8 +159,12 @@ def run(args: argparse.Namespace) -> int:
 def dry_run(args: argparse.Namespace) -> int:
     """Start ``masq-deploy sim`` as a separate process, run against it, and stop it on every exit path."""
     from masq_deploy.drivers.mujoco_sim.process import SimProcess
+    from masq_deploy.runtime.session import preflight
 
     domain = args.domain if args.domain is not None else random.Random(os.getpid() ^ time.time_ns()).randrange(100, 230)
+    opts = _options(args, interface=args.iface, domain=domain)
+    # A bad config, policy or profile ends here, before the fake robot starts.
+    checked = preflight(opts)
     # The fake robot gets no Ctrl-C of its own (its own session): this process stops it.
     sim = SimProcess(
         domain, robot=args.robot, interface=args.iface, args=args.sim_arg, parent_pid=os.getpid(), own_session=True
@@ -156,7 +172,7 @@ def dry_run(args: argparse.Namespace) -> int:
     result = None
     try:
         print(sim.start().ready_line, flush=True)
-        result = _session(args, interface=args.iface, domain=domain, truth=True)
+        result = _session(args, opts, checked, truth=True)
         return result.exit_code
     finally:
         sim.stop()

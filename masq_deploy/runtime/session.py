@@ -82,6 +82,44 @@ def load_policy(path: Path | None) -> Any:
     return OnnxPolicy.load(path)
 
 
+@dataclasses.dataclass(frozen=True)
+class Preflight:
+    """A run's inputs, loaded and checked before anything starts: config, policy, command profile."""
+
+    robot: RobotConfig
+    policy: Any
+    profile: Any = None
+
+
+def preflight(opts: RunOptions, *, robot: RobotConfig | None = None, policy: Any = None) -> Preflight:
+    """Load and check what a run reads: every bad input ends here, before a robot link opens.
+
+    Args:
+        opts: The run's options.
+        robot: The robot config; loaded from ``opts.robot`` when None.
+        policy: A loaded policy, instead of loading ``opts.policy``.
+
+    Returns:
+        The checked inputs (the robot config with the options' heading hold applied).
+
+    Raises:
+        ConfigError, PolicyLoadError, SafetyError: one line naming the file, the field and what was expected.
+    """
+    robot = robot or load_robot_config(opts.robot)
+    if opts.heading_hold is not None:
+        robot = robot.with_heading_hold(opts.heading_hold)
+    policy = policy if policy is not None else load_policy(opts.policy)
+    checks.check_contract(policy.contract, robot)
+    profile = load_profile(opts.profile) if opts.profile else None
+    gaits = set(policy.contract.gait.table)
+    asked = [("--gait", opts.gait)] if opts.gait else []
+    asked += [(f"{opts.profile}: a segment's gait", g) for g in sorted(profile.gaits() if profile else [])]
+    for where, g in asked:
+        if g not in gaits:
+            raise SafetyError(f"{where} {g!r} is not in the policy's gait table ({', '.join(sorted(gaits))})")
+    return Preflight(robot=robot, policy=policy, profile=profile)
+
+
 def run_session(
     opts: RunOptions,
     *,
@@ -94,6 +132,7 @@ def run_session(
     install_signals: bool = True,
     on_tick: Any = None,
     policy: Any = None,
+    checked: Preflight | None = None,
 ) -> RunResult:
     """Run one deployment.
 
@@ -111,22 +150,15 @@ def run_session(
         install_signals: Handle SIGINT/SIGTERM (sit, then exit; twice: damping). Only from the main thread.
         on_tick: Called with the loop after every tick (tests inject faults here).
         policy: A loaded policy, instead of loading ``opts.policy``.
+        checked: The inputs :func:`preflight` already loaded (then ``robot`` and ``policy`` are not used).
 
     Returns:
         A :class:`RunResult`; exit code 0 after a clean sit, 1 after a fault, 130 after an interrupt.
     """
     from masq_deploy.runtime.estimator import StateEstimator
 
-    robot = robot or load_robot_config(opts.robot)
-    if opts.heading_hold is not None:
-        robot = robot.with_heading_hold(opts.heading_hold)
-    policy = policy if policy is not None else load_policy(opts.policy)
-    checks.check_contract(policy.contract, robot)
-    profile = load_profile(opts.profile) if opts.profile else None
-    gaits = set(policy.contract.gait.table)
-    for g in ([opts.gait] if opts.gait else []) + sorted(profile.gaits() if profile else []):
-        if g not in gaits:
-            raise SafetyError(f"gait {g!r} is not in the policy's gait table ({', '.join(sorted(gaits))})")
+    checked = checked or preflight(opts, robot=robot, policy=policy)
+    robot, policy, profile = checked.robot, checked.policy, checked.profile
 
     rundir = RunDir(opts.run_root)
     rundir.write_json("config.json", robot.to_dict())

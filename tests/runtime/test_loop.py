@@ -10,10 +10,11 @@ import pytest
 
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.mujoco_sim.driver import SimDriver
+from masq_deploy.errors import SafetyError
 from masq_deploy.runtime.clock import FakeClock
 from masq_deploy.runtime.onnx_policy import OnnxPolicy
 from masq_deploy.runtime.operator import OperatorInput
-from masq_deploy.runtime.session import RunOptions, run_session
+from masq_deploy.runtime.session import RunOptions, preflight, run_session
 
 ROBOT = load_robot_config("go2")
 PERIOD = 1.0 / ROBOT.rates.command_hz
@@ -126,6 +127,19 @@ def test_a_command_beyond_the_policys_range_is_clipped_with_one_warning(tmp_path
     commanded = np.array(seen)
     assert commanded[:, 0].max() == pytest.approx(0.8) and commanded[:, 1].min() == pytest.approx(-0.3)
     assert 0.5 in commanded[:, 0]
+
+
+def test_preflight_names_where_an_unknown_gait_was_asked_for(example_policy_path, tmp_path) -> None:
+    policy = OnnxPolicy.load(example_policy_path)
+    table = ", ".join(sorted(policy.contract.gait.table))
+    with pytest.raises(SafetyError, match=rf"^--gait 'gallop' is not in the policy's gait table \({table}\)$"):
+        preflight(RunOptions(gait="gallop"), policy=policy)
+    profile = tmp_path / "p.toml"
+    profile.write_text('[[segment]]\nduration = 1.0\ngait = "trot"\n[[segment]]\nduration = 1.0\ngait = "amble"\n')
+    with pytest.raises(SafetyError, match=r"p.toml: a segment's gait 'amble' is not in"):
+        preflight(RunOptions(profile=profile), policy=policy)
+    checked = preflight(RunOptions(gait="trot", heading_hold=False), policy=policy)
+    assert checked.policy is policy and checked.profile is None and not checked.robot.heading.hold
 
 
 def test_nan_action_damps_on_that_tick(example_policy_path, tmp_path) -> None:
