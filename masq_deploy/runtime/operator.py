@@ -53,16 +53,15 @@ class OperatorInput:
         """Body velocity command (m/s, m/s, rad/s). One that is not finite (NaN, inf) commands zero."""
         v = (float(vx), float(vy), float(wz))
         bad = not all(math.isfinite(x) for x in v)
-        if bad:
-            # A clip would pass NaN through (min and max keep it) and turn inf into full speed.
-            if not self._nonfinite:
-                log.warning("operator velocity (%s, %s, %s) is not finite: commanding zero", *v)
-            v = (0.0, 0.0, 0.0)
         with self._lock:
+            # A clip would pass NaN through (min and max keep it) and turn inf into full speed.
+            self._snap.vx, self._snap.vy, self._snap.wz = (0.0, 0.0, 0.0) if bad else v
+            first = bad and not self._nonfinite
             self._nonfinite = bad
-            self._snap.vx, self._snap.vy, self._snap.wz = v
             if now is not None:
                 self._snap.last_heard = now
+        if first:
+            log.warning("operator velocity (%s, %s, %s) is not finite: commanding zero", *v)
 
     def nudge(self, dvx: float = 0.0, dvy: float = 0.0, dwz: float = 0.0, now: float | None = None) -> None:
         """Change the velocity command by a step (keyboard arrows)."""
