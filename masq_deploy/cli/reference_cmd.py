@@ -61,16 +61,20 @@ def evaluate(args: argparse.Namespace) -> int:
     """Run the table, print it; exit 1 if any row fails."""
     from masq_deploy.config import load_robot_config
     from masq_deploy.errors import ConfigError
-    from masq_deploy.reference.evaluate import SCENARIOS
+    from masq_deploy.reference.evaluate import HIL_SCENARIOS, SCENARIOS
     from masq_deploy.reference.hil import evaluate_hil
     from masq_deploy.reference.scoring import evaluate_lockstep
     from masq_deploy.runtime.session import DEFAULT_POLICY
 
     table = {sc.name: sc for sc in SCENARIOS}
-    names = args.scenario or list(table)
+    names = args.scenario or [sc.name for sc in (HIL_SCENARIOS if args.hil else SCENARIOS)]
     unknown = [n for n in names if n not in table]
     if unknown:
         raise ConfigError(f"--scenario: unknown {', '.join(unknown)}; known: {', '.join(table)}")
+    lagged = [n for n in names if table[n].delay_ticks] if args.hil else []
+    if lagged:
+        raise ConfigError(f"--scenario: {', '.join(lagged)} adds a latency in lockstep only; over DDS (--hil) the "
+                          "link has its own")
     policy = args.policy or DEFAULT_POLICY
 
     def progress(name: str) -> None:

@@ -29,7 +29,6 @@ import numpy as np
 from masq_deploy.config import RobotConfig, load_robot_config
 from masq_deploy.contract import PolicyContract
 from masq_deploy.drivers.base import JointCommand, RobotState
-from masq_deploy.drivers.mujoco_sim.driver import SimDriver
 from masq_deploy.drivers.mujoco_sim.physics import Go2Sim, SimFaults, quat_to_rpy
 from masq_deploy.joints import JointMap
 from masq_deploy.runtime.estimator import StateEstimator
@@ -71,6 +70,9 @@ class Scenario:
     pushes: tuple[Push, ...] = ()
     #: Metric names scored for this scenario, each a key of :data:`METRICS`.
     metrics: tuple[str, ...] = ("min_height", "max_tilt")
+    #: Command ticks between the loop sending a command and the motors acting on it, in lockstep. Over DDS the
+    #: link has a latency of its own, so the HIL table leaves such scenarios out.
+    delay_ticks: int = 0
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -244,7 +246,12 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario(name="right_0.3", gait="trot", command=(0.0, -0.3, 0.0), metrics=("tracking", *_FALL)),
     Scenario(name="yaw_1.0", gait="trot", command=(0.0, 0.0, 1.0), metrics=("heading", *_FALL)),
     Scenario(name="yaw_-1.0", gait="trot", command=(0.0, 0.0, -1.0), metrics=("heading", *_FALL)),
+    # The fastest trot with the motors 3 ticks (6 ms) behind, the most the training draws: a student that
+    # walked trot_0.8 in lockstep but fell there with 2 ticks of latency fell in HIL as well.
+    Scenario(name="trot_0.8_lag", gait="trot", command=(0.8, 0.0, 0.0), delay_ticks=3, metrics=("tracking", *_FALL)),
 )
+#: The scenarios the HIL table runs: those without an added latency.
+HIL_SCENARIOS: tuple[Scenario, ...] = tuple(sc for sc in SCENARIOS if not sc.delay_ticks)
 
 
 class _Adapter:
@@ -305,7 +312,9 @@ class LockstepEvaluator:
         faults = SimFaults(sensor_noise_std=opts.sensor_noise_std)
         sim = Go2Sim(self.robot, faults=faults, seed=opts.seed)
         sim.reset("standing")
-        driver = SimDriver(self.robot, sim, pose=None)
+        from masq_deploy.reference.dagger import DelayedSimDriver
+
+        driver = DelayedSimDriver(self.robot, sim, clock=lambda: sim.time, delay_ticks=scenario.delay_ticks)
         # The driver goes passive on every way out, a controller's exception included.
         try:
             driver.configure()

@@ -21,7 +21,7 @@ import numpy as np
 
 from masq_deploy.config import RobotConfig, load_robot_config
 from masq_deploy.reference.dagger import quiet_supervisor
-from masq_deploy.reference.evaluate import SCENARIOS, Row, Scenario, Trace
+from masq_deploy.reference.evaluate import HIL_SCENARIOS, Row, Scenario, Trace
 from masq_deploy.reference.scoring import EvalReport, TraceRecorder, _score
 from masq_deploy.runtime.loop import ControlLoop
 
@@ -135,7 +135,7 @@ def host_stall(attempt: _Attempt, state_timeout_s: float) -> float | None:
     return None if found is None else found[1]
 
 
-def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENARIOS, *, robot_name: str = "go2",
+def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SCENARIOS, *, robot_name: str = "go2",
                  robot: RobotConfig | None = None, realtime: bool = True, run_root: Path | None = None,
                  stall_reruns: int = 1, progress: Callable[[str], None] | None = None) -> EvalReport:
     """The scenario table in real time over DDS: ``masq-deploy sim`` in its own process, the run path here.
@@ -153,7 +153,8 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENAR
 
     Args:
         policy_path: The ``.onnx`` file.
-        scenarios: Which scenarios; the evaluator's table by default.
+        scenarios: Which scenarios; the evaluator's table by default, less the lockstep-only ones (an added
+            latency, ``Scenario.delay_ticks``), which raise ValueError here.
         robot_name: Robot config of both sides.
         robot: The control side's config, when it differs from ``robot_name``'s (the fake robot still loads
             ``robot_name``): e.g. with the heading hold switched off.
@@ -168,6 +169,9 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENAR
     from masq_deploy.drivers.go2.transport import configure_cyclonedds
     from masq_deploy.runtime.onnx_policy import OnnxPolicy
 
+    lagged = [sc.name for sc in scenarios if sc.delay_ticks]
+    if lagged:
+        raise ValueError(f"scenarios {', '.join(lagged)} add a latency in lockstep: the HIL table has its own")
     configure_cyclonedds("lo")
     robot = robot if robot is not None else load_robot_config(robot_name)
     policy_path = Path(policy_path)

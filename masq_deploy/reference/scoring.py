@@ -205,7 +205,7 @@ def evaluate_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario] = S
     traces: dict[str, Trace] = {}
     for sc in scenarios:
         wall0 = time.perf_counter()
-        rig = LockstepRig(robot, policy)
+        rig = LockstepRig(robot, policy, delay_ticks=sc.delay_ticks)
         rec = TraceRecorder(robot, policy.contract)
         pushes = deque(sorted(sc.pushes, key=lambda p: p.at_s))
         with quiet_supervisor():

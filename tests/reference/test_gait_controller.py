@@ -246,6 +246,15 @@ def test_lockstep_expert_envelope(robot: RobotConfig, contract: PolicyContract, 
         assert turned / (command[2] * scenario.duration_s) > 0.7
 
 
+def test_a_scenarios_latency_puts_the_motors_behind(robot: RobotConfig, contract: PolicyContract) -> None:
+    # A whole policy step (10 ticks, 20 ms) late, the expert falls within seconds; on time it walks.
+    evaluator = LockstepEvaluator(robot, contract)
+    on_time = Scenario(name="trot", gait="trot", command=(0.5, 0.0, 0.0), duration_s=3.0)
+    late = dataclasses.replace(on_time, delay_ticks=10)
+    assert not fell(evaluator.run(GaitController(robot, contract), on_time))
+    assert fell(evaluator.run(GaitController(robot, contract), late))
+
+
 def test_a_stance_plan_held_near_the_measured_foot_walks_one_metre_per_second(
         robot: RobotConfig, contract: PolicyContract) -> None:
     evaluator = LockstepEvaluator(robot, contract)

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
-from masq_deploy.reference.evaluate import METRICS, Scenario, Trace
+from masq_deploy.reference.evaluate import HIL_SCENARIOS, METRICS, SCENARIOS, Scenario, Trace
+from masq_deploy.reference.hil import evaluate_hil
 
 
 def _trace(path: np.ndarray, yaw0: float = 0.0, height: float = 0.3) -> Trace:
@@ -51,3 +54,16 @@ def test_tracking_fails_a_run_that_fell_even_if_it_got_far() -> None:
     tr = _trace(_line((3.0, 0.0)))
     tr.base_pos[50, 2] = 0.1  # the trunk down on the floor half way
     assert METRICS["tracking"](tr, sc)[2] is False
+
+
+def test_the_hil_table_leaves_out_the_lockstep_latency_scenarios() -> None:
+    lagged = [sc for sc in SCENARIOS if sc.delay_ticks]
+    assert [sc.name for sc in lagged] == ["trot_0.8_lag"] and lagged[0].delay_ticks == 3
+    assert [sc.name for sc in HIL_SCENARIOS] == [sc.name for sc in SCENARIOS if not sc.delay_ticks]
+    with pytest.raises(ValueError, match="trot_0.8_lag add a latency in lockstep"):
+        evaluate_hil("unused.onnx", lagged)
+    # On the command line: one line, before anything starts.
+    proc = subprocess.run([sys.executable, "-m", "masq_deploy.cli", "evaluate", "--hil", "--scenario", "trot_0.8_lag"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1 and proc.stderr.strip().count("\n") == 0, proc.stderr
+    assert "--scenario: trot_0.8_lag adds a latency in lockstep only" in proc.stderr
