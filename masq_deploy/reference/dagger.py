@@ -91,6 +91,13 @@ class CommandRanges:
     #: about 1 of 20 draws, and a student distilled so fell at the start of its 0.3 m/s bound and pace.
     cruise_prob: float = 0.25
     cruise_vx: tuple[float, float] = (0.2, 0.3)
+    #: Chance that a trot command is an edge command: along one axis (``edge_axis_probs``), at one end of its
+    #: range, ``edge_span`` of the way out. A uniform draw reaches the last quarter of the yaw range in about 3
+    #: of 100 trot commands, and students distilled so turned 51-74 % of a 1 rad/s command that the expert
+    #: turns 88-93 % of.
+    edge_prob: float = 0.2
+    edge_span: tuple[float, float] = (0.75, 1.0)
+    edge_axis_probs: tuple[float, float, float] = (0.4, 0.2, 0.4)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.combined_scale <= 1.0:
@@ -163,6 +170,15 @@ def _command(rng: np.random.Generator, c: CommandRanges, gait: str) -> tuple[flo
     return tuple(float(rng.uniform(k * lo, k * hi)) for lo, hi in ranges)
 
 
+def _edge_command(rng: np.random.Generator, c: CommandRanges) -> tuple[float, float, float]:
+    axis = int(rng.choice(3, p=np.asarray(c.edge_axis_probs) / sum(c.edge_axis_probs)))
+    lo, hi = (c.vx, c.vy, c.wz)[axis]
+    end = hi if rng.random() < 0.5 else lo
+    out = [0.0, 0.0, 0.0]
+    out[axis] = float(end * rng.uniform(*c.edge_span))
+    return tuple(out)
+
+
 def sample_episode(seed: int, *, duration_s: float, beta: float, commands: CommandRanges | None = None,
                    randomization: Randomization | None = None, decimation: int = 10,
                    gaits: dict[str, float] | None = None) -> EpisodeSpec:
@@ -191,6 +207,8 @@ def sample_episode(seed: int, *, duration_s: float, beta: float, commands: Comma
     while t < duration_s:
         if gait != "trot" and rng.random() < c.cruise_prob:
             schedule.append((t, (float(rng.uniform(*c.cruise_vx)), 0.0, 0.0)))
+        elif gait == "trot" and rng.random() < c.edge_prob:
+            schedule.append((t, _edge_command(rng, c)))
         else:
             schedule.append((t, _command(rng, c, gait)))
         t += float(rng.uniform(*c.hold_s))

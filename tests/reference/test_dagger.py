@@ -79,6 +79,32 @@ def test_episode_draw_is_deterministic_and_inside_the_ranges() -> None:
                for _, (vx, _, _) in spec.commands)
 
 
+def _trot_edge_share(ranges: CommandRanges) -> list[float]:
+    """Per axis, the share of trot commands that move along that axis alone, in the last quarter of its range."""
+    edges, total = [0, 0, 0], 0
+    for seed in range(200):
+        spec = sample_episode(seed, duration_s=30.0, beta=1.0, commands=ranges)
+        if spec.gait != "trot":
+            continue
+        total += len(spec.commands)
+        for _, command in spec.commands:
+            moving = [i for i, v in enumerate(command) if v != 0.0]
+            if len(moving) == 1:
+                i = moving[0]
+                lo, hi = (ranges.vx, ranges.vy, ranges.wz)[i]
+                assert lo <= command[i] <= hi
+                edges[i] += command[i] >= 0.75 * hi or command[i] <= 0.75 * lo
+    return [e / total for e in edges]
+
+
+def test_trot_draws_edge_commands_along_one_axis() -> None:
+    # A uniform draw reaches the last quarter of the yaw range in about 3 of 100 trot commands.
+    vx, vy, wz = _trot_edge_share(CommandRanges(edge_prob=0.0))
+    assert wz < 0.05 and vy < 0.03
+    vx_e, vy_e, wz_e = _trot_edge_share(CommandRanges())
+    assert wz_e > 0.08 and vy_e > 0.04 and vx_e > vx
+
+
 def test_the_reference_contract_carries_the_trained_command_ranges() -> None:
     def ranges(c) -> dict[str, tuple[float, float]]:
         return {n: (lo, hi) for n, lo, hi in zip(c.commands.names, c.commands.min, c.commands.max, strict=True)}
