@@ -53,6 +53,9 @@ SIM_S_PER_WALL_S = 4.5
 #: Policy steps of one leg per wall-clock second of training (forward and backward), one thread, H = 128, on the
 #: same shared machine.
 TRAIN_STEPS_PER_WALL_S = 45000.0
+#: How much faster two gradient shards train side by side than one whole batch, on two cores
+#: (``benchmarks/train_shards.py``: 1.36 and 1.56 in two runs).
+SHARD_SPEEDUP = 1.4
 #: Collection workers the budget assumes (the machine's cores); more or fewer change speed, never results.
 PLAN_WORKERS = 2
 
@@ -105,6 +108,13 @@ class TrainConfig:
     #: torch threads for training. One: on two shared cores a second thread made an epoch 15 times slower here,
     #: its OpenMP workers spinning against the other processes.
     threads: int = 1
+    #: Gradient shards: each batch's gradient is the sum of this many parts (its episodes split in consecutive
+    #: groups), each computed on its own copy of the student. Part of the recipe, since a split changes the float
+    #: sums and so the weights; ``shard_threads`` only decides whether the parts run side by side.
+    grad_shards: int = 2
+    #: Compute the shards in parallel threads, one core each (torch releases the interpreter lock inside its
+    #: operations), while the collection workers wait. Changes speed only.
+    shard_threads: bool = True
     commands: CommandRanges = dataclasses.field(default_factory=CommandRanges)
     randomization: Randomization = dataclasses.field(default_factory=Randomization)
 
@@ -127,7 +137,8 @@ class TrainConfig:
         collect = self.iterations * self.steps_per_iteration * dt / (SIM_S_PER_WALL_S * PLAN_WORKERS)
         width = (self.hidden / 128.0) ** 2
         passes = sum((i + 1) * self.epochs_after(i) for i in range(self.iterations))
-        train = passes * self.steps_per_iteration * 4 * width / TRAIN_STEPS_PER_WALL_S
+        speed = TRAIN_STEPS_PER_WALL_S * (SHARD_SPEEDUP if self.grad_shards > 1 and self.shard_threads else 1.0)
+        train = passes * self.steps_per_iteration * 4 * width / speed
         return collect + train + 90.0
 
     @classmethod
@@ -260,12 +271,97 @@ def build_student(hidden: int, seed: int) -> Any:
     return actor
 
 
-def _sequence_loss(actor: Any, obs: Any, labels: Any, mask: Any, h: Any) -> tuple[Any, Any]:
-    """Masked MSE over one chunk [L, N, ...] run as one GRU sequence; returns (loss, final state)."""
+def _sequence_loss(actor: Any, obs: Any, labels: Any, mask: Any, h: Any, count: float | None = None) -> tuple[Any, Any]:
+    """Masked MSE over one chunk [L, N, ...] run as one GRU sequence; returns (loss, final state).
+
+    ``count`` is the number of labelled steps the mean is over (the mask's sum when None): a shard of a batch
+    divides by the whole batch's count, so the shards' losses, and their gradients, add up to the batch's.
+    """
     y, h = actor.rnn.rnn(actor.base(obs), h)
     pred = actor.act.action_out.fc_mean(actor.rnn.norm(y))
     err = ((pred - labels) ** 2).sum(-1) * mask
-    return err.sum() / (mask.sum() * labels.shape[-1]).clamp(min=1.0), h
+    n = float(mask.sum()) if count is None else count
+    return err.sum() / max(n * labels.shape[-1], 1.0), h
+
+
+def shard_slices(episodes: int, shards: int) -> list[slice]:
+    """Leg columns of a batch's gradient shards: its episodes (four legs each) in ``shards`` consecutive groups.
+
+    The groups are as even as integers allow; an empty one (a batch of fewer episodes than shards) is left out.
+    """
+    bounds = [k * episodes // shards for k in range(shards + 1)]
+    return [slice(4 * a, 4 * b) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+
+
+class ShardedGradient:
+    """The gradient of a batch as the sum of its shards' gradients, each on its own copy of the student.
+
+    Shard 0 runs on the student itself, the others on replicas whose weights follow the student after every
+    optimizer step (:meth:`sync`). With ``threads`` the replicas' shards run in a thread pool while the calling
+    thread runs shard 0; the sum is taken in shard order either way, so the result does not depend on it.
+
+    Args:
+        actor: The student.
+        shards: Number of shards.
+        threads: Run shards 1.. in parallel threads.
+    """
+
+    def __init__(self, actor: Any, shards: int, *, threads: bool) -> None:
+        import copy
+
+        self.models = [actor] + [copy.deepcopy(actor) for _ in range(shards - 1)]
+        self.shards = shards
+        self._pool = None
+        if threads and shards > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=shards - 1, thread_name_prefix="grad-shard")
+
+    def backward(self, obs: Any, labels: Any, mask: Any, h: list[Any], slices: Sequence[slice]) -> tuple[float, list]:
+        """Leave the chunk's gradient in the student's ``.grad``; return its loss and each shard's final state.
+
+        Args:
+            obs, labels, mask: The chunk [L, N, ...] of the whole batch.
+            h: Each shard's GRU state at the chunk's start.
+            slices: Each shard's leg columns (:func:`shard_slices`).
+        """
+        count = float(mask.sum())
+
+        def run(k: int) -> tuple[Any, Any]:
+            model, sl = self.models[k], slices[k]
+            loss, h_out = _sequence_loss(model, obs[:, sl], labels[:, sl], mask[:, sl], h[k], count)
+            model.zero_grad(set_to_none=True)
+            loss.backward()
+            return loss.detach(), h_out.detach()
+
+        rest = range(1, len(slices))
+        pending = [self._pool.submit(run, k) for k in rest] if self._pool is not None else None
+        results = [run(0)]
+        results += [f.result() for f in pending] if pending is not None else [run(k) for k in rest]
+        actor = self.models[0]
+        for k in rest:
+            for p, q in zip(actor.parameters(), self.models[k].parameters(), strict=True):
+                if q.grad is None:
+                    continue
+                if p.grad is None:
+                    p.grad = q.grad.clone()
+                else:
+                    p.grad += q.grad
+        return float(sum(float(loss) for loss, _ in results)), [h_out for _, h_out in results]
+
+    def sync(self) -> None:
+        """Copy the student's weights into the replicas (after an optimizer step)."""
+        import torch
+
+        with torch.no_grad():
+            for replica in self.models[1:]:
+                for p, q in zip(self.models[0].parameters(), replica.parameters(), strict=True):
+                    q.copy_(p)
+
+    def close(self) -> None:
+        """Stop the thread pool."""
+        if self._pool is not None:
+            self._pool.shutdown()
 
 
 def train_epoch(actor: Any, optim: Any, data: Sequence[EpisodeData], cfg: TrainConfig, rng: np.random.Generator,
@@ -301,41 +397,56 @@ def train_epoch(actor: Any, optim: Any, data: Sequence[EpisodeData], cfg: TrainC
     batches = [batches[i] for i in rng.permutation(len(batches))]
     chunks = sum(math.ceil(max(len(data[j].obs) for j in b) / cfg.seq_len) for b in batches)
     done, total, weight = 0, 0.0, 0.0
-    for b in batches:
-        eps = [data[j] for j in b]
-        length = max(len(e.obs) for e in eps)
-        n = 4 * len(eps)
-        obs = np.zeros((length, n, eps[0].obs.shape[-1]), np.float32)
-        lab = np.zeros((length, n, 3), np.float32)
-        mask = np.zeros((length, n), np.float32)
-        for k, e in enumerate(eps):
-            t = len(e.obs)
-            e_obs, e_lab = e.obs, e.labels
-            if contract is not None and cfg.mirror_prob > 0.0 and rng.random() < cfg.mirror_prob:
-                e_obs, e_lab = mirror_episode(e_obs, e_lab, contract)
-            obs[:t, 4 * k:4 * k + 4] = e_obs
-            lab[:t, 4 * k:4 * k + 4] = e_lab
-            mask[:t, 4 * k:4 * k + 4] = 1.0
-        obs_t, lab_t, mask_t = torch.from_numpy(obs), torch.from_numpy(lab), torch.from_numpy(mask)
-        h = torch.zeros(1, n, actor.rnn_hidden)
-        for s in range(0, length, cfg.seq_len):
-            for group in optim.param_groups:
-                group["lr"] = lr_at(done / chunks)
-            m = mask_t[s:s + cfg.seq_len]
-            loss, h = _sequence_loss(actor, obs_t[s:s + cfg.seq_len], lab_t[s:s + cfg.seq_len], m, h)
-            optim.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
-            optim.step()
-            h = h.detach()
-            w = float(m.sum())
-            total += float(loss.detach()) * w
-            weight += w
-            done += 1
-            if report is not None:
-                report(done / chunks, total / max(weight, 1.0))
+    grads = ShardedGradient(actor, cfg.grad_shards, threads=cfg.shard_threads)
+    for model in grads.models:
+        model.train()
+    try:
+        for b in batches:
+            eps = [data[j] for j in b]
+            obs, lab, mask = (torch.from_numpy(x) for x in _batch_arrays(eps, cfg, rng, contract))
+            slices = shard_slices(len(eps), cfg.grad_shards)
+            h = [torch.zeros(1, sl.stop - sl.start, actor.rnn_hidden) for sl in slices]
+            for s in range(0, len(obs), cfg.seq_len):
+                for group in optim.param_groups:
+                    group["lr"] = lr_at(done / chunks)
+                m = mask[s:s + cfg.seq_len]
+                optim.zero_grad(set_to_none=True)
+                loss, h = grads.backward(obs[s:s + cfg.seq_len], lab[s:s + cfg.seq_len], m, h, slices)
+                torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
+                optim.step()
+                grads.sync()
+                w = float(m.sum())
+                total += loss * w
+                weight += w
+                done += 1
+                if report is not None:
+                    report(done / chunks, total / max(weight, 1.0))
+    finally:
+        grads.close()
     actor.eval()
     return total / max(weight, 1.0)
+
+
+def _batch_arrays(eps: Sequence[EpisodeData], cfg: TrainConfig, rng: np.random.Generator,
+                  contract: PolicyContract | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One batch's observations, labels and mask [T, 4 * episodes, ...], padded to its longest episode.
+
+    Each episode enters as its mirror image with probability ``cfg.mirror_prob`` (when ``contract`` is given).
+    """
+    length = max(len(e.obs) for e in eps)
+    n = 4 * len(eps)
+    obs = np.zeros((length, n, eps[0].obs.shape[-1]), np.float32)
+    lab = np.zeros((length, n, 3), np.float32)
+    mask = np.zeros((length, n), np.float32)
+    for k, e in enumerate(eps):
+        t = len(e.obs)
+        e_obs, e_lab = e.obs, e.labels
+        if contract is not None and cfg.mirror_prob > 0.0 and rng.random() < cfg.mirror_prob:
+            e_obs, e_lab = mirror_episode(e_obs, e_lab, contract)
+        obs[:t, 4 * k:4 * k + 4] = e_obs
+        lab[:t, 4 * k:4 * k + 4] = e_lab
+        mask[:t, 4 * k:4 * k + 4] = 1.0
+    return obs, lab, mask
 
 
 # ---- collection workers ------------------------------------------------------------------------------------------

@@ -25,7 +25,15 @@ from masq_deploy.reference.dagger import (  # noqa: E402
 from masq_deploy.reference.evaluate import Scenario, fell  # noqa: E402
 from masq_deploy.reference.gait_controller import GaitController, GaitControllerConfig  # noqa: E402
 from masq_deploy.reference.scoring import evaluate_lockstep  # noqa: E402
-from masq_deploy.reference.train import TrainConfig, build_student, reference_contract, train_reference  # noqa: E402
+from masq_deploy.reference.train import (  # noqa: E402
+    ShardedGradient,
+    TrainConfig,
+    _sequence_loss,
+    build_student,
+    reference_contract,
+    shard_slices,
+    train_reference,
+)
 from masq_deploy.runtime.onnx_policy import OnnxPolicy  # noqa: E402
 from masq_deploy.runtime.session import DEFAULT_POLICY  # noqa: E402
 
@@ -175,17 +183,57 @@ def test_the_budget_plan_counts_the_early_iterations_extra_epochs() -> None:
     assert full.estimate_s() <= 50 * 60 and lean.estimate_s() <= 50 * 60
 
 
+def test_shards_split_a_batch_by_whole_episodes() -> None:
+    assert shard_slices(16, 2) == [slice(0, 32), slice(32, 64)]
+    assert shard_slices(5, 2) == [slice(0, 8), slice(8, 20)]
+    assert shard_slices(1, 2) == [slice(0, 4)]  # the empty shard is left out
+    assert shard_slices(3, 1) == [slice(0, 12)]
+
+
+def test_the_sharded_gradient_is_the_whole_batchs_gradient() -> None:
+    torch.manual_seed(0)
+    actor = build_student(H, 0)
+    actor.train()
+    obs, lab = torch.randn(10, 12, 35), torch.randn(10, 12, 3)
+    mask = torch.ones(10, 12)
+    mask[6:, 8:] = 0.0  # the third episode ended early: the shards hold unequal counts of labelled steps
+    loss, _ = _sequence_loss(actor, obs, lab, mask, torch.zeros(1, 12, H))
+    loss.backward()
+    whole = {n: p.grad.clone() for n, p in actor.named_parameters() if p.grad is not None}
+    slices = shard_slices(3, 2)
+    for threads in (False, True):
+        grads = ShardedGradient(actor, 2, threads=threads)
+        actor.zero_grad(set_to_none=True)
+        try:
+            total, h = grads.backward(obs, lab, mask, [torch.zeros(1, sl.stop - sl.start, H) for sl in slices],
+                                      slices)
+        finally:
+            grads.close()
+        assert total == pytest.approx(float(loss.detach()), rel=1e-6) and [x.shape[1] for x in h] == [4, 8]
+        got = {n: p.grad for n, p in actor.named_parameters() if p.grad is not None}
+        assert got.keys() == whole.keys()
+        for n, g in whole.items():
+            assert torch.allclose(got[n], g, rtol=1e-4, atol=1e-7), n
+    # The replicas follow the student's weights after a step.
+    with torch.no_grad():
+        actor.act.action_out.fc_mean.bias += 1.0
+    grads.sync()
+    assert torch.equal(grads.models[1].act.action_out.fc_mean.bias, actor.act.action_out.fc_mean.bias)
+
+
 def test_a_run_is_determined_by_its_seed_not_by_the_number_of_workers(tmp_path) -> None:
-    def run(seed: int, workers: int, name: str) -> dict:
+    def run(seed: int, workers: int, name: str, shard_threads: bool = True) -> dict:
         # Two iterations: the second runs the student of the first in the collection workers.
         cfg = TrainConfig(seed=seed, hidden=H, iterations=2, steps_per_iteration=60, episode_s=0.6, epochs=1,
-                          final_epochs=1, seq_len=10, batch_episodes=2, stand_s=0.2, workers=workers)
+                          final_epochs=1, seq_len=10, batch_episodes=2, stand_s=0.2, workers=workers,
+                          shard_threads=shard_threads)
         result = train_reference(tmp_path / name, cfg, robot=ROBOT, evaluate=False)
         return torch.load(result.actor_path, weights_only=True)
 
-    # Two workers with four episodes running: they finish out of order, and the run must not see it.
-    a, b = run(4, 0, "a"), run(4, 2, "b")
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    # Two workers with four episodes running: they finish out of order, and the run must not see it. Nor
+    # whether the gradient shards ran side by side.
+    a, b, c = run(4, 0, "a"), run(4, 2, "b"), run(4, 2, "c", shard_threads=False)
+    assert all(torch.equal(a[k], b[k]) and torch.equal(a[k], c[k]) for k in a)
     # The weights moved from their seeded start: the equality above is not two untouched initializations.
     assert not torch.equal(a["rnn.rnn.weight_hh_l0"], build_student(H, 4).state_dict()["rnn.rnn.weight_hh_l0"])
 
