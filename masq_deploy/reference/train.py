@@ -48,11 +48,12 @@ from masq_deploy.reference.scoring import EvalReport, evaluate_lockstep
 from masq_deploy.runtime.gait import VELOCITY_COMMANDS
 
 #: Episode walking time per wall-clock second of one collection worker on this machine (2 shared cores), with
-#: the student in the loop; :meth:`TrainConfig.for_budget` plans with it.
-SIM_S_PER_WALL_S = 4.5
+#: the student in the loop; :meth:`TrainConfig.for_budget` plans with it. The host's speed varies by the hour:
+#: 4.3 in a fast run, 2.8 in the slowest; this is a slow hour's figure, so a run fits its budget on most hours.
+SIM_S_PER_WALL_S = 3.5
 #: Policy steps of one leg per wall-clock second of training (forward and backward), one thread, H = 128, on the
-#: same shared machine.
-TRAIN_STEPS_PER_WALL_S = 45000.0
+#: same shared machine, in the same slow hour (50,000 in a fast one).
+TRAIN_STEPS_PER_WALL_S = 43000.0
 #: How much faster two gradient shards train side by side than one whole batch, on two cores
 #: (``benchmarks/train_shards.py``: 1.36 and 1.56 in two runs).
 SHARD_SPEEDUP = 1.4
