@@ -247,10 +247,11 @@ def test_lockstep_expert_envelope(robot: RobotConfig, contract: PolicyContract, 
 
 
 def test_a_scenarios_latency_puts_the_motors_behind(robot: RobotConfig, contract: PolicyContract) -> None:
-    # A whole policy step (10 ticks, 20 ms) late, the expert falls within seconds; on time it walks.
+    # At 0.8 m/s the expert trots on time but falls with the motors 3 ticks (6 ms) behind: its latency limit at
+    # the edge of the range, which trot_0.8_lag puts in the table.
     evaluator = LockstepEvaluator(robot, contract)
-    on_time = Scenario(name="trot", gait="trot", command=(0.5, 0.0, 0.0), duration_s=3.0)
-    late = dataclasses.replace(on_time, delay_ticks=10)
+    on_time = Scenario(name="trot", gait="trot", command=(0.8, 0.0, 0.0), duration_s=5.0)
+    late = dataclasses.replace(on_time, delay_ticks=3)
     assert not fell(evaluator.run(GaitController(robot, contract), on_time))
     assert fell(evaluator.run(GaitController(robot, contract), late))
 
