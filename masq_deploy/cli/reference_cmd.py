@@ -19,7 +19,20 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None,
                    help="collection processes (default 2; 0 collects in this process); results do not depend on it")
     p.add_argument("--hidden", type=int, default=None, help="MLP width and GRU size H (default 128)")
+    p.add_argument("--shards", type=_shards, default=None, dest="grad_shards", metavar="N",
+                   help="gradient shards per batch, side by side on the cores (default 1; 2 trains about 1.3 times "
+                        "faster on two cores, and gives other weights)")
     p.add_argument("--no-eval", action="store_true", help="skip the scenario table on the exported policy")
+
+
+def _shards(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= 8:
+        raise argparse.ArgumentTypeError(f"expected a whole number from 1 to 8, got {text!r}")
+    return n
 
 
 @command("train-reference", help="distil the gait controller into a MASQ actor (DAgger) and export it",
@@ -28,7 +41,8 @@ def train(args: argparse.Namespace) -> int:
     """Plan from the budget, train, export, print the table."""
     from masq_deploy.reference.train import TrainConfig, train_reference
 
-    overrides = {k: v for k, v in (("workers", args.workers), ("hidden", args.hidden)) if v is not None}
+    overrides = {k: v for k, v in (("workers", args.workers), ("hidden", args.hidden),
+                                   ("grad_shards", args.grad_shards)) if v is not None}
     cfg = TrainConfig.for_budget(args.minutes, seed=args.seed, **overrides)
     print(f"masq-deploy train-reference: {cfg.iterations} DAgger iterations of {cfg.steps_per_iteration} policy steps "
           f"(episodes up to {cfg.episode_s:g} s), H = {cfg.hidden}, seed {cfg.seed}; planned "

@@ -48,12 +48,12 @@ from masq_deploy.reference.scoring import EvalReport, evaluate_lockstep
 from masq_deploy.runtime.gait import VELOCITY_COMMANDS
 
 #: Episode walking time per wall-clock second of one collection worker on this machine (2 shared cores), with
-#: the student in the loop; :meth:`TrainConfig.for_budget` plans with it. The host's speed varies by the hour:
-#: 4.3 in a fast run, 2.8 in the slowest; this is a slow hour's figure, so a run fits its budget on most hours.
-SIM_S_PER_WALL_S = 3.5
+#: the student in the loop; :meth:`TrainConfig.for_budget` plans with it. It is a fast hour's figure: the host's
+#: speed varies by the hour, and runs of the same plan measured 4.3, 3.5 and 2.8 (47.7, 57.1 and 69.4 minutes).
+SIM_S_PER_WALL_S = 4.5
 #: Policy steps of one leg per wall-clock second of training (forward and backward), one thread, H = 128, on the
-#: same shared machine, in the same slow hour (50,000 in a fast one).
-TRAIN_STEPS_PER_WALL_S = 43000.0
+#: same shared machine, in a fast hour (43,000 and 36,000 in slower ones).
+TRAIN_STEPS_PER_WALL_S = 45000.0
 #: How much faster two gradient shards train side by side than one whole batch, on two cores
 #: (``benchmarks/train_shards.py``: 1.36 and 1.56 in two runs).
 SHARD_SPEEDUP = 1.4
@@ -111,8 +111,10 @@ class TrainConfig:
     threads: int = 1
     #: Gradient shards: each batch's gradient is the sum of this many parts (its episodes split in consecutive
     #: groups), each computed on its own copy of the student. Part of the recipe, since a split changes the float
-    #: sums and so the weights; ``shard_threads`` only decides whether the parts run side by side.
-    grad_shards: int = 2
+    #: sums and so the weights; ``shard_threads`` only decides whether the parts run side by side. One is the
+    #: whole batch, bit for bit as before shards existed. Two trained 1.26 times faster in a whole run (its
+    #: final epochs 1.5 times), but no run with them has made a policy that was kept.
+    grad_shards: int = 1
     #: Compute the shards in parallel threads, one core each (torch releases the interpreter lock inside its
     #: operations), while the collection workers wait. Changes speed only.
     shard_threads: bool = True
