@@ -125,6 +125,12 @@ class GaitControllerConfig:
     #: calf at its stop by the end of every stance): the fall at vx 1.0 m/s. 0.06 walks 1.0 m/s at 0.9 m/s; the
     #: bundled policy was distilled with it off.
     stance_lead_max: float = 0.0
+    #: The bound above acts only while the commanded forward speed (after the rate limit) is at least this (m/s).
+    #: Bounded at 0.06 the expert trots 0.8 m/s with the motors 1-3 ticks behind, where unbounded it falls after
+    #: about 3 s; in 24 trot episodes with a command of 0.6 m/s or more, drawn as the collection draws them,
+    #: bounded from 0.5 m/s on it fell in 1, unbounded in 5. Bounded at all speeds it fell at (0.4, 0.15, 0.5) on
+    #: the deployed loop, which it walks unbounded. Off by default (the bound is), as the tree's recipe was run.
+    stance_lead_min_vx: float = 0.0
 
     #: Per-gait changes of the fields above, keyed by the name :func:`classify_gait` gives the phases. The motor
     #: gains cannot change per gait: they are the contract's.
@@ -381,7 +387,7 @@ class GaitController:
         sweep = v_ref + wz_ref * np.stack([-foot[:, 1], foot[:, 0], np.zeros(4)], axis=1)
         foot[stance, :2] -= sweep[stance, :2] * dt
         foot[stance, 2] = nominal[stance, 2]
-        if cfg.stance_lead_max > 0.0:
+        if cfg.stance_lead_max > 0.0 and abs(vx) >= cfg.stance_lead_min_vx:
             d = cfg.stance_lead_max
             foot[stance, 0] = np.clip(foot[stance, 0], feet[stance, 0] - d, feet[stance, 0] + d)
 

@@ -256,6 +256,22 @@ def test_a_scenarios_latency_puts_the_motors_behind(robot: RobotConfig, contract
     assert fell(evaluator.run(GaitController(robot, contract), late))
 
 
+def test_a_stance_bound_from_a_speed_on_carries_the_fast_trot_through_latency(
+        robot: RobotConfig, contract: PolicyContract) -> None:
+    evaluator = LockstepEvaluator(robot, contract)
+    gated = GaitControllerConfig(stance_lead_max=0.06, stance_lead_min_vx=0.5)
+    late = Scenario(name="trot_0.8_lag", gait="trot", command=(0.8, 0.0, 0.0), duration_s=5.0, delay_ticks=3)
+    assert not fell(evaluator.run(GaitController(robot, contract, gated), late))
+    # Below the speed the plan is the unbounded one, step for step.
+    slow = Scenario(name="trot_0.3", gait="trot", command=(0.3, 0.0, 0.0), duration_s=2.0)
+    runs = []
+    for cfg in (gated, GaitControllerConfig()):
+        seen: list[dict] = []
+        evaluator.run(GaitController(robot, contract, cfg), slow, recorder=seen.append)
+        runs.append(np.stack([s["q_des"] for s in seen]))
+    assert np.array_equal(runs[0], runs[1])
+
+
 def test_a_stance_plan_held_near_the_measured_foot_walks_one_metre_per_second(
         robot: RobotConfig, contract: PolicyContract) -> None:
     evaluator = LockstepEvaluator(robot, contract)
