@@ -38,7 +38,6 @@ def ms_per_step(shards: int, threads: bool, seconds: float, episodes: int = 16, 
         h = [torch.zeros(1, sl.stop - sl.start, hidden) for sl in slices]
         steps, t0 = 0, time.perf_counter()
         while time.perf_counter() - t0 < seconds or steps < 5:
-            optim.zero_grad(set_to_none=True)
             _, h = grads.backward(obs, lab, mask, h, slices)
             torch.nn.utils.clip_grad_norm_(actor.parameters(), 1.0)
             optim.step()

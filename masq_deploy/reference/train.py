@@ -313,7 +313,6 @@ class ShardedGradient:
         import copy
 
         self.models = [actor] + [copy.deepcopy(actor) for _ in range(shards - 1)]
-        self.shards = shards
         self._pool = None
         if threads and shards > 1:
             from concurrent.futures import ThreadPoolExecutor
@@ -321,7 +320,7 @@ class ShardedGradient:
             self._pool = ThreadPoolExecutor(max_workers=shards - 1, thread_name_prefix="grad-shard")
 
     def backward(self, obs: Any, labels: Any, mask: Any, h: list[Any], slices: Sequence[slice]) -> tuple[float, list]:
-        """Leave the chunk's gradient in the student's ``.grad``; return its loss and each shard's final state.
+        """Replace the student's ``.grad`` with the chunk's gradient; return its loss and each shard's final state.
 
         Args:
             obs, labels, mask: The chunk [L, N, ...] of the whole batch.
@@ -413,7 +412,6 @@ def train_epoch(actor: Any, optim: Any, data: Sequence[EpisodeData], cfg: TrainC
                 for group in optim.param_groups:
                     group["lr"] = lr_at(done / chunks)
                 m = mask[s:s + cfg.seq_len]
-                optim.zero_grad(set_to_none=True)
                 loss, h = grads.backward(obs[s:s + cfg.seq_len], lab[s:s + cfg.seq_len], m, h, slices)
                 torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
                 optim.step()
