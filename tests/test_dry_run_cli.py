@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -56,6 +57,11 @@ def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_p
     out = proc.stdout
     assert "timing summary:" in out and "period error" in out and "overruns" in out
     assert "ended: finished (mode PASSIVE)" in out
+    # The fake robot's command log joined with what the loop sent: the policy steps' targets reached the motors
+    # (a target is sent ten times over 20 ms: only a host that held the fake robot up that long loses one).
+    latency = next(line for line in out.splitlines() if line.startswith("command latency (LowState tick to motors"))
+    counted = re.search(r"max (\d+) ticks over (\d+) policy steps(?:, (\d+) never applied)?$", latency)
+    assert counted and int(counted[2]) > 50 and int(counted[3] or 0) <= 2, latency
     run_dir = Path(next(line.split(": ", 1)[1] for line in out.splitlines() if line.startswith("run directory:")))
     kinds = [
         json.loads(line)["reason"].split(":")[0]

@@ -9,7 +9,9 @@ import math
 import os
 import random
 import sys
+import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -116,14 +118,19 @@ def _options(args: argparse.Namespace, *, interface: str | None, domain: int | N
     )
 
 
-def _session(args: argparse.Namespace, opts: Any, checked: Any, *, truth: bool = False) -> Any:
-    """Run the session on inputs :func:`~masq_deploy.runtime.session.preflight` checked, and print how it ended."""
+def _session(args: argparse.Namespace, opts: Any, checked: Any, *, truth: bool = False,
+             on_tick: Callable[[Any], None] | None = None) -> Any:
+    """Run the session on inputs :func:`~masq_deploy.runtime.session.preflight` checked, and print how it ended.
+
+    ``on_tick`` is called after every loop tick, after the zenoh link's own."""
     from masq_deploy.runtime.session import run_session
     from masq_deploy.telemetry.rerun_sink import GroundTruth, rerun_sink_factory
 
     domain, interface = opts.domain, opts.interface
     link = robot_link_from_args(args)
     remote = {} if link is None else {"operator": link.operator, "sinks": [link.sink], "on_tick": link.on_tick}
+    if on_tick is not None:
+        remote["on_tick"] = _both(remote["on_tick"], on_tick) if "on_tick" in remote else on_tick
     with link if link is not None else contextlib.nullcontext():
         sinks = remote.pop("sinks", [])
         if args.view is not None or not args.no_record:
@@ -143,6 +150,14 @@ def _session(args: argparse.Namespace, opts: Any, checked: Any, *, truth: bool =
     return result
 
 
+def _both(first: Callable[[Any], None], second: Callable[[Any], None]) -> Callable[[Any], None]:
+    def call(loop: Any) -> None:
+        first(loop)
+        second(loop)
+
+    return call
+
+
 @command("run", help="run a policy on the robot over DDS", add_arguments=_add_run)
 def run(args: argparse.Namespace) -> int:
     """The robot."""
@@ -158,26 +173,45 @@ def run(args: argparse.Namespace) -> int:
 )
 def dry_run(args: argparse.Namespace) -> int:
     """Start ``masq-deploy sim`` as a separate process, run against it, and stop it on every exit path."""
+    from masq_deploy.drivers.mujoco_sim.latency import SentCommands
     from masq_deploy.drivers.mujoco_sim.process import SimProcess
+    from masq_deploy.errors import MasqDeployError
     from masq_deploy.runtime.session import preflight
 
     domain = args.domain if args.domain is not None else random.Random(os.getpid() ^ time.time_ns()).randrange(100, 230)
     opts = _options(args, interface=args.iface, domain=domain)
     # A bad config, policy or profile ends here, before the fake robot starts.
     checked = preflight(opts)
+    # The fake robot logs the commands that reached its motors, and the loop what it sent: the command latency.
+    logs = tempfile.TemporaryDirectory(prefix="masq-dry-run-")
+    command_log = Path(logs.name) / "commands.npz"
+    sent = SentCommands()
     # The fake robot gets no Ctrl-C of its own (its own session): this process stops it.
     sim = SimProcess(
-        domain, robot=args.robot, interface=args.iface, args=args.sim_arg, parent_pid=os.getpid(), own_session=True
+        domain,
+        robot=args.robot,
+        interface=args.iface,
+        args=[*args.sim_arg, f"--command-log={command_log}"],
+        parent_pid=os.getpid(),
+        own_session=True,
     )
     result = None
     try:
         print(sim.start().ready_line, flush=True)
-        result = _session(args, opts, checked, truth=True)
+        result = _session(args, opts, checked, truth=True, on_tick=sent.on_tick)
         return result.exit_code
     finally:
         sim.stop()
         if sim.summary_line:
             print(sim.summary_line)
+        try:
+            latency = sent.latency(command_log, 1.0 / checked.robot.rates.command_hz)
+        except MasqDeployError as exc:
+            latency = None
+            print(f"command latency: {exc}", file=sys.stderr)
+        if latency is not None:
+            print(f"command latency (LowState tick to motors, in ticks; 0 in lockstep): {latency.summary()}")
+        logs.cleanup()
         if sim.failed and sim.stderr.strip():
             print(f"fake robot: {sim.stderr.strip().splitlines()[-1]}", file=sys.stderr)
         if result is not None:

@@ -7,6 +7,7 @@ import json
 import logging
 import signal
 import sys
+from pathlib import Path
 
 from masq_deploy.cli import command
 
@@ -45,6 +46,13 @@ def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="print only the ready line and the summary")
     p.add_argument("--parent-pid", type=int, default=None, help="exit when this process is gone")
     p.add_argument("--no-rt", action="store_true", help="do not ask for real-time priority")
+    p.add_argument(
+        "--command-log",
+        default=None,
+        metavar="FILE.npz",
+        help="on exit, write each LowCmd that reached the motors (its CRC and the simulator time it acted from), "
+        "from which a controller that kept its CRCs gets its command latency",
+    )
 
 
 @command("sim", help="run the MuJoCo fake Go2 over DDS (the HIL peer)", add_arguments=_add)
@@ -57,6 +65,10 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="sim: %(message)s")
     robot = load_robot_config(args.robot)
+    if args.command_log is not None:
+        log_dir = Path(args.command_log).resolve().parent
+        if not log_dir.is_dir():
+            raise ConfigError(f"--command-log {args.command_log}: directory {log_dir} does not exist")
     schedule = [ScheduledFault.parse(f) for f in args.fault]
     offsets = {}
     for text in args.encoder_offset:
@@ -82,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
         sport_mode_active=not args.no_sport_mode,
         pose=args.pose,
         seed=args.seed,
+        command_log=args.command_log is not None,
     )
     if args.viewer:
         server.sim.open_viewer()
@@ -110,6 +123,9 @@ def run(args: argparse.Namespace) -> int:
         server.run(args.duration)
     finally:
         server.close()
+        if args.command_log is not None:
+            now_ms = round(server.sim.time * 1000.0)
+            server.stats["command_log_entries"] = server.command_log.save(args.command_log, now_ms)
     summary = {**dict(sorted(server.stats.items())), **server.timing_report()}
     print("masq-deploy sim: stopped " + json.dumps(summary), flush=True)
     sys.stdout.flush()

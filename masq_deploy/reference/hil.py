@@ -77,10 +77,13 @@ class _Attempt:
     fault: Any = None
     #: The fake robot's summary line (counters and stalls).
     sim_summary: dict = dataclasses.field(default_factory=dict)
+    #: How late the policy's targets reached the motors (None when POLICY never ran or the log is missing).
+    latency: Any = None
 
 
 def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract: Any, policy_path: Path,
                   entry: float, realtime: bool, root: Path, tmp: Path) -> _Attempt:
+    from masq_deploy.drivers.mujoco_sim.latency import SentCommands
     from masq_deploy.drivers.mujoco_sim.process import SimProcess
     from masq_deploy.errors import MasqDeployError
     from masq_deploy.runtime.clock import realtime as realtime_priority
@@ -92,10 +95,14 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
     profile.write_text(_profile_toml(sc))
     faults = [f"--fault={entry + p.at_s:.3f}:push:{p.force[0]},{p.force[1]},{p.force[2]}:{p.duration_s}"
               for p in sc.pushes]
-    sim = SimProcess(domain, robot=robot_name, args=faults, duration=sc.duration_s + 30.0, parent_pid=os.getpid())
+    command_log = tmp / f"{sc.name}.commands.npz"
+    command_log.unlink(missing_ok=True)
+    sim = SimProcess(domain, robot=robot_name, args=[*faults, f"--command-log={command_log}"],
+                     duration=sc.duration_s + 30.0, parent_pid=os.getpid())
     rec = TraceRecorder(robot, contract)
     attempt = _Attempt(exit_code=1, reason="not started", rec=rec, wall_s=0.0)
     reader = None
+    sent = SentCommands()
     stack = contextlib.ExitStack()
     try:
         sim.start()
@@ -108,6 +115,7 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
         def on_tick(loop: ControlLoop, rd: _SportStateReader = reader, r: TraceRecorder = rec) -> None:
             rd.poll()
             r.on_tick(loop)
+            sent.on_tick(loop)
 
         opts = RunOptions(robot=robot_name, policy=policy_path, interface="lo", domain=domain, auto=True,
                           profile=profile, run_root=root, realtime=realtime, keyboard=False, use_remote=False)
@@ -122,6 +130,10 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
             reader.close()
         stack.close()
         attempt.sim_summary = sim.stop()
+    try:
+        attempt.latency = sent.latency(command_log, 1.0 / robot.rates.command_hz)
+    except MasqDeployError:
+        pass  # a fake robot killed while writing its log: the scenario has no latency row
     attempt.wall_s = time.perf_counter() - wall0
     return attempt
 
@@ -164,9 +176,13 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
         progress: Called with each finished scenario's name.
 
     Returns:
-        The report. A push scenario adds the push's measured start after POLICY entry (``push_at_s``).
+        The report. A push scenario adds the push's measured start after POLICY entry (``push_at_s``). Each
+        scenario adds its command latency (``cmd_latency``: how many ticks after the LowState a policy step was
+        computed from its targets reached the motors, from the fake robot's command log), and the notes give it
+        over the whole table.
     """
     from masq_deploy.drivers.go2.transport import configure_cyclonedds
+    from masq_deploy.drivers.mujoco_sim.latency import CommandLatency
     from masq_deploy.runtime.onnx_policy import OnnxPolicy
 
     lagged = [sc.name for sc in scenarios if sc.delay_ticks]
@@ -180,6 +196,9 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
     walls: dict[str, float] = {}
     traces: dict[str, Trace] = {}
     entries: list[float] = []
+    latencies: list[np.ndarray] = []
+    latency: dict[str, CommandLatency] = {}
+    never = 0
     with tempfile.TemporaryDirectory(prefix="masq-hil-") as tmp:
         root = run_root if run_root is not None else Path(tmp)
         for sc in scenarios:
@@ -208,6 +227,14 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
             if trace is not None:
                 traces[sc.name] = trace
             rows.extend(_score(robot, contract, sc, trace, extra))
+            lat = att.latency
+            if lat is not None and len(lat.ticks):
+                latency[sc.name] = lat
+                latencies.append(lat.ticks)
+                never += lat.unmatched
+                p95 = float(np.percentile(lat.ticks, 95))
+                rows.append(Row(scenario=sc.name, metric="cmd_latency", value=float(np.median(lat.ticks)),
+                                target=f"(info) median ticks; p95 {p95:g}, max {lat.ticks.max():g}", passed=True))
             for ms in stalls:
                 rows.append(Row(scenario=sc.name, metric="host_stall_rerun", value=ms,
                                 target=f"(info) an earlier run ended by a {ms:.0f} ms host stall: rerun",
@@ -219,4 +246,10 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
                                 target=f"exit 0 ({att.reason[:80]})", passed=False))
             if progress is not None:
                 progress(sc.name)
-    return EvalReport(mode="hil", rows=rows, walls=walls, policy=str(policy_path), traces=traces)
+    notes = []
+    if latencies:
+        every = CommandLatency(ticks=np.concatenate(latencies), unmatched=never)
+        notes.append(f"command latency over DDS (state tick to motors, {1e3 / robot.rates.command_hz:g} ms ticks; "
+                     f"lockstep is 0): {every.summary()}")
+    return EvalReport(mode="hil", rows=rows, walls=walls, policy=str(policy_path), traces=traces, notes=notes,
+                      latency=latency)

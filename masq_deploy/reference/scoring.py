@@ -13,6 +13,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -32,6 +33,9 @@ from masq_deploy.reference.evaluate import (
 )
 from masq_deploy.runtime.loop import ControlLoop
 from masq_deploy.safety.supervisor import Mode
+
+if TYPE_CHECKING:
+    from masq_deploy.drivers.mujoco_sim.latency import CommandLatency
 
 #: Seconds after a push's start over which the estimator's error counts as "while pushed".
 PUSH_WINDOW_S = 1.0
@@ -150,6 +154,11 @@ class EvalReport:
     policy: str
     #: Scenario -> its recorded trace (absent when POLICY never started).
     traces: dict[str, Trace] = dataclasses.field(default_factory=dict)
+    #: Lines printed under the table (e.g. the command latency measured over DDS).
+    notes: list[str] = dataclasses.field(default_factory=list)
+    #: Scenario -> how late its targets reached the motors
+    #: (:class:`~masq_deploy.drivers.mujoco_sim.server.CommandLatency`; HIL only).
+    latency: dict[str, CommandLatency] = dataclasses.field(default_factory=dict)
 
     @property
     def passed(self) -> bool:
@@ -160,8 +169,9 @@ class EvalReport:
         """The table, then a one-line summary."""
         failed = sum(not r.passed for r in self.rows)
         head = f"{self.mode} evaluation of {self.policy}"
-        return (f"{head}\n{format_table(self.rows, self.walls)}\n\n{len(self.rows) - failed}/{len(self.rows)} rows "
-                f"pass; {sum(self.walls.values()):.1f} s wall in all")
+        notes = "".join(f"\n{n}" for n in self.notes)
+        return (f"{head}\n{format_table(self.rows, self.walls)}\n{notes}\n{len(self.rows) - failed}/{len(self.rows)} "
+                f"rows pass; {sum(self.walls.values()):.1f} s wall in all")
 
 
 def _score(robot: RobotConfig, contract: PolicyContract, sc: Scenario, trace: Trace | None,

@@ -71,6 +71,10 @@ class ControlLoop:
         self.state: RobotState | None = None
         self.estimate: Any = None
         self.q_policy: np.ndarray | None = None
+        #: Policy steps that produced targets, over the whole run.
+        self.policy_steps = 0
+        #: Whether this tick's policy step produced the targets it sends (for :attr:`on_tick`).
+        self.stepped = False
         self.operator_lost = False
         if policy is not None:
             c = policy.contract
@@ -141,6 +145,8 @@ class ControlLoop:
             self._policy_ok = False
             return
         self._policy_ok = True
+        self.stepped = True
+        self.policy_steps += 1
         self._actions[:] = actions
         self.q_policy = self.decoder.decode(self._actions)
         x.last_last_action[:] = x.last_action
@@ -174,6 +180,7 @@ class ControlLoop:
         self.sup.apply_requests(start, st)
         self._check_operator(start)
 
+        self.stepped = False
         if self.policy is not None:
             if self.sup.policy_epoch != self._epoch:
                 self._epoch = self.sup.policy_epoch

@@ -269,6 +269,14 @@ def test_shipped_default_policy_walks_over_dds_measured_from_the_fake_robots_gro
     assert trace.contact.any(axis=0).all() and not trace.contact.all(axis=0).any()
     assert next(r.value for r in report.rows if r.metric == "forward_info") >= 1.2, report.table()
     assert not fell(trace), report.table()
+    # Each policy step's targets were found in the fake robot's command log (4 s at 50 Hz), none applied before
+    # the state they came from; the table gives the latency per scenario and in all.
+    lat = report.latency["trot_4s"]
+    assert len(lat.ticks) >= 180 and lat.ticks.min() >= 0 and lat.unmatched <= 2, lat.summary()
+    row = next(r for r in report.rows if r.metric == "cmd_latency")
+    assert row.value == float(np.median(lat.ticks))
+    assert report.notes == [f"command latency over DDS (state tick to motors, 2 ms ticks; lockstep is 0): "
+                            f"{lat.summary()}"]
 
 
 def test_mirror_image_is_an_involution_that_flips_the_lateral_quantities() -> None:

@@ -78,6 +78,8 @@ class Go2Driver(Driver):
         self._tx.mode[:] = 0
         self._tx.mode[:NUM_JOINTS] = MODE_FOC
         self._sent = JointCommand()
+        #: CRC of the last LowCmd published (it identifies the frame on the wire); 0 before the first.
+        self.last_crc = 0
         self._tau_max = np.array(robot.joints.tau_max)
 
     # ---- lifecycle hooks --------------------------------------------------------------------------
@@ -157,5 +159,6 @@ class Go2Driver(Driver):
         tx.kd[:NUM_JOINTS] = sent.kd
         tx.tau[:NUM_JOINTS] = sent.tau
         self.transport.write_lowcmd(tx.encode())
+        self.last_crc = int(tx.crc)
         self.stats["commands_sent"] += 1
         return sent

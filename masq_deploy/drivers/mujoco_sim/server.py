@@ -26,6 +26,7 @@ import numpy as np
 
 from masq_deploy.config import RobotConfig
 from masq_deploy.drivers.go2.codec import FrameFilter, LowCmdBuffer, LowStateBuffer, SportModeStateBuffer
+from masq_deploy.drivers.mujoco_sim.latency import CommandLog
 from masq_deploy.drivers.mujoco_sim.physics import Go2Sim, SimFaults
 from masq_deploy.errors import ConfigError
 
@@ -105,6 +106,7 @@ class SimServer:
         sportstate_hz: Rate of rt/sportmodestate (Hz).
         encoder_offset: Constant error added to some motors' reported q (rad), SDK index -> offset: a
             miscalibrated encoder, or a joint that reads outside its limits.
+        command_log: Keep the :attr:`command_log`.
     """
 
     def __init__(
@@ -121,6 +123,7 @@ class SimServer:
         seed: int = 0,
         sportstate_hz: float = 100.0,
         encoder_offset: dict[int, float] | None = None,
+        command_log: bool = False,
     ) -> None:
         self.robot = robot
         self.sim = Go2Sim(robot, model_path, faults=faults, seed=seed)
@@ -161,6 +164,9 @@ class SimServer:
         #: Each scheduled fault as it fired: ``[kind, monotonic time (s), simulator time (s)]``, so a test or an
         #: evaluator can put the controller's reaction on the same clock as the fault.
         self.fired: list[list] = []
+        #: With ``command_log``: the LowCmds that reached the motors, from which a controller that kept what it
+        #: sent gets its command latency (:mod:`~masq_deploy.drivers.mujoco_sim.latency`). None when off.
+        self.command_log: CommandLog | None = CommandLog() if command_log else None
 
     # ---- DDS --------------------------------------------------------------------------------------
     def open(self) -> None:
@@ -268,6 +274,9 @@ class SimServer:
             np.where(active, rx.tau[:NUM_JOINTS], z),
         )
         self.stats["lowcmd_applied"] += 1
+        if self.command_log is not None:
+            # It acts from the physics step that follows, which starts at the current simulator time.
+            self.command_log.add(int(rx.crc), round(self.sim.time * 1000.0))
 
     def _publish_state(self, now: float) -> None:
         from masq_deploy.drivers.go2.codec import write_raw

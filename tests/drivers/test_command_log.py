@@ -1,0 +1,135 @@
+"""The fake robot's command log, and the command latency joined from it and what the control side sent."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
+
+from masq_deploy.config import load_robot_config
+from masq_deploy.drivers.base import JointCommand
+from masq_deploy.drivers.go2.go2 import Go2Driver
+from masq_deploy.drivers.mujoco_sim.latency import (
+    CommandLog,
+    LoggedCommands,
+    SentCommands,
+    command_latency,
+    load_command_log,
+)
+from masq_deploy.errors import ConfigError
+from masq_deploy.safety import Mode
+
+ROBOT = load_robot_config("go2")
+
+
+def _log(entries: list[tuple[int, int]], until_ms: int = 10_000) -> LoggedCommands:
+    log = CommandLog()
+    for crc, ms in entries:
+        log.add(crc, ms)
+    return log.snapshot(until_ms)
+
+
+def test_a_steps_latency_is_the_first_of_its_frames_to_act_at_or_after_its_state() -> None:
+    # Step 0 (state 96 ms) sent frames 7 then 8: 7 was superseded before the fake robot's tick, 8 acted at 100 ms:
+    # 2 ticks of 2 ms. Step 1 (state 104 ms), frame 9: acted the same tick, 0. Step 2 (110 ms), frame 5: never
+    # acted. Step 3 (130 ms) sent 7 again: its application at 60 ms came from an earlier send, so only 140 ms counts.
+    log = _log([(7, 60), (8, 100), (9, 104), (7, 140)])
+    lat = command_latency(np.array([7, 8, 9, 5, 7]), np.array([0, 0, 1, 2, 3]), np.array([96, 104, 110, 130]), log,
+                          0.002)
+    assert lat.ticks.tolist() == [2.0, 0.0, 5.0]
+    assert lat.unmatched == 1
+    assert lat.summary() == "median 2, p95 5, max 5 ticks over 3 policy steps, 1 never applied"
+    # A frame newer than everything logged, whose CRC the log holds from before: no match.
+    assert command_latency(np.array([9]), np.array([0]), np.array([200]), log, 0.002).unmatched == 1
+    empty = command_latency(np.array([5]), np.array([0]), np.array([0]), _log([]), 0.002)
+    assert empty.summary() == "no policy step matched (1 taken)"
+
+
+def test_the_log_keeps_a_run_of_identical_frames_once_and_says_when_it_filled_up(tmp_path) -> None:
+    log = CommandLog(limit=3)
+    for crc, ms in [(1, 0), (1, 2), (2, 400), (3, 600), (4, 800), (5, 1000)]:
+        log.add(crc, ms)
+    assert list(log.crc) == [1, 2, 3] and list(log.applied_ms) == [0, 400, 600] and log.full_ms == 800
+    assert log.save(tmp_path / "c.npz", now_ms=5000) == 3
+    back = load_command_log(tmp_path / "c.npz")
+    assert back.crc.tolist() == [1, 2, 3] and back.applied_ms.tolist() == [0, 400, 600]
+    assert back.until_ms == 800 and back.full
+    # A step that matched nothing just before the log ended (750 ms) may have acted after it: it is left out. One
+    # well before the end (100 ms) is a command that never acted.
+    lat = command_latency(np.array([9, 9]), np.array([0, 1]), np.array([100, 750]), back, 0.002)
+    assert lat.unmatched == 1 and not len(lat.ticks)
+    # A log that did not fill up covers everything: both count.
+    assert command_latency(np.array([9, 9]), np.array([0, 1]), np.array([100, 750]), _log([(1, 0)]),
+                           0.002).unmatched == 2
+
+
+def test_a_file_that_is_not_a_command_log_is_one_clear_error(tmp_path) -> None:
+    bad = tmp_path / "c.npz"
+    bad.write_bytes(b"not a log")
+    with pytest.raises(ConfigError, match=f"{bad}: not a fake robot command log"):
+        load_command_log(bad)
+    np.savez(bad, crc=np.zeros(3, np.uint32), applied_ms=np.zeros(2, np.int64), until_ms=0, full=False)
+    with pytest.raises(ConfigError, match="crc and applied_ms must be two arrays of one length"):
+        load_command_log(bad)
+
+
+def test_the_control_side_records_each_policy_steps_frames_in_policy_only() -> None:
+    sent = SentCommands()
+    loop = SimpleNamespace(sup=SimpleNamespace(mode=Mode.STAND), stepped=False, state=SimpleNamespace(tick=0),
+                           driver=SimpleNamespace(last_crc=0))
+    for k, (mode, stepped) in enumerate([(Mode.STAND, False), (Mode.POLICY, False), (Mode.POLICY, True),
+                                         (Mode.POLICY, False), (Mode.POLICY, True), (Mode.SIT, False)]):
+        loop.sup.mode, loop.stepped, loop.state.tick, loop.driver.last_crc = mode, stepped, 2 * k, 100 + k
+        sent.on_tick(loop)
+    # Nothing before the first step (no targets of the policy's yet), nothing after POLICY.
+    assert list(sent.step_tick) == [4, 8]
+    assert list(sent.frame_crc) == [102, 103, 104] and list(sent.frame_step) == [0, 0, 1]
+
+
+@pytest.mark.slow
+def test_commands_sent_over_dds_are_found_in_the_fake_robots_log(tmp_path) -> None:
+    loopback_dds()
+    domain = free_domain()
+    path = tmp_path / "commands.npz"
+    crcs, steps, ticks = [], [], []
+    with FakeRobotProcess(domain, duration=20, extra=["--no-sport-mode", f"--command-log={path}"]) as robot:
+        drv = Go2Driver(ROBOT, interface="lo", domain=domain, release_sport_mode=False)
+        with drv:
+            drv.activate()  # its first command (damping at the measured pose) is logged too
+            q0 = drv.read().q.copy()
+            t0 = time.monotonic()
+            for k in range(100):
+                # A new soft target every 10 ticks, repeated in between as the control loop repeats its targets.
+                cmd = JointCommand.damping(q0 + 1e-3 * (k + 1), ROBOT.gains.damping_kd)
+                ticks.append(drv.read().tick)
+                for j in range(10):
+                    drv.write(cmd)
+                    crcs.append(drv.last_crc)
+                    steps.append(k)
+                    time.sleep(max(0.0, t0 + (10 * k + j + 1) * 0.002 - time.monotonic()))
+                    drv.read()
+        stats = robot.stop()
+    log = load_command_log(path)
+    assert stats["command_log_entries"] == len(log.crc) and not log.full
+    # Once per run of identical frames: a thousand writes of a hundred targets (and the driver's own damping
+    # commands on activate and deactivate) are about a hundred entries, and the simulator clock only moves on.
+    assert 90 <= len(log.crc) <= 103 and np.all(log.crc[1:] != log.crc[:-1]) and np.all(np.diff(log.applied_ms) > 0)
+    assert set(crcs) <= set(log.crc.tolist())
+    lat = command_latency(np.array(crcs), np.array(steps), np.array(ticks), log, 0.002)
+    # Each target was sent ten times over 20 ms: only a host that held the fake robot up that long loses one.
+    assert len(lat.ticks) >= 98 and np.all(lat.ticks >= 0), lat.summary()
+    assert np.all(lat.ticks == np.round(lat.ticks)), "the fake robot's clock moves in whole ticks"
+
+
+def test_a_command_log_in_a_missing_directory_is_refused_in_one_line(tmp_path) -> None:
+    bad = tmp_path / "nowhere" / "c.npz"
+    proc = subprocess.run([sys.executable, "-m", "masq_deploy.cli", "sim", "--command-log", str(bad), "--duration",
+                           "1"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"--command-log {bad}: directory {bad.parent} does not exist" in lines[0], proc.stderr
