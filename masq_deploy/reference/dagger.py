@@ -88,8 +88,9 @@ class CommandRanges:
         default_factory=lambda: {"trot": 1.0, "pace": 0.4, "bound": 0.35, "pronk": 0.5})
     #: Chance that a command of the other gaits (not trot) is straight ahead in ``cruise_vx``, where the
     #: evaluation walks them (0.3 m/s from standing). Drawn from the ranges alone, a bound got such a command in
-    #: about 1 of 20 draws, and a student distilled so fell at the start of its 0.3 m/s bound and pace.
-    cruise_prob: float = 0.25
+    #: about 1 of 20 draws, and a student distilled so fell at the start of its 0.3 m/s bound and pace. Two
+    #: students distilled with the expert's stance bound in trot and 0.25 here fell in bound_0.3 after 2.3 s.
+    cruise_prob: float = 0.4
     cruise_vx: tuple[float, float] = (0.2, 0.3)
     #: Chance that a trot command is an edge command: along one axis (``edge_axis_probs``), at one end of its
     #: range, ``edge_span`` of the way out. A uniform draw reaches the last quarter of the yaw range in about 3

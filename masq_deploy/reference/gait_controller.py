@@ -129,12 +129,14 @@ class GaitControllerConfig:
     #: Bounded at 0.06 the expert trots 0.8 m/s with the motors 1-3 ticks behind, where unbounded it falls after
     #: about 3 s; in 24 trot episodes with a command of 0.6 m/s or more, drawn as the collection draws them,
     #: bounded from 0.5 m/s on it fell in 1, unbounded in 5. Bounded at all speeds it fell at (0.4, 0.15, 0.5) on
-    #: the deployed loop, which it walks unbounded. Off by default (the bound is), as the tree's recipe was run.
+    #: the deployed loop, which it walks unbounded. Off here, as the bound is; the trot's override sets both.
     stance_lead_min_vx: float = 0.0
 
     #: Per-gait changes of the fields above, keyed by the name :func:`classify_gait` gives the phases. The motor
-    #: gains cannot change per gait: they are the contract's.
+    #: gains cannot change per gait: they are the contract's. The trot bounds its stance plan from 0.5 m/s on:
+    #: the expert then trots 0.8 m/s with the motors 1-3 ticks behind, and so do its students.
     gait_overrides: dict[str, dict[str, float]] = dataclasses.field(default_factory=lambda: {
+        "trot": {"stance_lead_max": 0.06, "stance_lead_min_vx": 0.5},
         "pronk": {"swing_height": 0.05, "body_height": 0.32, "swing_tilt": 1.0, "tilt_gain": 1.5,
                   "tilt_rate_gain": 0.05, "start_ramp_s": 0.0},
         "bound": {"swing_height": 0.05, "att_kp": 0.0, "att_kd": 0.0},

@@ -246,26 +246,33 @@ def test_lockstep_expert_envelope(robot: RobotConfig, contract: PolicyContract, 
         assert turned / (command[2] * scenario.duration_s) > 0.7
 
 
+def _unbounded() -> GaitControllerConfig:
+    """The expert without its trot's stance bound."""
+    overrides = {g: f for g, f in GaitControllerConfig().gait_overrides.items() if g != "trot"}
+    return GaitControllerConfig(gait_overrides=overrides)
+
+
 def test_a_scenarios_latency_puts_the_motors_behind(robot: RobotConfig, contract: PolicyContract) -> None:
-    # At 0.8 m/s the expert trots on time but falls with the motors 3 ticks (6 ms) behind: its latency limit at
-    # the edge of the range, which trot_0.8_lag puts in the table.
+    # At 0.8 m/s the expert without its stance bound trots on time but falls with the motors 3 ticks (6 ms)
+    # behind: its latency limit at the edge of the range, which trot_0.8_lag puts in the table.
     evaluator = LockstepEvaluator(robot, contract)
     on_time = Scenario(name="trot", gait="trot", command=(0.8, 0.0, 0.0), duration_s=5.0)
     late = dataclasses.replace(on_time, delay_ticks=3)
-    assert not fell(evaluator.run(GaitController(robot, contract), on_time))
-    assert fell(evaluator.run(GaitController(robot, contract), late))
+    assert not fell(evaluator.run(GaitController(robot, contract, _unbounded()), on_time))
+    assert fell(evaluator.run(GaitController(robot, contract, _unbounded()), late))
 
 
 def test_a_stance_bound_from_a_speed_on_carries_the_fast_trot_through_latency(
         robot: RobotConfig, contract: PolicyContract) -> None:
     evaluator = LockstepEvaluator(robot, contract)
-    gated = GaitControllerConfig(stance_lead_max=0.06, stance_lead_min_vx=0.5)
+    gated = GaitControllerConfig()  # the trot's override: bounded at 0.06 m from 0.5 m/s on
+    assert gated.gait_overrides["trot"] == {"stance_lead_max": 0.06, "stance_lead_min_vx": 0.5}
     late = Scenario(name="trot_0.8_lag", gait="trot", command=(0.8, 0.0, 0.0), duration_s=5.0, delay_ticks=3)
     assert not fell(evaluator.run(GaitController(robot, contract, gated), late))
     # Below the speed the plan is the unbounded one, step for step.
     slow = Scenario(name="trot_0.3", gait="trot", command=(0.3, 0.0, 0.0), duration_s=2.0)
     runs = []
-    for cfg in (gated, GaitControllerConfig()):
+    for cfg in (gated, _unbounded()):
         seen: list[dict] = []
         evaluator.run(GaitController(robot, contract, cfg), slow, recorder=seen.append)
         runs.append(np.stack([s["q_des"] for s in seen]))
