@@ -122,8 +122,9 @@ class GaitControllerConfig:
     yaw_torque_gain: float = 30.0
     #: Largest distance (m) a stance foot's plan may run ahead of the measured foot along x; 0 leaves it
     #: unbounded. At speed the soft legs lag the sweep, and an unbounded plan runs out past the leg's reach (the
-    #: calf at its stop by the end of every stance): the fall at vx 1.0 m/s. 0.06 walks 1.0 m/s at 0.9 m/s; the
-    #: bundled policy was distilled with it off.
+    #: calf at its stop by the end of every stance): the fall at vx 1.0 m/s. 0.06 walks 1.0 m/s at 0.9 m/s. Off
+    #: here; the trot's override turns it on from 0.5 m/s (``stance_lead_min_vx``), as the bundled policy was
+    #: distilled.
     stance_lead_max: float = 0.0
     #: The bound above acts only while the commanded forward speed (after the rate limit) is at least this (m/s).
     #: Bounded at 0.06 the expert trots 0.8 m/s with the motors 1-3 ticks behind, where unbounded it falls after
