@@ -124,8 +124,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         server.close()
         if args.command_log is not None:
-            now_ms = round(server.sim.time * 1000.0)
-            server.stats["command_log_entries"] = server.command_log.save(args.command_log, now_ms)
+            server.stats["command_log_entries"] = server.command_log.save(args.command_log, server.sim_ms)
     summary = {**dict(sorted(server.stats.items())), **server.timing_report()}
     print("masq-deploy sim: stopped " + json.dumps(summary), flush=True)
     sys.stdout.flush()

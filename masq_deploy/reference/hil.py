@@ -196,9 +196,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
     walls: dict[str, float] = {}
     traces: dict[str, Trace] = {}
     entries: list[float] = []
-    latencies: list[np.ndarray] = []
     latency: dict[str, CommandLatency] = {}
-    never = 0
     with tempfile.TemporaryDirectory(prefix="masq-hil-") as tmp:
         root = run_root if run_root is not None else Path(tmp)
         for sc in scenarios:
@@ -230,8 +228,6 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
             lat = att.latency
             if lat is not None and len(lat.ticks):
                 latency[sc.name] = lat
-                latencies.append(lat.ticks)
-                never += lat.unmatched
                 p95 = float(np.percentile(lat.ticks, 95))
                 rows.append(Row(scenario=sc.name, metric="cmd_latency", value=float(np.median(lat.ticks)),
                                 target=f"(info) median ticks; p95 {p95:g}, max {lat.ticks.max():g}", passed=True))
@@ -247,8 +243,9 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
             if progress is not None:
                 progress(sc.name)
     notes = []
-    if latencies:
-        every = CommandLatency(ticks=np.concatenate(latencies), unmatched=never)
+    if latency:
+        every = CommandLatency(ticks=np.concatenate([lat.ticks for lat in latency.values()]),
+                               unmatched=sum(lat.unmatched for lat in latency.values()))
         notes.append(f"command latency over DDS (state tick to motors, {1e3 / robot.rates.command_hz:g} ms ticks; "
                      f"lockstep is 0): {every.summary()}")
     return EvalReport(mode="hil", rows=rows, walls=walls, policy=str(policy_path), traces=traces, notes=notes,

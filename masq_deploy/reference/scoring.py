@@ -157,7 +157,7 @@ class EvalReport:
     #: Lines printed under the table (e.g. the command latency measured over DDS).
     notes: list[str] = dataclasses.field(default_factory=list)
     #: Scenario -> how late its targets reached the motors
-    #: (:class:`~masq_deploy.drivers.mujoco_sim.server.CommandLatency`; HIL only).
+    #: (:class:`~masq_deploy.drivers.mujoco_sim.latency.CommandLatency`; HIL only).
     latency: dict[str, CommandLatency] = dataclasses.field(default_factory=dict)
 
     @property

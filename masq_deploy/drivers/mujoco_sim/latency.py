@@ -133,16 +133,16 @@ class SentCommands:
         self.frame_crc.append(int(loop.driver.last_crc))
         self.frame_step.append(len(self.step_tick) - 1)
 
-    def latency(self, log: LoggedCommands | str | Path, period_s: float) -> CommandLatency | None:
-        """The latency against the fake robot's log (or its file); None when no step was taken or there is no file."""
-        if not self.step_tick:
+    def latency(self, command_log: str | Path, period_s: float) -> CommandLatency | None:
+        """The latency against the fake robot's log file; None when no step was taken or there is no file.
+
+        Raises:
+            ConfigError: The file is not a command log.
+        """
+        if not self.step_tick or not Path(command_log).exists():
             return None
-        if not isinstance(log, LoggedCommands):
-            if not Path(log).exists():
-                return None
-            log = load_command_log(log)
         return command_latency(np.array(self.frame_crc, dtype=np.uint32), np.array(self.frame_step, dtype=np.int64),
-                               np.array(self.step_tick, dtype=np.int64), log, period_s)
+                               np.array(self.step_tick, dtype=np.int64), load_command_log(command_log), period_s)
 
 
 @dataclasses.dataclass(frozen=True)

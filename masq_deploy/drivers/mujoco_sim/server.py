@@ -224,6 +224,11 @@ class SimServer:
         self.sim.clear_command()
         return 0, ""
 
+    @property
+    def sim_ms(self) -> int:
+        """The simulator time in whole ms: the clock of the LowState tick and of the command log."""
+        return round(self.sim.time * 1000.0)
+
     # ---- faults -----------------------------------------------------------------------------------
     def stop_state(self, duration: float = 0.0) -> None:
         """Stop publishing LowState, for ``duration`` s (0: for good)."""
@@ -276,7 +281,7 @@ class SimServer:
         self.stats["lowcmd_applied"] += 1
         if self.command_log is not None:
             # It acts from the physics step that follows, which starts at the current simulator time.
-            self.command_log.add(int(rx.crc), round(self.sim.time * 1000.0))
+            self.command_log.add(int(rx.crc), self.sim_ms)
 
     def _publish_state(self, now: float) -> None:
         from masq_deploy.drivers.go2.codec import write_raw
