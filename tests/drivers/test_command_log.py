@@ -71,7 +71,12 @@ def test_the_log_keeps_a_run_of_identical_frames_once_and_says_when_it_filled_up
 def test_a_file_that_is_not_a_command_log_is_one_clear_error(tmp_path) -> None:
     bad = tmp_path / "c.npz"
     bad.write_bytes(b"not a log")
-    with pytest.raises(ConfigError, match=f"{bad}: not a fake robot command log"):
+    with pytest.raises(ConfigError, match=f"{bad}: not a fake robot command log .*: not an .npz archive$"):
+        load_command_log(bad)
+    with pytest.raises(ConfigError, match="nothing.npz: no such file; expected a fake robot command log"):
+        load_command_log(tmp_path / "nothing.npz")
+    np.savez(bad, crc=np.zeros(3, np.uint32))
+    with pytest.raises(ConfigError, match=f"{bad}: not a fake robot command log .*applied_ms"):
         load_command_log(bad)
     np.savez(bad, crc=np.zeros(3, np.uint32), applied_ms=np.zeros(2, np.int64), until_ms=0, full=False)
     with pytest.raises(ConfigError, match="crc and applied_ms must be two arrays of one length"):

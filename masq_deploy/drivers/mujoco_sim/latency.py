@@ -14,6 +14,7 @@ state on. That is the unit of the lockstep table's ``Scenario.delay_ticks``.
 from __future__ import annotations
 
 import dataclasses
+import zipfile
 from array import array
 from pathlib import Path
 from typing import Any
@@ -92,11 +93,16 @@ def load_command_log(path: str | Path) -> LoggedCommands:
     Raises:
         ConfigError: Not such a file; the message names the file and what is missing.
     """
+    what = "not a fake robot command log (crc, applied_ms, until_ms, full)"
+    if not Path(path).is_file():
+        raise ConfigError(f"{path}: no such file; expected a fake robot command log")
+    if not zipfile.is_zipfile(path):
+        raise ConfigError(f"{path}: {what}: not an .npz archive")
     try:
         with np.load(path) as z:
             crc, applied, until, full = z["crc"], z["applied_ms"], z["until_ms"], z["full"]
     except (OSError, ValueError, KeyError) as exc:
-        raise ConfigError(f"{path}: not a fake robot command log (crc, applied_ms, until_ms, full): {exc}") from None
+        raise ConfigError(f"{path}: {what}: {exc}") from None
     if crc.shape != applied.shape or crc.ndim != 1:
         raise ConfigError(f"{path}: crc and applied_ms must be two arrays of one length, got {crc.shape} and "
                           f"{applied.shape}")
