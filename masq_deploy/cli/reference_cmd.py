@@ -76,7 +76,7 @@ def evaluate(args: argparse.Namespace) -> int:
     from masq_deploy.config import load_robot_config
     from masq_deploy.errors import ConfigError
     from masq_deploy.reference.evaluate import HIL_SCENARIOS, SCENARIOS
-    from masq_deploy.reference.hil import evaluate_hil
+    from masq_deploy.reference.hil import evaluate_hil, refuse_lockstep_latency
     from masq_deploy.reference.scoring import evaluate_lockstep
     from masq_deploy.runtime.session import DEFAULT_POLICY
 
@@ -85,16 +85,17 @@ def evaluate(args: argparse.Namespace) -> int:
     unknown = [n for n in names if n not in table]
     if unknown:
         raise ConfigError(f"--scenario: unknown {', '.join(unknown)}; known: {', '.join(table)}")
-    lagged = [n for n in names if table[n].delay_ticks] if args.hil else []
-    if lagged:
-        raise ConfigError(f"--scenario: {', '.join(lagged)} adds a latency in lockstep only; over DDS (--hil) the "
-                          "link has its own")
+    scenarios = [table[n] for n in names]
+    if args.hil:
+        try:
+            refuse_lockstep_latency(scenarios)
+        except ValueError as exc:
+            raise ConfigError(f"--scenario: {exc}") from None
     policy = args.policy or DEFAULT_POLICY
 
     def progress(name: str) -> None:
         print(f"  {name} done", file=sys.stderr, flush=True)
 
-    scenarios = [table[n] for n in names]
     robot = load_robot_config(args.robot)
     if args.no_heading_hold:
         robot = robot.with_heading_hold(False)

@@ -147,6 +147,16 @@ def host_stall(attempt: _Attempt, state_timeout_s: float) -> float | None:
     return None if found is None else found[1]
 
 
+def refuse_lockstep_latency(scenarios: Sequence[Scenario]) -> None:
+    """Raise ValueError naming the scenarios that add a latency (``Scenario.delay_ticks``): that is a lockstep
+    row, and over DDS the link has a latency of its own."""
+    lagged = [sc.name for sc in scenarios if sc.delay_ticks]
+    if lagged:
+        verb = "adds" if len(lagged) == 1 else "add"
+        raise ValueError(f"{', '.join(lagged)} {verb} a latency in lockstep only; over DDS (--hil) the link has "
+                         "its own")
+
+
 def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SCENARIOS, *, robot_name: str = "go2",
                  robot: RobotConfig | None = None, realtime: bool = True, run_root: Path | None = None,
                  stall_reruns: int = 1, progress: Callable[[str], None] | None = None) -> EvalReport:
@@ -185,9 +195,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
     from masq_deploy.drivers.mujoco_sim.latency import CommandLatency
     from masq_deploy.runtime.onnx_policy import OnnxPolicy
 
-    lagged = [sc.name for sc in scenarios if sc.delay_ticks]
-    if lagged:
-        raise ValueError(f"scenarios {', '.join(lagged)} add a latency in lockstep: the HIL table has its own")
+    refuse_lockstep_latency(scenarios)
     configure_cyclonedds("lo")
     robot = robot if robot is not None else load_robot_config(robot_name)
     policy_path = Path(policy_path)

@@ -60,7 +60,7 @@ def test_the_hil_table_leaves_out_the_lockstep_latency_scenarios() -> None:
     lagged = [sc for sc in SCENARIOS if sc.delay_ticks]
     assert [sc.name for sc in lagged] == ["trot_0.8_lag"] and lagged[0].delay_ticks == 3
     assert [sc.name for sc in HIL_SCENARIOS] == [sc.name for sc in SCENARIOS if not sc.delay_ticks]
-    with pytest.raises(ValueError, match="trot_0.8_lag add a latency in lockstep"):
+    with pytest.raises(ValueError, match="^trot_0.8_lag adds a latency in lockstep only; over DDS"):
         evaluate_hil("unused.onnx", lagged)
     # On the command line: one line, before anything starts.
     proc = subprocess.run([sys.executable, "-m", "masq_deploy.cli", "evaluate", "--hil", "--scenario", "trot_0.8_lag"],
