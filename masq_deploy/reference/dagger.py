@@ -59,16 +59,21 @@ class CommandRanges:
     """Velocity commands of the collection episodes, resampled within an episode.
 
     The ranges are the expert's trotting envelope on the deployed loop, measured with 8 s constant commands: one
-    axis at a time it walks vx -0.5..0.8 m/s, vy +-0.3 m/s and wz +-1.0 rad/s (it still falls at vx 1.0 m/s, after
-    about 7 s), and a fall teaches the student nothing. Commands on several axes at once are drawn from the ranges
-    times ``combined_scale``: forward with a turn falls at (0.5, 0.2, 0.5) and survives at half of the ranges. The
-    other gaits get a fraction of the ranges (``gait_scale``): pace walks 0.32 m/s, bound 0.3 (it falls at 0.32),
-    pronk 0.4 m/s forward; bound and pronk fall at 0.1-0.15 m/s sideways, and none of the three follows a yaw
-    command (pace follows it at about half the rate), so their draws past those points end in trimmed falls.
+    axis at a time it walks vx -0.5..0.8 m/s, vy +-0.3 m/s and wz +-1.0 rad/s, and a fall teaches the student
+    nothing. With its trot's stance bound it also trots 1.0 m/s (at 0.9 m/s, with the motors 0-3 ticks behind):
+    a ``vx`` wider than ``base_vx`` is drawn only by a trot straight ahead. Commands on several axes at once are
+    drawn from the base ranges times ``combined_scale``: forward with a turn falls at (0.5, 0.2, 0.5) and
+    survives at half of the ranges. The other gaits get a fraction of the base ranges (``gait_scale``): pace
+    walks 0.32 m/s, bound 0.3 (it falls at 0.32), pronk 0.4 m/s forward; bound and pronk fall at 0.1-0.15 m/s
+    sideways, and none of the three follows a yaw command (pace follows it at about half the rate), so their draws
+    past those points end in trimmed falls.
     """
 
-    #: Forward velocity range (m/s).
+    #: Forward velocity range (m/s): the policy's, drawn in full by a trot straight ahead.
     vx: tuple[float, float] = (-0.5, 0.8)
+    #: Forward velocity range (m/s) of every other draw: commands on several axes, and the other gaits before
+    #: their ``gait_scale``. Within ``vx``.
+    base_vx: tuple[float, float] = (-0.5, 0.8)
     #: Lateral velocity range (m/s).
     vy: tuple[float, float] = (-0.3, 0.3)
     #: Yaw rate range (rad/s).
@@ -103,6 +108,8 @@ class CommandRanges:
     def __post_init__(self) -> None:
         if not 0.0 < self.combined_scale <= 1.0:
             raise ValueError(f"CommandRanges.combined_scale must be in (0, 1], got {self.combined_scale}")
+        if not self.vx[0] <= self.base_vx[0] <= self.base_vx[1] <= self.vx[1]:
+            raise ValueError(f"CommandRanges.base_vx must lie within vx {self.vx}, got {self.base_vx}")
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -159,13 +166,14 @@ class EpisodeSpec:
 def _command(rng: np.random.Generator, c: CommandRanges, gait: str) -> tuple[float, float, float]:
     u = rng.random()
     k = c.gait_scale.get(gait, 1.0)
-    ranges = tuple((k * lo, k * hi) for lo, hi in (c.vx, c.vy, c.wz))
+    ranges = tuple((k * lo, k * hi) for lo, hi in (c.base_vx, c.vy, c.wz))
     if u < c.zero_prob:
         return (0.0, 0.0, 0.0)
     if u < c.zero_prob + c.single_axis_prob:
         axis = int(rng.choice(3, p=np.asarray(c.axis_probs) / sum(c.axis_probs)))
         out = [0.0, 0.0, 0.0]
-        out[axis] = float(rng.uniform(*ranges[axis]))
+        lo, hi = (k * c.vx[0], k * c.vx[1]) if axis == 0 and gait == "trot" else ranges[axis]
+        out[axis] = float(rng.uniform(lo, hi))
         return tuple(out)
     k = c.combined_scale
     return tuple(float(rng.uniform(k * lo, k * hi)) for lo, hi in ranges)

@@ -87,6 +87,26 @@ def test_episode_draw_is_deterministic_and_inside_the_ranges() -> None:
                for _, (vx, _, _) in spec.commands)
 
 
+def test_a_forward_range_past_the_base_one_is_drawn_only_by_a_trot_straight_ahead() -> None:
+    wide = CommandRanges(vx=(-0.5, 1.0))
+    fast = {"single": 0, "other": 0}
+    for seed in range(60):
+        spec = sample_episode(seed, duration_s=30.0, beta=1.0, commands=wide)
+        k = wide.gait_scale[spec.gait]
+        for _, (vx, vy, wz) in spec.commands:
+            assert wide.vx[0] <= vx <= wide.vx[1]
+            if vx > wide.base_vx[1]:
+                fast["single" if spec.gait == "trot" and vy == wz == 0.0 else "other"] += 1
+            elif spec.gait != "trot" and not (vy == wz == 0.0 and wide.cruise_vx[0] <= vx <= wide.cruise_vx[1]):
+                assert k * wide.base_vx[0] <= vx <= k * wide.base_vx[1]
+    assert fast["single"] > 5 and fast["other"] == 0
+    # The same seeds with the forward range at its base one never go past it.
+    assert all(vx <= wide.base_vx[1] for seed in range(60)
+               for _, (vx, _, _) in sample_episode(seed, duration_s=30.0, beta=1.0).commands)
+    with pytest.raises(ValueError, match=r"CommandRanges.base_vx must lie within vx \(-0.5, 0.6\)"):
+        CommandRanges(vx=(-0.5, 0.6))
+
+
 def _trot_edge_share(ranges: CommandRanges) -> list[float]:
     """Per axis, the share of trot commands that move along that axis alone, in the last quarter of its range."""
     edges, total = [0, 0, 0], 0
@@ -120,7 +140,8 @@ def test_the_reference_contract_carries_the_trained_command_ranges() -> None:
     trained = ranges(reference_contract(ROBOT))
     assert trained["lin_vel_x"] == (-0.5, 0.8) and trained["lin_vel_y"] == (-0.3, 0.3)
     assert trained["ang_vel_yaw"] == (-1.0, 1.0)
-    narrow = ranges(reference_contract(ROBOT, commands=CommandRanges(vx=(-0.2, 0.4), vy=(-0.1, 0.1))))
+    narrow = ranges(reference_contract(ROBOT, commands=CommandRanges(vx=(-0.2, 0.4), base_vx=(-0.2, 0.4),
+                                                                     vy=(-0.1, 0.1))))
     assert narrow["lin_vel_x"] == (-0.2, 0.4) and narrow["lin_vel_y"] == (-0.1, 0.1)
     # The gait commands keep the layout's ranges; the bundled spec is exactly this contract's.
     assert narrow["gait_frequency"] == trained["gait_frequency"] == (1.5, 4.0)
