@@ -61,7 +61,7 @@ class CommandRanges:
     The ranges are the expert's trotting envelope on the deployed loop, measured with 8 s constant commands: one
     axis at a time it walks vx -0.5..0.8 m/s, vy +-0.3 m/s and wz +-1.0 rad/s, and a fall teaches the student
     nothing. With its trot's stance bound it also trots 1.0 m/s (at 0.9 m/s, with the motors 0-3 ticks behind):
-    a ``vx`` wider than ``base_vx`` is drawn only by a trot straight ahead. Commands on several axes at once are
+    ``vx`` past ``base_vx`` is drawn only by a trot straight ahead. Commands on several axes at once are
     drawn from the base ranges times ``combined_scale``: forward with a turn falls at (0.5, 0.2, 0.5) and
     survives at half of the ranges. The other gaits get a fraction of the base ranges (``gait_scale``): pace
     walks 0.32 m/s, bound 0.3 (it falls at 0.32), pronk 0.4 m/s forward; bound and pronk fall at 0.1-0.15 m/s
@@ -71,8 +71,8 @@ class CommandRanges:
 
     #: Forward velocity range (m/s): the policy's, drawn in full by a trot straight ahead.
     vx: tuple[float, float] = (-0.5, 0.8)
-    #: Forward velocity range (m/s) of every other draw: commands on several axes, and the other gaits before
-    #: their ``gait_scale``. Within ``vx``.
+    #: The cap on the forward velocity (m/s) of every other draw: commands on several axes, and the other gaits
+    #: before their ``gait_scale``. Those draw from its overlap with ``vx`` (:attr:`held_vx`).
     base_vx: tuple[float, float] = (-0.5, 0.8)
     #: Lateral velocity range (m/s).
     vy: tuple[float, float] = (-0.3, 0.3)
@@ -108,8 +108,14 @@ class CommandRanges:
     def __post_init__(self) -> None:
         if not 0.0 < self.combined_scale <= 1.0:
             raise ValueError(f"CommandRanges.combined_scale must be in (0, 1], got {self.combined_scale}")
-        if not self.vx[0] <= self.base_vx[0] <= self.base_vx[1] <= self.vx[1]:
-            raise ValueError(f"CommandRanges.base_vx must lie within vx {self.vx}, got {self.base_vx}")
+        lo, hi = self.held_vx
+        if lo > hi:
+            raise ValueError(f"CommandRanges.base_vx {self.base_vx} must overlap vx {self.vx}")
+
+    @property
+    def held_vx(self) -> tuple[float, float]:
+        """The forward range (m/s) of every draw but a trot straight ahead: ``vx`` within ``base_vx``."""
+        return max(self.vx[0], self.base_vx[0]), min(self.vx[1], self.base_vx[1])
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -166,7 +172,7 @@ class EpisodeSpec:
 def _command(rng: np.random.Generator, c: CommandRanges, gait: str) -> tuple[float, float, float]:
     u = rng.random()
     k = c.gait_scale.get(gait, 1.0)
-    ranges = tuple((k * lo, k * hi) for lo, hi in (c.base_vx, c.vy, c.wz))
+    ranges = tuple((k * lo, k * hi) for lo, hi in (c.held_vx, c.vy, c.wz))
     if u < c.zero_prob:
         return (0.0, 0.0, 0.0)
     if u < c.zero_prob + c.single_axis_prob:

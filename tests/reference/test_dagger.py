@@ -103,8 +103,10 @@ def test_a_forward_range_past_the_base_one_is_drawn_only_by_a_trot_straight_ahea
     # The same seeds with the forward range at its base one never go past it.
     assert all(vx <= wide.base_vx[1] for seed in range(60)
                for _, (vx, _, _) in sample_episode(seed, duration_s=30.0, beta=1.0).commands)
-    with pytest.raises(ValueError, match=r"CommandRanges.base_vx must lie within vx \(-0.5, 0.6\)"):
-        CommandRanges(vx=(-0.5, 0.6))
+    # A narrower vx holds every draw; a cap beside it is an error.
+    assert CommandRanges(vx=(-0.2, 0.4)).held_vx == (-0.2, 0.4)
+    with pytest.raises(ValueError, match=r"CommandRanges.base_vx \(0.9, 1.0\) must overlap vx \(-0.5, 0.8\)"):
+        CommandRanges(base_vx=(0.9, 1.0))
 
 
 def _trot_edge_share(ranges: CommandRanges) -> list[float]:
@@ -140,8 +142,7 @@ def test_the_reference_contract_carries_the_trained_command_ranges() -> None:
     trained = ranges(reference_contract(ROBOT))
     assert trained["lin_vel_x"] == (-0.5, 0.8) and trained["lin_vel_y"] == (-0.3, 0.3)
     assert trained["ang_vel_yaw"] == (-1.0, 1.0)
-    narrow = ranges(reference_contract(ROBOT, commands=CommandRanges(vx=(-0.2, 0.4), base_vx=(-0.2, 0.4),
-                                                                     vy=(-0.1, 0.1))))
+    narrow = ranges(reference_contract(ROBOT, commands=CommandRanges(vx=(-0.2, 0.4), vy=(-0.1, 0.1))))
     assert narrow["lin_vel_x"] == (-0.2, 0.4) and narrow["lin_vel_y"] == (-0.1, 0.1)
     # The gait commands keep the layout's ranges; the bundled spec is exactly this contract's.
     assert narrow["gait_frequency"] == trained["gait_frequency"] == (1.5, 4.0)
