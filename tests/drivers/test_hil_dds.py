@@ -68,6 +68,23 @@ def test_driver_releases_sport_mode_stands_the_robot_and_holds_it() -> None:
     assert stats.get("lowcmd_bad_crc", 0) == 0 and stats["lowcmd_applied"] > 0
 
 
+def test_a_fake_robot_started_standing_and_left_passive_keeps_publishing_as_it_collapses() -> None:
+    # Passive motors fold the legs under the trunk: for a while no foot touches the floor, only the trunk does.
+    loopback_dds()
+    domain = free_domain()
+    with FakeRobotProcess(domain, duration=3.0, extra=["--pose", "standing"]) as robot:
+        drv = Go2Driver(ROBOT, interface="lo", domain=domain)
+        forces = []
+        with drv:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 2.0:
+                forces.append(drv.read().foot_force.copy())
+                time.sleep(0.01)
+        stats = robot.stop()
+    assert not robot.failed, robot.stderr
+    assert stats["lowstate_sent"] > 1000 and np.isfinite(forces).all()
+
+
 def test_bad_crc_lowcmd_is_ignored_by_the_fake_robot_and_bad_lowstate_dropped_by_the_driver() -> None:
     from cyclonedds.pub import DataWriter
     from cyclonedds.topic import Topic

@@ -404,7 +404,8 @@ class Go2Sim:
                 for k, i in enumerate(np.flatnonzero(hit)):
                     mujoco.mj_contactForce(self.model, d, int(i), wrench)
                     normal[k] = wrench[0]
-            forces = np.bincount(leg[hit], weights=normal, minlength=4)
+            # float64 even with no foot among the contacts (a trunk on the floor): bincount of nothing is int64.
+            forces = np.bincount(leg[hit], weights=normal, minlength=4).astype(np.float64)
         self._foot_force, self._foot_force_step = forces, self._nstep
         return forces
 

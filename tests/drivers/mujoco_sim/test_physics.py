@@ -318,6 +318,18 @@ def test_sensors_at_rest_standing(robot):
     assert np.abs(truth.lin_vel_world).max() < 0.01
 
 
+def test_foot_forces_of_a_robot_on_its_back_are_float_zeros(robot):
+    # Contacts, but none of them a foot: the trunk on the floor after a roll-over.
+    sim = Go2Sim(robot)
+    sim.reset("standing")
+    sim.data.qpos[2], sim.data.qpos[3:7] = 0.05, (0.0, 1.0, 0.0, 0.0)
+    mujoco.mj_forward(sim.model, sim.data)
+    sim.step()
+    assert sim.data.ncon > 0
+    force = sim.state().foot_force
+    assert force.dtype == np.float64 and not force.any()
+
+
 def test_reset_places_the_robot_at_position_and_heading(robot):
     sim = Go2Sim(robot)
     sim.reset("standing", base_pos=(1.0, -2.0), yaw=0.7)
