@@ -91,7 +91,7 @@ def load_command_log(path: str | Path) -> LoggedCommands:
     """Read a log :meth:`CommandLog.save` wrote.
 
     Raises:
-        ConfigError: Not such a file; the message names the file and what is missing.
+        ConfigError: No such file, or not such a log; the message names the file and what is wrong with it.
     """
     what = "not a fake robot command log (crc, applied_ms, until_ms, full)"
     if not Path(path).is_file():
