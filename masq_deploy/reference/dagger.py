@@ -141,6 +141,11 @@ class Randomization:
     friction_scale: tuple[float, float] = (0.8, 1.2)
     #: Mass added to the trunk (kg), uniform in this range.
     payload_kg: tuple[float, float] = (-0.3, 1.0)
+    #: Chance that an episode starts lying and stands up through the supervisor's STAND, as a session on the
+    #: robot does, instead of starting in the standing pose. The feet grip the floor as the legs unfold, so such
+    #: a stand ends with the hips about 0.07 rad narrower than the default pose and the thighs 0.06-0.10 rad off
+    #: it; a student that only ever started standing has not seen that stance.
+    lying_prob: float = 0.0
 
     @classmethod
     def none(cls) -> Randomization:
@@ -167,6 +172,8 @@ class EpisodeSpec:
     payload_kg: float = 0.0
     #: Chance per control segment that the expert's action is the one executed.
     beta: float = 1.0
+    #: The fake robot's pose before STAND: "standing" or "lying".
+    start_pose: str = "standing"
 
 
 def _command(rng: np.random.Generator, c: CommandRanges, gait: str) -> tuple[float, float, float]:
@@ -244,9 +251,12 @@ def sample_episode(seed: int, *, duration_s: float, beta: float, commands: Comma
         delay = int(rng.integers(1, r.latency_ticks_max + 1))
     else:
         delay = 0
+    friction, payload = float(rng.uniform(*r.friction_scale)), float(rng.uniform(*r.payload_kg))
+    # Drawn last, so that the draws before it are those of a seed without it.
+    pose = "lying" if rng.random() < r.lying_prob else "standing"
     return EpisodeSpec(seed=seed, gait=gait, duration_s=duration_s, commands=schedule, pushes=pushes,
-                       sensor_noise_std=noise, delay_ticks=delay, friction_scale=float(rng.uniform(*r.friction_scale)),
-                       payload_kg=float(rng.uniform(*r.payload_kg)), beta=beta)
+                       sensor_noise_std=noise, delay_ticks=delay, friction_scale=friction, payload_kg=payload,
+                       beta=beta, start_pose=pose)
 
 
 class DelayedSimDriver(SimDriver):
@@ -307,8 +317,12 @@ def quiet_supervisor() -> Iterator[None]:
         logger.setLevel(old)
 
 
+#: Poses a :class:`LockstepRig` starts its fake robot in.
+START_POSES = ("standing", "lying")
+
+
 class LockstepRig:
-    """The deployed control loop on the lockstep fake robot, started in the standing pose.
+    """The deployed control loop on the lockstep fake robot, started standing (or lying, as a robot is powered on).
 
     Args:
         robot: Robot config (gains, limits, safety, estimator).
@@ -319,15 +333,21 @@ class LockstepRig:
         friction_scale: Scale of the feet's sliding friction.
         payload_kg: Mass added to the trunk (kg).
         seed: Seed of the sensor noise.
+        pose: The fake robot's pose at rest before :meth:`start_policy`'s STAND, one of :data:`START_POSES`.
+
+    Raises:
+        ValueError: An unknown pose.
     """
 
     def __init__(self, robot: RobotConfig, policy: Any, *, sensor_noise_std: float = 0.0, delay_ticks: int = 0,
-                 friction_scale: float = 1.0, payload_kg: float = 0.0, seed: int = 0) -> None:
+                 friction_scale: float = 1.0, payload_kg: float = 0.0, seed: int = 0, pose: str = "standing") -> None:
+        if pose not in START_POSES:
+            raise ValueError(f"LockstepRig: pose must be one of {', '.join(START_POSES)}, got {pose!r}")
         self.robot = robot
         self.period = 1.0 / robot.rates.command_hz
         self.sim = Go2Sim(robot, faults=SimFaults(sensor_noise_std=sensor_noise_std), seed=seed)
         _jitter(self.sim, friction_scale, payload_kg)
-        self.sim.reset("standing")
+        self.sim.reset(pose)
         self.clock = FakeClock(0.0)
         self.driver = DelayedSimDriver(robot, self.sim, clock=self.clock.now, delay_ticks=delay_ticks)
         self.driver.configure()
@@ -522,7 +542,7 @@ class DaggerAgent:
 
 
 def run_episode(spec: EpisodeSpec, robot: RobotConfig, contract: PolicyContract, *, expert_factory: Callable,
-                student: Any = None) -> EpisodeData:
+                student: Any = None, standing_stand_s: float | None = None) -> EpisodeData:
     """Run one collection episode on the lockstep rig.
 
     Args:
@@ -531,14 +551,20 @@ def run_episode(spec: EpisodeSpec, robot: RobotConfig, contract: PolicyContract,
         contract: The reference policy's contract.
         expert_factory: ``(robot, contract) -> expert``.
         student: The student network, or None for the expert alone (then ``spec.beta`` is ignored).
+        standing_stand_s: STAND time (s) of an episode that starts standing, where the joints already are at the
+            default pose; None keeps the robot config's. An episode that starts lying always stands up in the
+            config's time, as the robot does.
 
     Returns:
         The recorded steps and the episode's score.
     """
     wall0 = time.perf_counter()
+    if spec.start_pose == "standing" and standing_stand_s is not None:
+        robot = dataclasses.replace(robot, safety=dataclasses.replace(robot.safety, stand_duration_s=standing_stand_s))
     agent = DaggerAgent(contract, expert_factory(robot, contract), student, beta=spec.beta, seed=spec.seed + 7)
     rig = LockstepRig(robot, agent, sensor_noise_std=spec.sensor_noise_std, delay_ticks=spec.delay_ticks,
-                      friction_scale=spec.friction_scale, payload_kg=spec.payload_kg, seed=spec.seed)
+                      friction_scale=spec.friction_scale, payload_kg=spec.payload_kg, seed=spec.seed,
+                      pose=spec.start_pose)
     agent.loop = rig.loop
     decimation = rig.loop.decimation
     n_steps = round(spec.duration_s / contract.policy.dt)

@@ -98,7 +98,8 @@ class TrainConfig:
     max_grad_norm: float = 1.0
     #: Policy steps per control segment: who acts (expert or student) is drawn once per segment.
     segment_steps: int = 25
-    #: STAND time before each collection episode (s); the robot starts standing, so a short one does.
+    #: STAND time (s) before a collection episode that starts standing, where a short one does; one that starts
+    #: lying (``Randomization.lying_prob``) stands up in the robot config's time.
     stand_s: float = 0.5
     #: The robot config's heading hold in the collection loop. Off, as the bundled policy was distilled: the
     #: student learns to hold its heading from its gait alone, and the hold closes the loop when it is deployed
@@ -459,12 +460,12 @@ def _expert(robot: RobotConfig, contract: PolicyContract) -> GaitController:
     return GaitController(robot, contract)
 
 
-def _worker_init(robot: RobotConfig, contract: PolicyContract) -> None:
+def _worker_init(robot: RobotConfig, contract: PolicyContract, stand_s: float) -> None:
     import torch
 
     # Each worker is one core's worth of work; torch's own pool would oversubscribe the machine.
     torch.set_num_threads(1)
-    _WORKER.update(robot=robot, contract=contract, student=None, version=None)
+    _WORKER.update(robot=robot, contract=contract, stand_s=stand_s, student=None, version=None)
 
 
 def _collect(task: tuple[Any, int, dict | None, int]) -> EpisodeData:
@@ -478,7 +479,8 @@ def _collect(task: tuple[Any, int, dict | None, int]) -> EpisodeData:
             net.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
             _WORKER.update(student=net.eval(), version=version)
         student = _WORKER["student"]
-    return run_episode(spec, _WORKER["robot"], _WORKER["contract"], expert_factory=_expert, student=student)
+    return run_episode(spec, _WORKER["robot"], _WORKER["contract"], expert_factory=_expert, student=student,
+                       standing_stand_s=_WORKER["stand_s"])
 
 
 def _episodes_in_order(pool: Any, task: Callable[[int], tuple], window: int) -> Iterator[EpisodeData]:
@@ -601,8 +603,7 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
     out.mkdir(parents=True, exist_ok=True)
     prog = progress if progress is not None else Progress()
     base_robot = robot if robot is not None else load_robot_config("go2")
-    rig_robot = dataclasses.replace(base_robot.with_heading_hold(cfg.heading_hold),
-                                    safety=dataclasses.replace(base_robot.safety, stand_duration_s=cfg.stand_s))
+    rig_robot = base_robot.with_heading_hold(cfg.heading_hold)
     expert_cfg = GaitControllerConfig()
     contract = reference_contract(base_robot, expert_cfg, cfg.commands)
     pool = None
@@ -610,9 +611,9 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
         # Forked before this process runs any torch operation (so no OpenMP pool is copied half-alive), and
         # not spawned: spawn re-runs the main module, which `python -m masq_deploy.cli` does not guard.
         pool = multiprocessing.get_context("fork").Pool(cfg.workers, initializer=_worker_init,
-                                                        initargs=(rig_robot, contract))
+                                                        initargs=(rig_robot, contract, cfg.stand_s))
     else:
-        _worker_init(rig_robot, contract)
+        _worker_init(rig_robot, contract, cfg.stand_s)
     torch.set_num_threads(cfg.threads)
     actor = build_student(cfg.hidden, cfg.seed)
     optim = torch.optim.Adam(actor.parameters(), lr=cfg.lr)

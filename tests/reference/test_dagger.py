@@ -127,6 +127,38 @@ def _trot_edge_share(ranges: CommandRanges) -> list[float]:
     return [e / total for e in edges]
 
 
+def test_a_lying_start_is_drawn_last_and_changes_nothing_else_of_the_episode() -> None:
+    starts = []
+    for seed in range(60):
+        standing = sample_episode(seed, duration_s=30.0, beta=1.0, randomization=Randomization(lying_prob=0.0))
+        lying = sample_episode(seed, duration_s=30.0, beta=1.0, randomization=Randomization(lying_prob=1.0))
+        assert standing.start_pose == "standing" and lying.start_pose == "lying"
+        assert dataclasses.replace(lying, start_pose="standing") == standing
+        starts.append(sample_episode(seed, duration_s=30.0, beta=1.0,
+                                     randomization=Randomization(lying_prob=0.5)).start_pose)
+    assert 20 <= starts.count("lying") <= 40
+    assert sample_episode(5, duration_s=30.0, beta=1.0).start_pose == "standing"  # off unless asked for
+
+
+def test_an_episode_started_lying_stands_up_through_the_supervisor_into_a_narrower_stance() -> None:
+    contract = reference_contract(ROBOT)
+    hip = contract.term_slices()["dof_pos"].start
+    entry = {}
+    for pose in ("standing", "lying"):
+        spec = EpisodeSpec(seed=3, gait="trot", duration_s=0.2, commands=[(0.0, (0.0, 0.0, 0.0))], pushes=[],
+                           start_pose=pose)
+        ep = run_episode(spec, ROBOT, contract, expert_factory=GaitController, standing_stand_s=0.2)
+        assert not ep.fell and ep.obs.shape == (10, 4, 35)
+        # dof_pos is the offset from the default pose; the hips of the first observation, legs FL FR RL RR.
+        entry[pose] = ep.obs[0, :, hip]
+    # From standing the hips are at the default. From lying, the feet grip the floor as the legs unfold and
+    # the hips end closer to the body: the left ones (default +0.1 rad) lower, the right ones higher.
+    assert np.abs(entry["standing"]).max() < 0.03
+    assert (entry["lying"] * np.array([-1.0, 1.0, -1.0, 1.0]) > 0.04).all(), entry["lying"]
+    with pytest.raises(ValueError, match="pose must be one of standing, lying, got 'sitting'"):
+        run_episode(dataclasses.replace(spec, start_pose="sitting"), ROBOT, contract, expert_factory=GaitController)
+
+
 def test_trot_draws_edge_commands_along_one_axis() -> None:
     # A uniform draw reaches the last quarter of the yaw range in about 3 of 100 trot commands.
     vx, vy, wz = _trot_edge_share(CommandRanges(edge_prob=0.0))
