@@ -97,3 +97,12 @@ def test_cli_unknown_flag_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -
         main(["config", "show", "--bogus"])
     assert info.value.code == 2
     assert "unrecognized arguments: --bogus" in capsys.readouterr().err
+
+
+def test_cli_unknown_start_pose_is_a_usage_error_that_names_the_choices(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["evaluate", "--start-pose", "sitting"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--start-pose: invalid choice: 'sitting'" in err
+    assert "lying" in err and "standing" in err

@@ -65,6 +65,8 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", type=Path, default=None, help="keep the HIL run directories here (default: discard)")
     p.add_argument("--no-rt", action="store_true", help="HIL: do not ask for real-time priority")
     p.add_argument("--robot", default="go2", help="robot config name or .toml path (default go2)")
+    p.add_argument("--start-pose", choices=["lying", "standing"], default="lying",
+                   help="the fake robot's pose before STAND stands it up (default lying, as a robot is powered on)")
     p.add_argument("--no-heading-hold", action="store_true",
                    help="pass the scenario's yaw-rate command to the policy unchanged (default: the config's hold)")
 
@@ -101,9 +103,9 @@ def evaluate(args: argparse.Namespace) -> int:
         robot = robot.with_heading_hold(False)
     if args.hil:
         report = evaluate_hil(policy, scenarios, robot_name=args.robot, robot=robot, realtime=not args.no_rt,
-                              run_root=args.runs, progress=progress)
+                              run_root=args.runs, progress=progress, start_pose=args.start_pose)
     else:
-        report = evaluate_lockstep(policy, scenarios, robot=robot, progress=progress)
+        report = evaluate_lockstep(policy, scenarios, robot=robot, progress=progress, start_pose=args.start_pose)
     print(f"heading hold: {'on' if robot.heading.hold else 'off'}")
     print(report.table())
     return 0 if report.passed else 1

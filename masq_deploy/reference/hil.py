@@ -22,7 +22,7 @@ import numpy as np
 from masq_deploy.config import RobotConfig, load_robot_config
 from masq_deploy.reference.dagger import quiet_supervisor
 from masq_deploy.reference.evaluate import HIL_SCENARIOS, Row, Scenario, Trace
-from masq_deploy.reference.scoring import EvalReport, TraceRecorder, _score
+from masq_deploy.reference.scoring import EvalReport, TraceRecorder, _score, entry_note
 from masq_deploy.runtime.loop import ControlLoop
 
 
@@ -82,7 +82,7 @@ class _Attempt:
 
 
 def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract: Any, policy_path: Path,
-                  entry: float, realtime: bool, root: Path, tmp: Path) -> _Attempt:
+                  entry: float, realtime: bool, root: Path, tmp: Path, start_pose: str) -> _Attempt:
     from masq_deploy.drivers.mujoco_sim.latency import SentCommands
     from masq_deploy.drivers.mujoco_sim.process import SimProcess
     from masq_deploy.errors import MasqDeployError
@@ -97,7 +97,7 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
               for p in sc.pushes]
     command_log = tmp / f"{sc.name}.commands.npz"
     command_log.unlink(missing_ok=True)
-    sim = SimProcess(domain, robot=robot_name, args=[*faults, f"--command-log={command_log}"],
+    sim = SimProcess(domain, robot=robot_name, args=[*faults, f"--command-log={command_log}", f"--pose={start_pose}"],
                      duration=sc.duration_s + 30.0, parent_pid=os.getpid())
     rec = TraceRecorder(robot, contract)
     attempt = _Attempt(exit_code=1, reason="not started", rec=rec, wall_s=0.0)
@@ -159,7 +159,8 @@ def refuse_lockstep_latency(scenarios: Sequence[Scenario]) -> None:
 
 def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SCENARIOS, *, robot_name: str = "go2",
                  robot: RobotConfig | None = None, realtime: bool = True, run_root: Path | None = None,
-                 stall_reruns: int = 1, progress: Callable[[str], None] | None = None) -> EvalReport:
+                 stall_reruns: int = 1, progress: Callable[[str], None] | None = None,
+                 start_pose: str = "lying") -> EvalReport:
     """The scenario table in real time over DDS: ``masq-deploy sim`` in its own process, the run path here.
 
     Per scenario: start the fake robot on a fresh loopback domain (a push scenario schedules its push there, at
@@ -184,18 +185,27 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
         run_root: Where the run directories go; a temporary directory when None.
         stall_reruns: How many times a scenario ended by a stall of the fake robot is run again.
         progress: Called with each finished scenario's name.
+        start_pose: The fake robot's pose at rest before the session stands it up (``masq-deploy sim --pose``):
+            "lying", as the robot is powered on, or "standing".
 
     Returns:
         The report. A push scenario adds the push's measured start after POLICY entry (``push_at_s``). Each
         scenario adds its command latency (``cmd_latency``: how many ticks after the LowState a policy step was
         computed from its targets reached the motors, from the fake robot's command log), and the notes give it
-        over the whole table.
+        over the whole table, as they give the start pose and the joints' offsets from the default pose at POLICY
+        entry.
+
+    Raises:
+        ValueError: A lockstep-only scenario, or an unknown start pose.
     """
     from masq_deploy.drivers.go2.transport import configure_cyclonedds
     from masq_deploy.drivers.mujoco_sim.latency import CommandLatency
+    from masq_deploy.reference.dagger import START_POSES
     from masq_deploy.runtime.onnx_policy import OnnxPolicy
 
     refuse_lockstep_latency(scenarios)
+    if start_pose not in START_POSES:
+        raise ValueError(f"start pose must be one of {', '.join(START_POSES)}, got {start_pose!r}")
     configure_cyclonedds("lo")
     robot = robot if robot is not None else load_robot_config(robot_name)
     policy_path = Path(policy_path)
@@ -205,6 +215,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
     traces: dict[str, Trace] = {}
     entries: list[float] = []
     latency: dict[str, CommandLatency] = {}
+    offsets: dict[str, np.ndarray] = {}
     with tempfile.TemporaryDirectory(prefix="masq-hil-") as tmp:
         root = run_root if run_root is not None else Path(tmp)
         for sc in scenarios:
@@ -216,7 +227,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
             while True:
                 att = _run_scenario(sc, robot=robot, robot_name=robot_name, contract=contract,
                                     policy_path=policy_path, entry=entry, realtime=realtime, root=root,
-                                    tmp=Path(tmp))
+                                    tmp=Path(tmp), start_pose=start_pose)
                 wall += att.wall_s
                 stall = host_stall(att, robot.safety.state_timeout_s)
                 if stall is None or len(stalls) >= stall_reruns:
@@ -227,6 +238,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
             extra = {}
             if rec.t_start is not None:
                 entries.append(rec.t_start)
+                offsets[sc.name] = rec.entry_offset
                 if sc.pushes:
                     extra["push_at_s"] = entry + sc.pushes[0].at_s - rec.t_start
             trace = rec.trace(sc.duration_s, wall)
@@ -250,11 +262,11 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
                                 target=f"exit 0 ({att.reason[:80]})", passed=False))
             if progress is not None:
                 progress(sc.name)
-    notes = []
+    notes = [entry_note(start_pose, list(offsets.values()))]
     if latency:
         every = CommandLatency(ticks=np.concatenate([lat.ticks for lat in latency.values()]),
                                unmatched=sum(lat.unmatched for lat in latency.values()))
         notes.append(f"command latency over DDS (state tick to motors, {1e3 / robot.rates.command_hz:g} ms ticks; "
                      f"lockstep is 0): {every.summary()}")
     return EvalReport(mode="hil", rows=rows, walls=walls, policy=str(policy_path), traces=traces, notes=notes,
-                      latency=latency)
+                      latency=latency, entry_offsets=offsets)

@@ -75,8 +75,11 @@ class TraceRecorder:
     def __init__(self, robot: RobotConfig, contract: PolicyContract) -> None:
         self.contract = contract
         self.leg_sdk = JointMap.build(robot, contract).leg_policy_to_sdk
+        self._default = np.asarray(robot.joints.default_pos, dtype=np.float64)
         #: Simulator time (s) of the state the first policy step used; None until POLICY.
         self.t_start: float | None = None
+        #: (12,) joint positions less the default pose (rad, SDK order) in that state: where STAND left the legs.
+        self.entry_offset: np.ndarray | None = None
         self._ticks: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
         self._truth: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
         self.modes: list[str] = []
@@ -89,6 +92,7 @@ class TraceRecorder:
         t = st.tick / 1000.0
         if self.t_start is None:
             self.t_start = t
+            self.entry_offset = np.asarray(st.q, dtype=np.float64) - self._default
         g = loop.gait
         # The clock advanced after the step that set the current targets: step back to its phases.
         clock = (g.clock - self.contract.policy.dt * g.frequency) % 1.0
@@ -137,6 +141,22 @@ def velocity_rms(trace: Trace, t_from: float, t_to: float) -> float:
     return float(np.sqrt((err ** 2).sum(axis=1).mean()))
 
 
+def entry_note(start_pose: str, offsets: Sequence[np.ndarray]) -> str:
+    """The notes' line on where the scenarios started and where STAND left the joints at POLICY entry.
+
+    Args:
+        start_pose: The fake robot's pose before STAND.
+        offsets: Per scenario, :attr:`TraceRecorder.entry_offset` (12 values, SDK order: hip, thigh, calf per leg).
+    """
+    head = f"start pose: {start_pose}"
+    if not offsets:
+        return head
+    # Per scenario the largest |offset| of each joint kind, then the median over the scenarios.
+    worst = np.median(np.stack([np.abs(np.asarray(o).reshape(4, 3)).max(axis=0) for o in offsets]), axis=0)
+    kinds = ", ".join(f"{k} {v:.3f}" for k, v in zip(("hip", "thigh", "calf"), worst, strict=True))
+    return f"{head}; at POLICY entry the joints were off the default pose by up to {kinds} rad (median of scenarios)"
+
+
 def _info(scenario: str, metric: str, value: float, what: str) -> Row:
     return Row(scenario=scenario, metric=metric, value=value, target=f"(info) {what}", passed=True)
 
@@ -159,6 +179,8 @@ class EvalReport:
     #: Scenario -> how late its targets reached the motors
     #: (:class:`~masq_deploy.drivers.mujoco_sim.latency.CommandLatency`; HIL only).
     latency: dict[str, CommandLatency] = dataclasses.field(default_factory=dict)
+    #: Scenario -> :attr:`TraceRecorder.entry_offset`: where STAND left the joints (absent when POLICY never started).
+    entry_offsets: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     @property
     def passed(self) -> bool:
@@ -194,17 +216,23 @@ def _score(robot: RobotConfig, contract: PolicyContract, sc: Scenario, trace: Tr
 
 
 def evaluate_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENARIOS, *,
-                      robot: RobotConfig | None = None, progress: Callable[[str], None] | None = None) -> EvalReport:
+                      robot: RobotConfig | None = None, progress: Callable[[str], None] | None = None,
+                      start_pose: str = "lying") -> EvalReport:
     """The scenario table with an exported policy on the deployed loop, in lockstep.
+
+    Each scenario starts the fake robot at rest in ``start_pose`` and stands it up through the supervisor's STAND,
+    as a session stands up a robot, then enters POLICY. From lying the feet grip the floor as the legs unfold, so
+    STAND leaves the joints off the default pose; from standing they start at it.
 
     Args:
         policy_path: The ``.onnx`` file, loaded through :class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy`.
         scenarios: Which scenarios; the evaluator's table by default.
         robot: Robot config; "go2" when None.
         progress: Called with each finished scenario's name.
+        start_pose: "lying" (as the robot is powered on, and as the HIL table's fake robot starts) or "standing".
 
     Returns:
-        The report.
+        The report; its notes give the start pose and the joints' offsets at POLICY entry.
     """
     from masq_deploy.runtime.onnx_policy import OnnxPolicy
 
@@ -213,9 +241,10 @@ def evaluate_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario] = S
     rows: list[Row] = []
     walls: dict[str, float] = {}
     traces: dict[str, Trace] = {}
+    offsets: dict[str, np.ndarray] = {}
     for sc in scenarios:
         wall0 = time.perf_counter()
-        rig = LockstepRig(robot, policy, delay_ticks=sc.delay_ticks)
+        rig = LockstepRig(robot, policy, delay_ticks=sc.delay_ticks, pose=start_pose)
         rec = TraceRecorder(robot, policy.contract)
         pushes = deque(sorted(sc.pushes, key=lambda p: p.at_s))
         with quiet_supervisor():
@@ -236,7 +265,10 @@ def evaluate_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario] = S
         trace = rec.trace(sc.duration_s, walls[sc.name])
         if trace is not None:
             traces[sc.name] = trace
+        if rec.entry_offset is not None:
+            offsets[sc.name] = rec.entry_offset
         rows.extend(_score(robot, policy.contract, sc, trace, {}))
         if progress is not None:
             progress(sc.name)
-    return EvalReport(mode="lockstep", rows=rows, walls=walls, policy=str(policy_path), traces=traces)
+    return EvalReport(mode="lockstep", rows=rows, walls=walls, policy=str(policy_path), traces=traces,
+                      notes=[entry_note(start_pose, list(offsets.values()))], entry_offsets=offsets)

@@ -308,6 +308,26 @@ def test_shipped_default_policy_walks_forward_in_lockstep() -> None:
     assert next(r.value for r in report.rows if r.metric == "schedule") >= 0.8, report.table()
 
 
+def _narrowing(offset: np.ndarray) -> np.ndarray:
+    """(4,) how far each hip (SDK order) stands closer to the body than the default pose (rad)."""
+    default_hips = np.asarray(ROBOT.joints.default_pos)[0::3]
+    return -np.sign(default_hips) * np.asarray(offset)[0::3]
+
+
+def test_the_lockstep_table_stands_the_robot_up_from_lying_as_a_session_does() -> None:
+    still = Scenario(name="zero_1s", gait="trot", command=(0.0, 0.0, 0.0), duration_s=1.0, metrics=("max_tilt",))
+    lying = evaluate_lockstep(DEFAULT_POLICY, [still], robot=ROBOT)
+    standing = evaluate_lockstep(DEFAULT_POLICY, [still], robot=ROBOT, start_pose="standing")
+    assert lying.passed and standing.passed, lying.table() + standing.table()
+    # From lying the feet grip the floor as STAND unfolds the legs: every hip ends closer to the body.
+    assert (_narrowing(lying.entry_offsets["zero_1s"]) > 0.04).all(), lying.entry_offsets
+    assert np.abs(standing.entry_offsets["zero_1s"].reshape(4, 3)[:, :2]).max() < 0.03, standing.entry_offsets
+    assert lying.notes[0].startswith("start pose: lying; at POLICY entry the joints were off the default pose by "
+                                     "up to hip 0.0")
+    assert standing.notes[0].startswith("start pose: standing;")
+    assert "start pose: lying" in lying.table()
+
+
 @pytest.mark.slow
 def test_shipped_default_policy_walks_over_dds_measured_from_the_fake_robots_ground_truth() -> None:
     from masq_deploy.reference.hil import evaluate_hil
@@ -329,8 +349,11 @@ def test_shipped_default_policy_walks_over_dds_measured_from_the_fake_robots_gro
     assert len(lat.ticks) >= 180 and lat.ticks.min() >= 0 and lat.unmatched <= 2, lat.summary()
     row = next(r for r in report.rows if r.metric == "cmd_latency")
     assert row.value == float(np.median(lat.ticks))
-    assert report.notes == [f"command latency over DDS (state tick to motors, 2 ms ticks; lockstep is 0): "
-                            f"{lat.summary()}"]
+    assert report.notes[1:] == [f"command latency over DDS (state tick to motors, 2 ms ticks; lockstep is 0): "
+                                f"{lat.summary()}"]
+    # The fake robot booted lying, and the session's STAND left the hips narrower than the default pose.
+    assert report.notes[0].startswith("start pose: lying; at POLICY entry")
+    assert (_narrowing(report.entry_offsets["trot_4s"]) > 0.04).all(), report.entry_offsets
 
 
 def test_mirror_image_is_an_involution_that_flips_the_lateral_quantities() -> None:
