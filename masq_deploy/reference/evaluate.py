@@ -241,12 +241,13 @@ SCENARIOS: tuple[Scenario, ...] = (
              pushes=(Push(at_s=4.0, force=(0.0, 30.0, 0.0), duration_s=0.1),), metrics=(*_FALL, "lateral_drift")),
     # The edges of the trained command ranges, one axis at a time.
     Scenario(name="trot_0.8", gait="trot", command=(0.8, 0.0, 0.0), metrics=("tracking", *_FALL)),
+    Scenario(name="trot_1.0", gait="trot", command=(1.0, 0.0, 0.0), metrics=("tracking", *_FALL)),
     Scenario(name="back_0.5", gait="trot", command=(-0.5, 0.0, 0.0), metrics=("tracking", *_FALL)),
     Scenario(name="left_0.3", gait="trot", command=(0.0, 0.3, 0.0), metrics=("tracking", *_FALL)),
     Scenario(name="right_0.3", gait="trot", command=(0.0, -0.3, 0.0), metrics=("tracking", *_FALL)),
     Scenario(name="yaw_1.0", gait="trot", command=(0.0, 0.0, 1.0), metrics=("heading", *_FALL)),
     Scenario(name="yaw_-1.0", gait="trot", command=(0.0, 0.0, -1.0), metrics=("heading", *_FALL)),
-    # The fastest trot with the motors 3 ticks (6 ms) behind, the most the training draws: a student that
+    # A fast trot with the motors 3 ticks (6 ms) behind, the most the training draws: a student that
     # walked trot_0.8 in lockstep but fell there with 2 ticks of latency fell in HIL as well.
     Scenario(name="trot_0.8_lag", gait="trot", command=(0.8, 0.0, 0.0), delay_ticks=3, metrics=("tracking", *_FALL)),
 )
