@@ -47,8 +47,10 @@ from masq_deploy.runtime.observation import ActionDecoder
 from masq_deploy.runtime.operator import OperatorInput
 from masq_deploy.safety.supervisor import Mode, Supervisor
 
-#: Gaits of the contract's table and how often an episode walks each. Trot carries most of the evaluation.
-GAIT_WEIGHTS = {"trot": 0.4, "pace": 0.2, "bound": 0.2, "pronk": 0.2}
+#: Gaits of the contract's table and how often an episode walks each. Trot carries most of the evaluation. The
+#: bound, the gait with the least margin at 0.3 m/s, gets a quarter; the pronk, with the most, 15 %. With a fifth
+#: each and vx to 1.0 m/s a student fell in bound_0.3 (lockstep and HIL).
+GAIT_WEIGHTS = {"trot": 0.4, "pace": 0.2, "bound": 0.25, "pronk": 0.15}
 
 #: Seconds of an episode dropped before a fall: the expert's labels there come from states it cannot recover.
 FALL_TRIM_S = 0.5
@@ -70,7 +72,7 @@ class CommandRanges:
     """
 
     #: Forward velocity range (m/s): the policy's, drawn in full by a trot straight ahead.
-    vx: tuple[float, float] = (-0.5, 0.8)
+    vx: tuple[float, float] = (-0.5, 1.0)
     #: The cap on the forward velocity (m/s) of every other draw: commands on several axes, and the other gaits
     #: before their ``gait_scale``. Those draw from its overlap with ``vx`` (:attr:`held_vx`).
     base_vx: tuple[float, float] = (-0.5, 0.8)
@@ -144,14 +146,15 @@ class Randomization:
     #: Chance that an episode starts lying and stands up through the supervisor's STAND, as a session on the
     #: robot does, instead of starting in the standing pose. The feet grip the floor as the legs unfold, so such
     #: a stand ends with the hips about 0.07 rad narrower than the default pose and the thighs 0.06-0.10 rad off
-    #: it; a student that only ever started standing has not seen that stance.
-    lying_prob: float = 0.0
+    #: it; a student that only ever started standing has not seen that stance, and one distilled so trotted
+    #: 1.0 m/s in lockstep but tipped over in HIL (whose fake robot starts lying) in four runs of five.
+    lying_prob: float = 0.5
 
     @classmethod
     def none(cls) -> Randomization:
-        """No randomization at all: the nominal robot."""
+        """No randomization at all: the nominal robot, started standing."""
         return cls(noise_prob=0.0, latency_prob=0.0, step_latency_prob=0.0, push_prob=0.0, friction_scale=(1.0, 1.0),
-                   payload_kg=(0.0, 0.0))
+                   payload_kg=(0.0, 0.0), lying_prob=0.0)
 
 
 @dataclasses.dataclass(kw_only=True)

@@ -82,13 +82,14 @@ def test_episode_draw_is_deterministic_and_inside_the_ranges() -> None:
         assert 0.8 <= spec.friction_scale <= 1.2 and spec.delay_ticks <= 3
     # Bound's range ends at 0.28 m/s forward: its commands above that are cruise commands.
     assert cruise > 20
-    assert any(vx > ranges.gait_scale["bound"] * ranges.vx[1]
+    assert any(vx > ranges.gait_scale["bound"] * ranges.held_vx[1]
                for seed in range(40) if (spec := sample_episode(seed, duration_s=30.0, beta=1.0)).gait == "bound"
                for _, (vx, _, _) in spec.commands)
 
 
 def test_a_forward_range_past_the_base_one_is_drawn_only_by_a_trot_straight_ahead() -> None:
-    wide = CommandRanges(vx=(-0.5, 1.0))
+    wide = CommandRanges()
+    assert wide.vx == (-0.5, 1.0) and wide.base_vx == (-0.5, 0.8)
     fast = {"single": 0, "other": 0}
     for seed in range(60):
         spec = sample_episode(seed, duration_s=30.0, beta=1.0, commands=wide)
@@ -101,12 +102,13 @@ def test_a_forward_range_past_the_base_one_is_drawn_only_by_a_trot_straight_ahea
                 assert k * wide.base_vx[0] <= vx <= k * wide.base_vx[1]
     assert fast["single"] > 5 and fast["other"] == 0
     # The same seeds with the forward range at its base one never go past it.
+    base = CommandRanges(vx=wide.base_vx)
     assert all(vx <= wide.base_vx[1] for seed in range(60)
-               for _, (vx, _, _) in sample_episode(seed, duration_s=30.0, beta=1.0).commands)
+               for _, (vx, _, _) in sample_episode(seed, duration_s=30.0, beta=1.0, commands=base).commands)
     # A narrower vx holds every draw; a cap beside it is an error.
     assert CommandRanges(vx=(-0.2, 0.4)).held_vx == (-0.2, 0.4)
     with pytest.raises(ValueError, match=r"CommandRanges.base_vx \(0.9, 1.0\) must overlap vx \(-0.5, 0.8\)"):
-        CommandRanges(base_vx=(0.9, 1.0))
+        CommandRanges(vx=(-0.5, 0.8), base_vx=(0.9, 1.0))
 
 
 def _trot_edge_share(ranges: CommandRanges) -> list[float]:
@@ -137,7 +139,10 @@ def test_a_lying_start_is_drawn_last_and_changes_nothing_else_of_the_episode() -
         starts.append(sample_episode(seed, duration_s=30.0, beta=1.0,
                                      randomization=Randomization(lying_prob=0.5)).start_pose)
     assert 20 <= starts.count("lying") <= 40
-    assert sample_episode(5, duration_s=30.0, beta=1.0).start_pose == "standing"  # off unless asked for
+    # The recipe starts about half of its episodes lying; the nominal robot never.
+    assert 20 <= sum(sample_episode(seed, duration_s=30.0, beta=1.0).start_pose == "lying" for seed in range(60)) <= 40
+    assert all(sample_episode(seed, duration_s=30.0, beta=1.0, randomization=Randomization.none()).start_pose
+               == "standing" for seed in range(60))
 
 
 def test_an_episode_started_lying_stands_up_through_the_supervisor_into_a_narrower_stance() -> None:
@@ -172,7 +177,7 @@ def test_the_reference_contract_carries_the_trained_command_ranges() -> None:
         return {n: (lo, hi) for n, lo, hi in zip(c.commands.names, c.commands.min, c.commands.max, strict=True)}
 
     trained = ranges(reference_contract(ROBOT))
-    assert trained["lin_vel_x"] == (-0.5, 0.8) and trained["lin_vel_y"] == (-0.3, 0.3)
+    assert trained["lin_vel_x"] == (-0.5, 1.0) and trained["lin_vel_y"] == (-0.3, 0.3)
     assert trained["ang_vel_yaw"] == (-1.0, 1.0)
     narrow = ranges(reference_contract(ROBOT, commands=CommandRanges(vx=(-0.2, 0.4), vy=(-0.1, 0.1))))
     assert narrow["lin_vel_x"] == (-0.2, 0.4) and narrow["lin_vel_y"] == (-0.1, 0.1)
