@@ -24,7 +24,7 @@ def test_check_prints_the_joint_map_and_sources(example_policy_path, capsys: pyt
     # The example policy's spec keeps the layout's ranges; the bundled one carries those it was trained on.
     assert "velocity commands: lin_vel_x -1..1 m/s, lin_vel_y -0.6..0.6 m/s, ang_vel_yaw -1..1 rad/s" in out
     assert main(["check"]) == 0
-    assert "lin_vel_x -0.5..0.8 m/s, lin_vel_y -0.3..0.3 m/s" in capsys.readouterr().out
+    assert "lin_vel_x -0.5..1 m/s, lin_vel_y -0.3..0.3 m/s" in capsys.readouterr().out
 
 
 def test_check_reports_a_heading_hold_switched_off(example_policy_path, tmp_path,

@@ -98,34 +98,34 @@ def test_a_command_beyond_the_policys_range_is_clipped_with_one_warning(tmp_path
     policy = OnnxPolicy.load(DEFAULT_POLICY)
     c = policy.contract.commands
     # The bundled policy's contract carries the ranges it was trained on, narrower than the layout's defaults.
-    assert (c.min[c.names.index("lin_vel_x")], c.max[c.names.index("lin_vel_x")]) == (-0.5, 0.8)
+    assert (c.min[c.names.index("lin_vel_x")], c.max[c.names.index("lin_vel_x")]) == (-0.5, 1.0)
     operator = OperatorInput()
     seen: list[tuple[float, float]] = []  # (operator's vx, commanded vx) in POLICY
 
     def on_tick(loop) -> None:
         if loop.sup.mode.value == "POLICY":
-            # The autopilot asks 1.0 m/s; after 1 s of it 0.5 m/s, then from 1.5 s 1.2 m/s and -0.9 m/s sideways:
+            # The autopilot asks 1.2 m/s; after 1 s of it 0.5 m/s, then from 1.5 s 1.4 m/s and -0.9 m/s sideways:
             # two excursions, the second with two commands out of range.
             t = len(seen) * PERIOD
             if 1.0 <= t < 1.5:
                 operator.set_velocity(0.5, 0.0, 0.0)
             elif 1.5 <= t < 2.0:
-                operator.set_velocity(1.2, -0.9, 0.0)
+                operator.set_velocity(1.4, -0.9, 0.0)
             seen.append(loop.commands.velocity()[:2])
 
     with caplog.at_level("WARNING", logger="masq_deploy.runtime.loop"):
         result, _ = _run(policy, tmp_path, duration=6.0, operator=operator, on_tick=on_tick,
-                         command=(1.0, 0.0, 0.0))
+                         command=(1.2, 0.0, 0.0))
     assert result.final_mode == "PASSIVE", result.reason
     warnings = [r.getMessage() for r in caplog.records if "beyond the policy's range" in r.getMessage()]
     assert len(warnings) == 3, warnings
-    assert warnings[0] == "command lin_vel_x 1.00 is beyond the policy's range [-0.5, 0.8]: clipped to 0.8"
+    assert warnings[0] == "command lin_vel_x 1.20 is beyond the policy's range [-0.5, 1]: clipped to 1"
     assert sorted(warnings[1:]) == [
-        "command lin_vel_x 1.20 is beyond the policy's range [-0.5, 0.8]: clipped to 0.8",
+        "command lin_vel_x 1.40 is beyond the policy's range [-0.5, 1]: clipped to 1",
         "command lin_vel_y -0.90 is beyond the policy's range [-0.3, 0.3]: clipped to -0.3",
     ]
     commanded = np.array(seen)
-    assert commanded[:, 0].max() == pytest.approx(0.8) and commanded[:, 1].min() == pytest.approx(-0.3)
+    assert commanded[:, 0].max() == pytest.approx(1.0) and commanded[:, 1].min() == pytest.approx(-0.3)
     assert 0.5 in commanded[:, 0]
 
 
