@@ -62,6 +62,11 @@ class JointMapSection:
         )
 
 
+#: The named rest poses of a robot config (:meth:`JointsSection.rest_pose`): "lying", as the robot is powered on,
+#: and "standing", the default pose.
+REST_POSES = ("lying", "standing")
+
+
 @dataclasses.dataclass(kw_only=True, frozen=True)
 class JointsSection:
     """Poses and limits, SDK order."""
@@ -89,6 +94,16 @@ class JointsSection:
                     f"{key}[{i}]",
                     f"a value inside [{self.pos_min[i]}, {self.pos_max[i]}], got {q}",
                 )
+
+    def rest_pose(self, name: str) -> list[float]:
+        """The joint angles (rad, SDK order) of a named rest pose, one of :data:`REST_POSES`.
+
+        Raises:
+            ValueError: Another name.
+        """
+        if name not in REST_POSES:
+            raise ValueError(f"pose must be one of {', '.join(REST_POSES)}, got {name!r}")
+        return self.lying_pos if name == "lying" else self.default_pos
 
 
 @dataclasses.dataclass(kw_only=True, frozen=True)

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from masq_deploy.cli import main
-from masq_deploy.config import CONFIG_DIR, load_robot_config
+from masq_deploy.config import CONFIG_DIR, REST_POSES, load_robot_config
 from masq_deploy.errors import ConfigError
 
 GO2 = CONFIG_DIR / "go2.toml"
@@ -106,3 +106,11 @@ def test_cli_unknown_start_pose_is_a_usage_error_that_names_the_choices(capsys: 
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--start-pose: invalid choice: 'sitting'" in err
     assert "lying" in err and "standing" in err
+
+
+def test_rest_poses_name_the_configs_lying_and_default_poses() -> None:
+    joints = load_robot_config("go2").joints
+    assert joints.rest_pose("lying") == joints.lying_pos and joints.rest_pose("standing") == joints.default_pos
+    assert joints.lying_pos != joints.default_pos and set(REST_POSES) == {"lying", "standing"}
+    with pytest.raises(ValueError, match="pose must be one of lying, standing, got 'sitting'"):
+        joints.rest_pose("sitting")

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from masq_deploy.cli import command
+from masq_deploy.config import REST_POSES
 
 
 def _add_train(p: argparse.ArgumentParser) -> None:
@@ -65,7 +66,7 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", type=Path, default=None, help="keep the HIL run directories here (default: discard)")
     p.add_argument("--no-rt", action="store_true", help="HIL: do not ask for real-time priority")
     p.add_argument("--robot", default="go2", help="robot config name or .toml path (default go2)")
-    p.add_argument("--start-pose", choices=["lying", "standing"], default="lying",
+    p.add_argument("--start-pose", choices=REST_POSES, default="lying",
                    help="the fake robot's pose before STAND stands it up (default lying, as a robot is powered on)")
     p.add_argument("--no-heading-hold", action="store_true",
                    help="pass the scenario's yaw-rate command to the policy unchanged (default: the config's hold)")

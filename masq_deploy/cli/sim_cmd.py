@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from masq_deploy.cli import command
+from masq_deploy.config import REST_POSES
 
 
 def _add(p: argparse.ArgumentParser) -> None:
@@ -17,7 +18,7 @@ def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iface", default="lo", help="network interface for DDS (default lo)")
     p.add_argument("--domain", type=int, default=1, help="DDS domain id (default 1, as Unitree's simulators)")
     p.add_argument("--model", default=None, help="another Go2 MJCF (joints are mapped by name)")
-    p.add_argument("--pose", choices=["lying", "standing"], default="lying", help="start pose")
+    p.add_argument("--pose", choices=REST_POSES, default="lying", help="start pose")
     p.add_argument(
         "--no-sport-mode",
         action="store_true",

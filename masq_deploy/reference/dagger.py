@@ -30,7 +30,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from masq_deploy.config import RobotConfig
+from masq_deploy.config import REST_POSES, RobotConfig
 from masq_deploy.contract import PolicyContract
 from masq_deploy.drivers.base import JointCommand
 from masq_deploy.drivers.mujoco_sim.driver import SimDriver
@@ -320,10 +320,6 @@ def quiet_supervisor() -> Iterator[None]:
         logger.setLevel(old)
 
 
-#: Poses a :class:`LockstepRig` starts its fake robot in.
-START_POSES = ("standing", "lying")
-
-
 class LockstepRig:
     """The deployed control loop on the lockstep fake robot, started standing (or lying, as a robot is powered on).
 
@@ -336,7 +332,8 @@ class LockstepRig:
         friction_scale: Scale of the feet's sliding friction.
         payload_kg: Mass added to the trunk (kg).
         seed: Seed of the sensor noise.
-        pose: The fake robot's pose at rest before :meth:`start_policy`'s STAND, one of :data:`START_POSES`.
+        pose: The fake robot's pose at rest before :meth:`start_policy`'s STAND, one of
+            :data:`~masq_deploy.config.REST_POSES`.
 
     Raises:
         ValueError: An unknown pose.
@@ -344,8 +341,8 @@ class LockstepRig:
 
     def __init__(self, robot: RobotConfig, policy: Any, *, sensor_noise_std: float = 0.0, delay_ticks: int = 0,
                  friction_scale: float = 1.0, payload_kg: float = 0.0, seed: int = 0, pose: str = "standing") -> None:
-        if pose not in START_POSES:
-            raise ValueError(f"LockstepRig: pose must be one of {', '.join(START_POSES)}, got {pose!r}")
+        if pose not in REST_POSES:
+            raise ValueError(f"LockstepRig: pose must be one of {', '.join(REST_POSES)}, got {pose!r}")
         self.robot = robot
         self.period = 1.0 / robot.rates.command_hz
         self.sim = Go2Sim(robot, faults=SimFaults(sensor_noise_std=sensor_noise_std), seed=seed)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from masq_deploy.config import RobotConfig, load_robot_config
+from masq_deploy.config import REST_POSES, RobotConfig, load_robot_config
 from masq_deploy.reference.dagger import quiet_supervisor
 from masq_deploy.reference.evaluate import HIL_SCENARIOS, Row, Scenario, Trace
 from masq_deploy.reference.scoring import EvalReport, TraceRecorder, _score, entry_note
@@ -200,12 +200,11 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
     """
     from masq_deploy.drivers.go2.transport import configure_cyclonedds
     from masq_deploy.drivers.mujoco_sim.latency import CommandLatency
-    from masq_deploy.reference.dagger import START_POSES
     from masq_deploy.runtime.onnx_policy import OnnxPolicy
 
     refuse_lockstep_latency(scenarios)
-    if start_pose not in START_POSES:
-        raise ValueError(f"start pose must be one of {', '.join(START_POSES)}, got {start_pose!r}")
+    if start_pose not in REST_POSES:
+        raise ValueError(f"start pose must be one of {', '.join(REST_POSES)}, got {start_pose!r}")
     configure_cyclonedds("lo")
     robot = robot if robot is not None else load_robot_config(robot_name)
     policy_path = Path(policy_path)

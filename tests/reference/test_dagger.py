@@ -160,7 +160,7 @@ def test_an_episode_started_lying_stands_up_through_the_supervisor_into_a_narrow
     # the hips end closer to the body: the left ones (default +0.1 rad) lower, the right ones higher.
     assert np.abs(entry["standing"]).max() < 0.03
     assert (entry["lying"] * np.array([-1.0, 1.0, -1.0, 1.0]) > 0.04).all(), entry["lying"]
-    with pytest.raises(ValueError, match="pose must be one of standing, lying, got 'sitting'"):
+    with pytest.raises(ValueError, match="pose must be one of lying, standing, got 'sitting'"):
         run_episode(dataclasses.replace(spec, start_pose="sitting"), ROBOT, contract, expert_factory=GaitController)
 
 

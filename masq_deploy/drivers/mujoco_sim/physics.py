@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike
 
-from masq_deploy.config import NUM_JOINTS, RobotConfig, load_robot_config
+from masq_deploy.config import NUM_JOINTS, REST_POSES, RobotConfig, load_robot_config
 from masq_deploy.drivers.mujoco_sim.model_map import ModelMap, load_go2_model
 from masq_deploy.errors import ConfigError
 
@@ -214,10 +214,9 @@ class Go2Sim:
     # ---------------------------------------------------------------------------------------- reset
     def _pose(self, pose: str | ArrayLike) -> np.ndarray:
         if isinstance(pose, str):
-            table = {"lying": self.robot.joints.lying_pos, "standing": self.robot.joints.default_pos}
-            if pose not in table:
-                raise ValueError(f"reset: unknown pose {pose!r}; expected one of {', '.join(table)} or 12 angles")
-            return np.asarray(table[pose], dtype=np.float64)
+            if pose not in REST_POSES:
+                raise ValueError(f"reset: unknown pose {pose!r}; expected one of {', '.join(REST_POSES)} or 12 angles")
+            return np.asarray(self.robot.joints.rest_pose(pose), dtype=np.float64)
         arr = np.asarray(pose, dtype=np.float64)
         if arr.shape != (NUM_JOINTS,):
             raise ValueError(f"reset: a pose must be 12 angles in SDK order, got shape {arr.shape}")
