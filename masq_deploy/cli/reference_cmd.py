@@ -70,12 +70,28 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
                    help="the fake robot's pose before STAND stands it up (default lying, as a robot is powered on)")
     p.add_argument("--no-heading-hold", action="store_true",
                    help="pass the scenario's yaw-rate command to the policy unchanged (default: the config's hold)")
+    p.add_argument("--trials", type=_trials, default=None, metavar="N",
+                   help="run each scenario N times and print how many passed: in lockstep each trial on a robot "
+                        "drawn from the training's randomization (noise, latency, friction, payload), over DDS "
+                        "(--hil) a fresh fake robot each time")
+    p.add_argument("--seed", type=int, default=None,
+                   help="--trials in lockstep: seed of the robots drawn (default 0)")
+
+
+def _trials(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= 1000:
+        raise argparse.ArgumentTypeError(f"expected a whole number from 1 to 1000, got {text!r}")
+    return n
 
 
 @command("evaluate", help="score a policy on the reference scenario table (lockstep, or HIL with --hil)",
          add_arguments=_add_eval)
 def evaluate(args: argparse.Namespace) -> int:
-    """Run the table, print it; exit 1 if any row fails."""
+    """Run the table (or each scenario ``--trials`` times), print it; exit 1 if any row (of any trial) fails."""
     from masq_deploy.config import load_robot_config
     from masq_deploy.errors import ConfigError
     from masq_deploy.reference.evaluate import HIL_SCENARIOS, SCENARIOS
@@ -102,6 +118,20 @@ def evaluate(args: argparse.Namespace) -> int:
     robot = load_robot_config(args.robot)
     if args.no_heading_hold:
         robot = robot.with_heading_hold(False)
+    if args.seed is not None and (args.trials is None or args.hil):
+        raise ConfigError("--seed: only a lockstep sweep (--trials without --hil) draws robots")
+    if args.trials is not None:
+        from masq_deploy.reference.sweep import sweep_hil, sweep_lockstep
+
+        if args.hil:
+            sweep = sweep_hil(policy, scenarios, trials=args.trials, progress=progress, robot_name=args.robot,
+                              robot=robot, realtime=not args.no_rt, run_root=args.runs, start_pose=args.start_pose)
+        else:
+            sweep = sweep_lockstep(policy, scenarios, trials=args.trials, seed=args.seed or 0, robot=robot,
+                                   start_pose=args.start_pose, progress=progress)
+        print(f"heading hold: {'on' if robot.heading.hold else 'off'}")
+        print(sweep.table())
+        return 0 if sweep.passed else 1
     if args.hil:
         report = evaluate_hil(policy, scenarios, robot_name=args.robot, robot=robot, realtime=not args.no_rt,
                               run_root=args.runs, progress=progress, start_pose=args.start_pose)

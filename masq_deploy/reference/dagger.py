@@ -246,6 +246,39 @@ def sample_episode(seed: int, *, duration_s: float, beta: float, commands: Comma
             pushes.append(Push(at_s=t, force=(mag * math.cos(ang), mag * math.sin(ang), 0.0),
                                duration_s=float(rng.uniform(*r.push_s))))
             t += float(rng.exponential(r.push_every_s))
+    rig = draw_rig(rng, r, decimation)
+    # Drawn last, so that the draws before it are those of a seed without it.
+    pose = "lying" if rng.random() < r.lying_prob else "standing"
+    return EpisodeSpec(seed=seed, gait=gait, duration_s=duration_s, commands=schedule, pushes=pushes,
+                       sensor_noise_std=rig.sensor_noise_std, delay_ticks=rig.delay_ticks,
+                       friction_scale=rig.friction_scale, payload_kg=rig.payload_kg, beta=beta, start_pose=pose)
+
+
+@dataclasses.dataclass(kw_only=True, frozen=True)
+class RigDraw:
+    """The randomized properties of one lockstep rig (:class:`LockstepRig`'s arguments of the same names)."""
+
+    sensor_noise_std: float = 0.0
+    delay_ticks: int = 0
+    friction_scale: float = 1.0
+    payload_kg: float = 0.0
+
+    def describe(self) -> str:
+        """One line, e.g. ``noise 0.0040, latency 1 tick, friction x1.16, payload +0.99 kg``."""
+        ticks = "tick" if self.delay_ticks == 1 else "ticks"
+        return (f"noise {self.sensor_noise_std:.4f}, latency {self.delay_ticks} {ticks}, "
+                f"friction x{self.friction_scale:.2f}, payload {self.payload_kg:+.2f} kg")
+
+
+def draw_rig(rng: np.random.Generator, randomization: Randomization, decimation: int = 10) -> RigDraw:
+    """Draw a rig's sensor noise, command latency, friction and payload from a :class:`Randomization`.
+
+    Args:
+        rng: The draws' generator (advanced by four to six draws).
+        randomization: The chances and ranges.
+        decimation: Command ticks per policy step (a whole policy step of latency is this many ticks).
+    """
+    r = randomization
     noise = float(rng.uniform(0.0, r.noise_std_max)) if rng.random() < r.noise_prob else 0.0
     u = rng.random()
     if u < r.step_latency_prob:
@@ -255,11 +288,7 @@ def sample_episode(seed: int, *, duration_s: float, beta: float, commands: Comma
     else:
         delay = 0
     friction, payload = float(rng.uniform(*r.friction_scale)), float(rng.uniform(*r.payload_kg))
-    # Drawn last, so that the draws before it are those of a seed without it.
-    pose = "lying" if rng.random() < r.lying_prob else "standing"
-    return EpisodeSpec(seed=seed, gait=gait, duration_s=duration_s, commands=schedule, pushes=pushes,
-                       sensor_noise_std=noise, delay_ticks=delay, friction_scale=friction, payload_kg=payload,
-                       beta=beta, start_pose=pose)
+    return RigDraw(sensor_noise_std=noise, delay_ticks=delay, friction_scale=friction, payload_kg=payload)
 
 
 class DelayedSimDriver(SimDriver):

@@ -13,7 +13,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -21,7 +21,7 @@ from masq_deploy.config import RobotConfig, load_robot_config
 from masq_deploy.contract import PolicyContract
 from masq_deploy.drivers.mujoco_sim.physics import CONTACT_FORCE_N, quat_to_rpy
 from masq_deploy.joints import JointMap
-from masq_deploy.reference.dagger import LockstepRig, quiet_supervisor
+from masq_deploy.reference.dagger import LockstepRig, RigDraw, quiet_supervisor
 from masq_deploy.reference.evaluate import (
     SCENARIOS,
     SCHEDULE_WARMUP_S,
@@ -215,6 +215,46 @@ def _score(robot: RobotConfig, contract: PolicyContract, sc: Scenario, trace: Tr
     return rows
 
 
+def run_lockstep_scenario(policy: Any, sc: Scenario, *, robot: RobotConfig, start_pose: str = "lying",
+                          draw: RigDraw | None = None, seed: int = 0) -> tuple[Trace | None, TraceRecorder, float]:
+    """Run one scenario with a loaded policy on the lockstep rig: STAND from ``start_pose``, then ``duration_s``
+    of POLICY.
+
+    Args:
+        policy: An :class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy` (or an object with its interface).
+        sc: The scenario; its latency (``delay_ticks``), when it has one, replaces the draw's.
+        robot: Robot config.
+        start_pose: The fake robot's pose before STAND.
+        draw: The rig's sensor noise, latency, friction and payload; the nominal robot when None.
+        seed: Seed of the sensor noise.
+
+    Returns:
+        The trace (None when POLICY never started), the recorder, and the run's wall-clock seconds.
+    """
+    wall0 = time.perf_counter()
+    d = draw if draw is not None else RigDraw()
+    rig = LockstepRig(robot, policy, sensor_noise_std=d.sensor_noise_std, delay_ticks=sc.delay_ticks or d.delay_ticks,
+                      friction_scale=d.friction_scale, payload_kg=d.payload_kg, seed=seed, pose=start_pose)
+    rec = TraceRecorder(robot, policy.contract)
+    pushes = deque(sorted(sc.pushes, key=lambda p: p.at_s))
+    with quiet_supervisor():
+        rig.start_policy(sc.gait, sc.command)
+        t0 = rig.sim.time
+        n_ticks = round(sc.duration_s / rig.period)
+        for k in range(n_ticks):
+            if k:
+                rig.tick()
+            while pushes and pushes[0].at_s <= rig.sim.time - t0 + 1e-9:
+                p = pushes.popleft()
+                rig.sim.push(p.force, p.duration_s)
+            rec.on_tick(rig.loop)
+            gt = rig.sim.ground_truth()
+            rec.truth(gt.time_s, gt.base_pos, gt.base_quat, gt.lin_vel_world)
+        rig.close()
+    wall = time.perf_counter() - wall0
+    return rec.trace(sc.duration_s, wall), rec, wall
+
+
 def evaluate_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENARIOS, *,
                       robot: RobotConfig | None = None, progress: Callable[[str], None] | None = None,
                       start_pose: str = "lying") -> EvalReport:
@@ -243,26 +283,7 @@ def evaluate_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario] = S
     traces: dict[str, Trace] = {}
     offsets: dict[str, np.ndarray] = {}
     for sc in scenarios:
-        wall0 = time.perf_counter()
-        rig = LockstepRig(robot, policy, delay_ticks=sc.delay_ticks, pose=start_pose)
-        rec = TraceRecorder(robot, policy.contract)
-        pushes = deque(sorted(sc.pushes, key=lambda p: p.at_s))
-        with quiet_supervisor():
-            rig.start_policy(sc.gait, sc.command)
-            t0 = rig.sim.time
-            n_ticks = round(sc.duration_s / rig.period)
-            for k in range(n_ticks):
-                if k:
-                    rig.tick()
-                while pushes and pushes[0].at_s <= rig.sim.time - t0 + 1e-9:
-                    p = pushes.popleft()
-                    rig.sim.push(p.force, p.duration_s)
-                rec.on_tick(rig.loop)
-                gt = rig.sim.ground_truth()
-                rec.truth(gt.time_s, gt.base_pos, gt.base_quat, gt.lin_vel_world)
-            rig.close()
-        walls[sc.name] = time.perf_counter() - wall0
-        trace = rec.trace(sc.duration_s, walls[sc.name])
+        trace, rec, walls[sc.name] = run_lockstep_scenario(policy, sc, robot=robot, start_pose=start_pose)
         if trace is not None:
             traces[sc.name] = trace
         if rec.entry_offset is not None:
