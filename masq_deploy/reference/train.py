@@ -451,6 +451,16 @@ def _batch_arrays(eps: Sequence[EpisodeData], cfg: TrainConfig, rng: np.random.G
     return obs, lab, mask
 
 
+def _by_gait(episodes: Sequence[EpisodeData]) -> dict[str, dict[str, int]]:
+    """Per gait, an iteration's episodes and falls: where an iteration's falls came from."""
+    out: dict[str, dict[str, int]] = {}
+    for e in episodes:
+        row = out.setdefault(e.spec.gait, {"episodes": 0, "falls": 0})
+        row["episodes"] += 1
+        row["falls"] += int(e.fell)
+    return dict(sorted(out.items()))
+
+
 # ---- collection workers ------------------------------------------------------------------------------------------
 
 _WORKER: dict[str, Any] = {}
@@ -651,10 +661,12 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
                    "student_fraction": student_steps / max(1, steps), "falls": int(sum(e.fell for e in new)),
                    "tracking_err": float(np.mean([e.tracking_err for e in new])), "loss": loss,
                    "dataset_steps": int(sum(len(e.obs) for e in data)), "collect_s": collect_s,
-                   "wall_s": time.perf_counter() - wall0}
+                   "wall_s": time.perf_counter() - wall0, "by_gait": _by_gait(new)}
             history.append(row)
             prog.done(f"iter {it + 1}/{cfg.iterations} beta {beta:.2f} | {row['episodes']} episodes "
-                      f"({100 * row['student_fraction']:.0f}% student steps), {row['falls']} falls, tracking "
+                      f"({100 * row['student_fraction']:.0f}% student steps), {row['falls']} falls ("
+                      + ", ".join(f"{g} {n['falls']}/{n['episodes']}" for g, n in row["by_gait"].items())
+                      + "), tracking "
                       f"{row['tracking_err']:.3f} m/s | loss {loss:.4f} | {row['wall_s']:.0f} s")
     finally:
         if pool is not None:

@@ -221,6 +221,11 @@ def test_tiny_dagger_run_writes_a_mappo_checkpoint_that_exports_with_parity(tmp_
     # the second over its two iterations' worth 8 times (ceil(15 / 2)), then the final epoch.
     assert [h["epochs"] for h in result.history] == [15, 9]
     assert result.history[0]["student_fraction"] == 0.0 and result.history[1]["student_fraction"] == 1.0
+    # Each iteration's episodes and falls, per gait, add up to its totals.
+    for h in result.history:
+        assert sum(g["episodes"] for g in h["by_gait"].values()) == h["episodes"] > 0
+        assert sum(g["falls"] for g in h["by_gait"].values()) == h["falls"]
+        assert set(h["by_gait"]) <= {"trot", "pace", "bound", "pronk"}
 
     spec = load_policy_spec(result.spec_path)
     policy = OnnxPolicy.load(result.onnx_path)
