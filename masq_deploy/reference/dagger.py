@@ -66,9 +66,9 @@ class CommandRanges:
     ``vx`` past ``base_vx`` is drawn only by a trot straight ahead. Commands on several axes at once are
     drawn from the base ranges times ``combined_scale``: forward with a turn falls at (0.5, 0.2, 0.5) and
     survives at half of the ranges. The other gaits get a fraction of the base ranges (``gait_scale``): pace
-    walks 0.32 m/s, bound 0.3 (it falls at 0.32), pronk 0.4 m/s forward; bound and pronk fall at 0.1-0.15 m/s
-    sideways, and none of the three follows a yaw command (pace follows it at about half the rate), so their draws
-    past those points end in trimmed falls.
+    walks 0.32 m/s, bound 0.3 (0.35 with its own command ramp, ``GaitControllerConfig.gait_overrides``), pronk
+    0.4 m/s forward; bound and pronk fall at 0.1-0.15 m/s sideways, and none of the three follows a yaw command
+    (pace follows it at about half the rate), so their draws past those points end in trimmed falls.
     """
 
     #: Forward velocity range (m/s): the policy's, drawn in full by a trot straight ahead.
@@ -106,6 +106,13 @@ class CommandRanges:
     edge_prob: float = 0.2
     edge_span: tuple[float, float] = (0.75, 1.0)
     edge_axis_probs: tuple[float, float, float] = (0.4, 0.2, 0.4)
+    #: Chance that a trot command (not an edge command) is straight ahead at the top of the forward range:
+    #: uniform in ``fast_span`` times the top of ``vx``. Without them about 3 in 100 trot commands asked 0.9 m/s
+    #: or more, and a student distilled so trotted 1.0 m/s in lockstep, but fell in 4 of 20 lockstep runs with
+    #: the episodes' randomization (sensor noise, latency, friction, payload) that the expert walked 20 of 20,
+    #: and in about one HIL run in four. With them a student passed 20 of 20.
+    fast_prob: float = 0.15
+    fast_span: tuple[float, float] = (0.85, 1.0)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.combined_scale <= 1.0:
@@ -113,6 +120,8 @@ class CommandRanges:
         lo, hi = self.held_vx
         if lo > hi:
             raise ValueError(f"CommandRanges.base_vx {self.base_vx} must overlap vx {self.vx}")
+        if not 0.0 < self.fast_span[0] <= self.fast_span[1] <= 1.0:
+            raise ValueError(f"CommandRanges.fast_span {self.fast_span} must be fractions 0 < lo <= hi <= 1")
 
     @property
     def held_vx(self) -> tuple[float, float]:
@@ -234,6 +243,9 @@ def sample_episode(seed: int, *, duration_s: float, beta: float, commands: Comma
             schedule.append((t, (float(rng.uniform(*c.cruise_vx)), 0.0, 0.0)))
         elif gait == "trot" and rng.random() < c.edge_prob:
             schedule.append((t, _edge_command(rng, c)))
+        elif gait == "trot" and c.fast_prob > 0.0 and rng.random() < c.fast_prob:
+            lo, hi = c.fast_span
+            schedule.append((t, (float(rng.uniform(lo * c.vx[1], hi * c.vx[1])), 0.0, 0.0)))
         else:
             schedule.append((t, _command(rng, c, gait)))
         t += float(rng.uniform(*c.hold_s))

@@ -135,12 +135,16 @@ class GaitControllerConfig:
 
     #: Per-gait changes of the fields above, keyed by the name :func:`classify_gait` gives the phases. The motor
     #: gains cannot change per gait: they are the contract's. The trot bounds its stance plan from 0.5 m/s on:
-    #: the expert then trots 0.8 m/s with the motors 1-3 ticks behind, and so do its students.
-    gait_overrides: dict[str, dict[str, float]] = dataclasses.field(default_factory=lambda: {
+    #: the expert then trots 0.8 m/s with the motors 1-3 ticks behind, and so do its students. The bound follows
+    #: a forward command at a third of the trot's rate: with the trot's 1.5 m/s^2 its first strides from rest
+    #: threw it over in bound_0.3 started lying, and in 20 of 20 lockstep runs with the collection's
+    #: randomization (noise, latency, friction, payload); at 0.5 m/s^2 it walked 29 of 30 such runs at 0.3 m/s
+    #: and 28 of 30 at 0.35 m/s.
+    gait_overrides: dict[str, dict[str, object]] = dataclasses.field(default_factory=lambda: {
         "trot": {"stance_lead_max": 0.06, "stance_lead_min_vx": 0.5},
         "pronk": {"swing_height": 0.05, "body_height": 0.32, "swing_tilt": 1.0, "tilt_gain": 1.5,
                   "tilt_rate_gain": 0.05, "start_ramp_s": 0.0},
-        "bound": {"swing_height": 0.05, "att_kp": 0.0, "att_kd": 0.0},
+        "bound": {"swing_height": 0.05, "att_kp": 0.0, "att_kd": 0.0, "cmd_accel": (0.5, 1.0, 2.0)},
         "pace": {"stance_width": 0.06, "swing_tilt": 0.0, "swing_height": 0.06, "start_ramp_s": 1.0, "att_kp": 0.0,
                  "att_kd": 0.0},
     })

@@ -172,6 +172,28 @@ def test_trot_draws_edge_commands_along_one_axis() -> None:
     assert wz_e > 0.08 and vy_e > 0.04 and vx_e > vx
 
 
+def test_trot_draws_fast_commands_straight_ahead_at_the_top_of_the_forward_range() -> None:
+    def fast_share(ranges: CommandRanges) -> float:
+        fast = total = 0
+        for seed in range(200):
+            spec = sample_episode(seed, duration_s=30.0, beta=1.0, commands=ranges)
+            if spec.gait == "trot":
+                total += len(spec.commands)
+                fast += sum(c[0] >= 0.85 and c[1] == c[2] == 0.0 for _, c in spec.commands)
+        return fast / total
+
+    # Without them about 4 in 100 trot commands reach 0.85 m/s straight ahead (edge and uniform draws).
+    off, on = fast_share(CommandRanges(fast_prob=0.0)), fast_share(CommandRanges())
+    assert off < 0.07 and on > off + 0.08, (off, on)
+    # The span is of the forward range's top: a narrower range draws its own top.
+    narrow = CommandRanges(vx=(-0.5, 0.6), base_vx=(-0.5, 0.6))
+    tops = [c[0] for seed in range(200) for _, c in sample_episode(seed, duration_s=30.0, beta=1.0,
+                                                                    commands=narrow).commands if c[1] == c[2] == 0.0]
+    assert max(tops) <= 0.6 and sum(t >= 0.51 for t in tops) > 20
+    with pytest.raises(ValueError, match=r"fast_span \(0.9, 1.2\) must be fractions 0 < lo <= hi <= 1"):
+        CommandRanges(fast_span=(0.9, 1.2))
+
+
 def test_the_reference_contract_carries_the_trained_command_ranges() -> None:
     def ranges(c) -> dict[str, tuple[float, float]]:
         return {n: (lo, hi) for n, lo, hi in zip(c.commands.names, c.commands.min, c.commands.max, strict=True)}

@@ -310,3 +310,23 @@ def test_stance_forces_carry_the_weight_and_push_level() -> None:
     diag = np.array([1.0, 0.0, 0.0, 1.0]) * 0.5
     f = GaitController._stance_forces(feet, diag, 150.0, -10.0, 0.0, 0.0)
     assert f[1] == 0.0 and f[2] == 0.0 and f.sum() == pytest.approx(150.0)
+
+
+def test_the_bound_follows_a_forward_command_slowly_enough_to_start_from_lying(robot: RobotConfig) -> None:
+    from masq_deploy.reference.dagger import EpisodeSpec, run_episode
+    from masq_deploy.reference.train import reference_contract
+
+    # From lying, STAND leaves the feet narrower than the default pose. Following a step to 0.3 m/s at the
+    # trot's 1.5 m/s^2, the bound's first strides threw it over within 2 s; at its own 0.5 m/s^2 it walks on.
+    default = GaitControllerConfig()
+    assert default.gait_overrides["bound"]["cmd_accel"] == (0.5, 1.0, 2.0) and default.cmd_accel == (1.5, 1.0, 2.0)
+    brisk = dataclasses.replace(default, gait_overrides={**default.gait_overrides, "bound": {
+        **default.gait_overrides["bound"], "cmd_accel": default.cmd_accel}})
+    contract = reference_contract(robot)
+    spec = EpisodeSpec(seed=0, gait="bound", duration_s=4.0, commands=[(0.0, (0.3, 0.0, 0.0))], pushes=[],
+                       start_pose="lying")
+    walked = {}
+    for name, cfg in (("default", default), ("brisk", brisk)):
+        ep = run_episode(spec, robot, contract, expert_factory=lambda r, c, cfg=cfg: GaitController(r, c, cfg))
+        walked[name] = ep.fell, ep.steps
+    assert walked["default"] == (False, 200) and walked["brisk"][0], walked
