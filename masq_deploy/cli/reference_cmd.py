@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from masq_deploy.cli import command
@@ -26,14 +27,23 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-eval", action="store_true", help="skip the scenario table on the exported policy")
 
 
-def _shards(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if not 1 <= n <= 8:
-        raise argparse.ArgumentTypeError(f"expected a whole number from 1 to 8, got {text!r}")
-    return n
+def _whole_number(lo: int, hi: int) -> Callable[[str], int]:
+    """An argparse type: a whole number from ``lo`` to ``hi``, else a usage error that says so."""
+
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            n = lo - 1
+        if not lo <= n <= hi:
+            raise argparse.ArgumentTypeError(f"expected a whole number from {lo} to {hi}, got {text!r}")
+        return n
+
+    return parse
+
+
+_shards = _whole_number(1, 8)
+_trials = _whole_number(1, 1000)
 
 
 @command("train-reference", help="distil the gait controller into a MASQ actor (DAgger) and export it",
@@ -77,15 +87,6 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None,
                    help="--trials in lockstep: seed of the robots drawn (default 0)")
 
-
-def _trials(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if not 1 <= n <= 1000:
-        raise argparse.ArgumentTypeError(f"expected a whole number from 1 to 1000, got {text!r}")
-    return n
 
 
 @command("evaluate", help="score a policy on the reference scenario table (lockstep, or HIL with --hil)",

@@ -83,6 +83,10 @@ def test_trials_must_be_a_positive_count(capsys: pytest.CaptureFixture[str]) -> 
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--trials: expected a whole number from 1 to 1000, got '0'" in err
+    # The same parser, with its own bounds, reads train-reference --shards.
+    with pytest.raises(SystemExit):
+        main(["train-reference", "--shards", "9"])
+    assert "--shards: expected a whole number from 1 to 8, got '9'" in capsys.readouterr().err
     # A seed that would draw nothing is refused, not ignored.
     for argv in (["evaluate", "--seed", "3"], ["evaluate", "--hil", "--trials", "2", "--seed", "3"]):
         assert main(argv) == 1
