@@ -142,10 +142,17 @@ def _metric(name: str) -> Callable[[Metric], Metric]:
     return deco
 
 
+def fall_time(trace: Trace) -> float | None:
+    """Time (s) of the first sample at which the trunk was down to :data:`FALL_HEIGHT_M` or tilted to
+    :data:`FALL_TILT_RAD` (roll or pitch); None when it never was."""
+    down = (trace.base_pos[:, 2] <= FALL_HEIGHT_M) | (np.abs(trace.rpy[:, :2]).max(axis=1) >= FALL_TILT_RAD)
+    hits = np.flatnonzero(down)
+    return float(trace.time[hits[0]]) if len(hits) else None
+
+
 def fell(trace: Trace) -> bool:
     """Whether the trunk ever got down to :data:`FALL_HEIGHT_M` or tilted to :data:`FALL_TILT_RAD` (roll or pitch)."""
-    tilt = float(np.abs(trace.rpy[:, :2]).max())
-    return not (float(trace.base_pos[:, 2].min()) > FALL_HEIGHT_M and tilt < FALL_TILT_RAD)
+    return fall_time(trace) is not None
 
 
 @_metric("min_height")

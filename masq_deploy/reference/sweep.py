@@ -22,7 +22,7 @@ import numpy as np
 
 from masq_deploy.config import RobotConfig, load_robot_config
 from masq_deploy.reference.dagger import Randomization, RigDraw, draw_rig
-from masq_deploy.reference.evaluate import FALL_HEIGHT_M, FALL_TILT_RAD, Row, Scenario, Trace
+from masq_deploy.reference.evaluate import Row, Scenario, Trace, fall_time
 from masq_deploy.reference.scoring import _score, run_lockstep_scenario
 
 
@@ -59,13 +59,6 @@ class Trial:
         if self.draw is not None:
             what += f"; {self.draw.describe()}"
         return f"{self.scenario} #{self.index}: {what}"
-
-
-def fall_time(trace: Trace) -> float | None:
-    """POLICY time (s) of the first sample below the fall height or past the fall tilt, or None."""
-    down = (trace.base_pos[:, 2] < FALL_HEIGHT_M) | (np.abs(trace.rpy[:, :2]).max(axis=1) > FALL_TILT_RAD)
-    hits = np.flatnonzero(down)
-    return float(trace.time[hits[0]]) if len(hits) else None
 
 
 def _trial(sc: Scenario, index: int, rows: list[Row], trace: Trace | None, draw: RigDraw | None,

@@ -11,8 +11,8 @@ from dds_helpers import PATIENT
 from masq_deploy.cli import main
 from masq_deploy.config import load_robot_config
 from masq_deploy.reference.dagger import Randomization, RigDraw, draw_rig
-from masq_deploy.reference.evaluate import Push, Scenario, Trace
-from masq_deploy.reference.sweep import fall_time, sweep_hil, sweep_lockstep
+from masq_deploy.reference.evaluate import Push, Scenario, Trace, fall_time, fell
+from masq_deploy.reference.sweep import sweep_hil, sweep_lockstep
 from masq_deploy.runtime.session import DEFAULT_POLICY
 
 ROBOT = load_robot_config("go2")
@@ -45,10 +45,13 @@ def _trace(tilt: list[float], height: list[float]) -> Trace:
                  expected_stance=z4, foot_pos=np.zeros((n, 4, 3)), wall_s=0.0)
 
 
-def test_fall_time_is_the_first_sample_past_either_limit() -> None:
+def test_fall_time_is_the_first_sample_at_or_past_either_limit() -> None:
     assert fall_time(_trace([0.1, 0.3, -0.59, 0.2], [0.3] * 4)) is None
     assert fall_time(_trace([0.1, 0.3, -0.61, 0.2], [0.3] * 4)) == pytest.approx(0.02)
     assert fall_time(_trace([0.1, 0.1, 0.1, 0.1], [0.3, 0.17, 0.3, 0.3])) == pytest.approx(0.01)
+    # The scenario metrics' fall test is the same one.
+    assert not fell(_trace([0.1, 0.3, -0.59, 0.2], [0.3] * 4))
+    assert fell(_trace([0.1, 0.1, 0.1, 0.1], [0.3, 0.17, 0.3, 0.3]))
 
 
 def test_a_lockstep_sweep_meets_the_same_robots_in_every_scenario_and_names_each_failed_trial() -> None:
