@@ -214,9 +214,11 @@ class Go2Sim:
     # ---------------------------------------------------------------------------------------- reset
     def _pose(self, pose: str | ArrayLike) -> np.ndarray:
         if isinstance(pose, str):
-            if pose not in REST_POSES:
-                raise ValueError(f"reset: unknown pose {pose!r}; expected one of {', '.join(REST_POSES)} or 12 angles")
-            return np.asarray(self.robot.joints.rest_pose(pose), dtype=np.float64)
+            try:
+                return np.asarray(self.robot.joints.rest_pose(pose), dtype=np.float64)
+            except ValueError:
+                raise ValueError(f"reset: unknown pose {pose!r}; expected one of {', '.join(REST_POSES)} "
+                                 "or 12 angles") from None
         arr = np.asarray(pose, dtype=np.float64)
         if arr.shape != (NUM_JOINTS,):
             raise ValueError(f"reset: a pose must be 12 angles in SDK order, got shape {arr.shape}")
