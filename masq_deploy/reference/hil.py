@@ -247,9 +247,9 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
             lat = att.latency
             if lat is not None and len(lat.ticks):
                 latency[sc.name] = lat
-                p95 = float(np.percentile(lat.ticks, 95))
-                rows.append(Row(scenario=sc.name, metric="cmd_latency", value=float(np.median(lat.ticks)),
-                                target=f"(info) median ticks; p95 {p95:g}, max {lat.ticks.max():g}", passed=True))
+                p50, p95, worst = lat.stats()
+                rows.append(Row(scenario=sc.name, metric="cmd_latency", value=p50,
+                                target=f"(info) median ticks; p95 {p95:g}, max {worst:g}", passed=True))
             for ms in stalls:
                 rows.append(Row(scenario=sc.name, metric="host_stall_rerun", value=ms,
                                 target=f"(info) an earlier run ended by a {ms:.0f} ms host stall: rerun",

@@ -44,10 +44,14 @@ def test_a_steps_latency_is_the_first_of_its_frames_to_act_at_or_after_its_state
     assert lat.ticks.tolist() == [2.0, 0.0, 5.0]
     assert lat.unmatched == 1
     assert lat.summary() == "median 2, p95 5, max 5 ticks over 3 policy steps, 1 never applied"
+    # Linear interpolation between 2 and 5: the summary rounds it.
+    assert lat.stats() == pytest.approx((2.0, 4.7, 5.0))
     # A frame newer than everything logged, whose CRC the log holds from before: no match.
     assert command_latency(np.array([9]), np.array([0]), np.array([200]), log, 0.002).unmatched == 1
     empty = command_latency(np.array([5]), np.array([0]), np.array([0]), _log([]), 0.002)
     assert empty.summary() == "no policy step matched (1 taken)"
+    with pytest.raises(ValueError, match="no policy step matched"):
+        empty.stats()
 
 
 def test_the_log_keeps_a_run_of_identical_frames_once_and_says_when_it_filled_up(tmp_path) -> None:

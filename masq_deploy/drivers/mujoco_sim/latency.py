@@ -160,14 +160,24 @@ class CommandLatency:
     #: Steps none of whose frames reached the motors.
     unmatched: int
 
+    def stats(self) -> tuple[float, float, float]:
+        """Median, 95th percentile and largest latency (ticks) of the matched steps.
+
+        Raises:
+            ValueError: No step matched.
+        """
+        if not len(self.ticks):
+            raise ValueError("CommandLatency.stats: no policy step matched")
+        p50, p95 = np.percentile(self.ticks, [50, 95])
+        return float(p50), float(p95), float(self.ticks.max())
+
     def summary(self) -> str:
         """One line: median, 95th percentile and largest latency, and the count."""
         if not len(self.ticks):
             return f"no policy step matched ({self.unmatched} taken)"
-        p50, p95 = np.percentile(self.ticks, [50, 95])
+        p50, p95, worst = self.stats()
         lost = f", {self.unmatched} never applied" if self.unmatched else ""
-        return (f"median {p50:.0f}, p95 {p95:.0f}, max {self.ticks.max():.0f} ticks over {len(self.ticks)} policy "
-                f"steps{lost}")
+        return f"median {p50:.0f}, p95 {p95:.0f}, max {worst:.0f} ticks over {len(self.ticks)} policy steps{lost}"
 
 
 def command_latency(frame_crc: np.ndarray, frame_step: np.ndarray, step_tick: np.ndarray, log: LoggedCommands,
