@@ -320,15 +320,17 @@ class ShardedGradient:
 
             self._pool = ThreadPoolExecutor(max_workers=shards - 1, thread_name_prefix="grad-shard")
 
-    def backward(self, obs: Any, labels: Any, mask: Any, h: list[Any], slices: Sequence[slice]) -> tuple[float, list]:
+    def backward(self, obs: Any, labels: Any, mask: Any, h: list[Any], slices: Sequence[slice],
+                 count: float | None = None) -> tuple[float, list]:
         """Replace the student's ``.grad`` with the chunk's gradient; return its loss and each shard's final state.
 
         Args:
             obs, labels, mask: The chunk [L, N, ...] of the whole batch.
             h: Each shard's GRU state at the chunk's start.
             slices: Each shard's leg columns (:func:`shard_slices`).
+            count: The mask's sum, where the caller has it; computed when None.
         """
-        count = float(mask.sum())
+        count = float(mask.sum()) if count is None else count
 
         def run(k: int) -> tuple[Any, Any]:
             model, sl = self.models[k], slices[k]
@@ -413,11 +415,11 @@ def train_epoch(actor: Any, optim: Any, data: Sequence[EpisodeData], cfg: TrainC
                 for group in optim.param_groups:
                     group["lr"] = lr_at(done / chunks)
                 m = mask[s:s + cfg.seq_len]
-                loss, h = grads.backward(obs[s:s + cfg.seq_len], lab[s:s + cfg.seq_len], m, h, slices)
+                w = float(m.sum())
+                loss, h = grads.backward(obs[s:s + cfg.seq_len], lab[s:s + cfg.seq_len], m, h, slices, count=w)
                 torch.nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
                 optim.step()
                 grads.sync()
-                w = float(m.sum())
                 total += loss * w
                 weight += w
                 done += 1
