@@ -70,7 +70,8 @@ def test_check_latency_measures_every_cpu_and_gives_a_verdict(
     for r in rows:
         samples, p50, p99, p999, max_ms = int(r[1]), float(r[2]), float(r[3]), float(r[4]), float(r[5])
         assert 300 <= samples <= 500, r  # 0.5 s of 1 ms sleeps
-        assert 0 <= p50 <= p99 <= p999 <= max_ms * 1e3 + 1, r
+        # The percentiles are printed to 1 us, the maximum to 10 us: rounded, p99.9 may read up to 5.5 us above it.
+        assert 0 <= p50 <= p99 <= p999 <= max_ms * 1e3 + 5.5, r
     verdict = lines[-1]
     assert verdict.startswith("ok: " if code == 0 else "FAIL: "), verdict
     assert code in (0, 1)
