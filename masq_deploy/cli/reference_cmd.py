@@ -86,6 +86,10 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
                         "(--hil) a fresh fake robot each time")
     p.add_argument("--seed", type=int, default=None,
                    help="--trials in lockstep: seed of the robots drawn (default 0)")
+    p.add_argument("--expert", action="store_true",
+                   help="score the gait controller the reference policy is distilled from, in the policy's place "
+                        "on the same lockstep rig: whether a failure is the student's or its teacher's (not with "
+                        "--policy or --hil)")
 
 
 
@@ -111,14 +115,24 @@ def evaluate(args: argparse.Namespace) -> int:
             refuse_lockstep_latency(scenarios)
         except ValueError as exc:
             raise ConfigError(f"--scenario: {exc}") from None
-    policy = args.policy or DEFAULT_POLICY
-
     def progress(name: str) -> None:
         print(f"  {name} done", file=sys.stderr, flush=True)
 
     robot = load_robot_config(args.robot)
     if args.no_heading_hold:
         robot = robot.with_heading_hold(False)
+    if args.expert:
+        if args.policy is not None:
+            raise ConfigError("--expert: scores the gait controller in the policy's place; drop --policy")
+        if args.hil:
+            raise ConfigError("--expert: lockstep only; the gait controller reads the loop's own state, and over "
+                              "DDS the loop runs an ONNX file")
+        from masq_deploy.reference.dagger import expert_policy
+        from masq_deploy.reference.train import reference_contract
+
+        policy = expert_policy(robot, reference_contract(robot))
+    else:
+        policy = args.policy or DEFAULT_POLICY
     if args.seed is not None and (args.trials is None or args.hil):
         raise ConfigError("--seed: only a lockstep sweep (--trials without --hil) draws robots")
     if args.trials is not None:

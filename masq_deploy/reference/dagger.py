@@ -367,7 +367,7 @@ class LockstepRig:
     Args:
         robot: Robot config (gains, limits, safety, estimator).
         policy: What the loop runs: an :class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy` or any object with
-            ``contract``, ``reset()`` and ``step(obs)``.
+            ``contract``, ``reset()`` and ``step(obs)``; one with a ``bind(loop)`` is bound to the rig's loop.
         sensor_noise_std: Sensor noise (SimFaults units).
         delay_ticks: Command latency (ticks).
         friction_scale: Scale of the feet's sliding friction.
@@ -398,6 +398,10 @@ class LockstepRig:
         est = StateEstimator(robot, dt=self.period, config=robot.estimator_config())
         self.op = OperatorInput()
         self.loop = ControlLoop(self.driver, robot, self.sup, est, policy=policy, operator=self.op, clock=self.clock)
+        # A policy that reads the loop's own state (the expert) is told which loop it runs in.
+        bind = getattr(policy, "bind", None)
+        if bind is not None:
+            bind(self.loop)
         self.ticks = 0
 
     def tick(self) -> None:
@@ -526,23 +530,38 @@ class DaggerAgent:
         beta: Chance per control segment that the expert's action is executed.
         segment_steps: Policy steps per control segment.
         seed: Seed of the segment draws.
+        record: Keep each step's observation, label and actor (collection); off for an evaluation of the expert.
+
+    With no student it is the expert alone in the policy slot (:func:`expert_policy`): the gait controller
+    deployed as the students are, on the same rig, scored by the same table.
     """
 
     def __init__(self, contract: PolicyContract, expert: Any, student: Any = None, *, beta: float = 1.0,
-                 segment_steps: int = 25, seed: int = 0) -> None:
+                 segment_steps: int = 25, seed: int = 0, record: bool = True) -> None:
         self.contract = contract
         self.expert = expert
         self.student = student
         self.beta = beta
         self.segment_steps = segment_steps
+        self.record = record
         self.rng = np.random.default_rng(seed)
-        #: The loop this agent runs in; set before the first step (its inputs are the expert's inputs).
+        #: The loop this agent runs in (its inputs are the expert's inputs); :class:`LockstepRig` binds it.
         self.loop: ControlLoop | None = None
+        self._steps = 0
         self.obs: list[np.ndarray] = []
         self.labels: list[np.ndarray] = []
         self.expert_acted: list[bool] = []
         self._h: Any = None
         self._expert_in_control = True
+
+    @property
+    def name(self) -> str:
+        """How a report names it."""
+        return "expert (gait controller)" if self.student is None else "DAgger agent (expert and student)"
+
+    def bind(self, loop: ControlLoop) -> None:
+        """Run in ``loop``: the expert reads its inputs, its gait phases and its commands."""
+        self.loop = loop
 
     def reset(self) -> None:
         """Entry into POLICY: the expert's plan and the student's GRU state start over."""
@@ -562,6 +581,8 @@ class DaggerAgent:
             The executed action, float32 [4, 3].
         """
         loop = self.loop
+        if loop is None:
+            raise RuntimeError("DaggerAgent.step: not bound to a loop (bind() it to the loop it runs in)")
         x, gait = loop.inputs, loop.gait
         q_des = self.expert.act(x.q, x.dq, x.projected_gravity, x.base_ang_vel, x.base_lin_vel,
                                 loop.commands.velocity(), gait.phases(), gait.duration, gait.frequency)
@@ -572,14 +593,29 @@ class DaggerAgent:
 
             with torch.inference_mode():
                 out, self._h = self.student.step(torch.from_numpy(obs), self._h)
-            if len(self.obs) % self.segment_steps == 0:
+            if self._steps % self.segment_steps == 0:
                 self._expert_in_control = bool(self.rng.random() < self.beta)
             if not self._expert_in_control:
                 action = out.numpy().astype(np.float32)
-        self.obs.append(obs.copy())
-        self.labels.append(label)
-        self.expert_acted.append(action is label)
+        self._steps += 1
+        if self.record:
+            self.obs.append(obs.copy())
+            self.labels.append(label)
+            self.expert_acted.append(action is label)
         return action
+
+
+def expert_policy(robot: RobotConfig, contract: PolicyContract, config: Any = None) -> DaggerAgent:
+    """The gait controller in the policy slot of a lockstep rig, as a student would be evaluated there.
+
+    Args:
+        robot: Robot config.
+        contract: The reference policy's contract (gains, gait table, command ranges).
+        config: A :class:`~masq_deploy.reference.gait_controller.GaitControllerConfig`; the default when None.
+    """
+    from masq_deploy.reference.gait_controller import GaitController
+
+    return DaggerAgent(contract, GaitController(robot, contract, config), record=False)
 
 
 def run_episode(spec: EpisodeSpec, robot: RobotConfig, contract: PolicyContract, *, expert_factory: Callable,
@@ -606,7 +642,6 @@ def run_episode(spec: EpisodeSpec, robot: RobotConfig, contract: PolicyContract,
     rig = LockstepRig(robot, agent, sensor_noise_std=spec.sensor_noise_std, delay_ticks=spec.delay_ticks,
                       friction_scale=spec.friction_scale, payload_kg=spec.payload_kg, seed=spec.seed,
                       pose=spec.start_pose)
-    agent.loop = rig.loop
     decimation = rig.loop.decimation
     n_steps = round(spec.duration_s / contract.policy.dt)
     commands = deque(spec.commands)

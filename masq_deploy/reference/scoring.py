@@ -255,7 +255,22 @@ def run_lockstep_scenario(policy: Any, sc: Scenario, *, robot: RobotConfig, star
     return rec.trace(sc.duration_s, wall), rec, wall
 
 
-def evaluate_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario] = SCENARIOS, *,
+def load_policy(policy: str | Path | Any) -> tuple[Any, str]:
+    """A policy for the lockstep rig and the name a report gives it.
+
+    Args:
+        policy: An ``.onnx`` path, loaded through :class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy`, or a
+            policy object (``contract``, ``reset()``, ``step(obs)``, such as
+            :func:`~masq_deploy.reference.dagger.expert_policy`), used as it is and named by its ``name``.
+    """
+    if isinstance(policy, (str, Path)):
+        from masq_deploy.runtime.onnx_policy import OnnxPolicy
+
+        return OnnxPolicy.load(policy), str(policy)
+    return policy, str(getattr(policy, "name", type(policy).__name__))
+
+
+def evaluate_lockstep(policy_path: str | Path | Any, scenarios: Sequence[Scenario] = SCENARIOS, *,
                       robot: RobotConfig | None = None, progress: Callable[[str], None] | None = None,
                       start_pose: str = "lying") -> EvalReport:
     """The scenario table with an exported policy on the deployed loop, in lockstep.
@@ -265,7 +280,7 @@ def evaluate_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario] = S
     STAND leaves the joints off the default pose; from standing they start at it.
 
     Args:
-        policy_path: The ``.onnx`` file, loaded through :class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy`.
+        policy_path: The ``.onnx`` file, or a policy object (:func:`load_policy`).
         scenarios: Which scenarios; the evaluator's table by default.
         robot: Robot config; "go2" when None.
         progress: Called with each finished scenario's name.
@@ -274,10 +289,8 @@ def evaluate_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario] = S
     Returns:
         The report; its notes give the start pose and the joints' offsets at POLICY entry.
     """
-    from masq_deploy.runtime.onnx_policy import OnnxPolicy
-
     robot = robot if robot is not None else load_robot_config("go2")
-    policy = OnnxPolicy.load(policy_path)
+    policy, name = load_policy(policy_path)
     rows: list[Row] = []
     walls: dict[str, float] = {}
     traces: dict[str, Trace] = {}
@@ -291,5 +304,5 @@ def evaluate_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario] = S
         rows.extend(_score(robot, policy.contract, sc, trace, {}))
         if progress is not None:
             progress(sc.name)
-    return EvalReport(mode="lockstep", rows=rows, walls=walls, policy=str(policy_path), traces=traces,
+    return EvalReport(mode="lockstep", rows=rows, walls=walls, policy=name, traces=traces,
                       notes=[entry_note(start_pose, list(offsets.values()))], entry_offsets=offsets)

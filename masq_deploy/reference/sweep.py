@@ -23,7 +23,7 @@ import numpy as np
 from masq_deploy.config import RobotConfig, load_robot_config
 from masq_deploy.reference.dagger import Randomization, RigDraw, draw_rig
 from masq_deploy.reference.evaluate import Row, Scenario, Trace, fall_time
-from masq_deploy.reference.scoring import _score, run_lockstep_scenario
+from masq_deploy.reference.scoring import _score, load_policy, run_lockstep_scenario
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -122,13 +122,13 @@ def _ranges_note(r: Randomization) -> str:
             f"{r.friction_scale[1]:g}, payload {r.payload_kg[0]:+g}..{r.payload_kg[1]:+g} kg")
 
 
-def sweep_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario], *, trials: int, seed: int = 0,
+def sweep_lockstep(policy_path: str | Path | Any, scenarios: Sequence[Scenario], *, trials: int, seed: int = 0,
                    randomization: Randomization | None = None, robot: RobotConfig | None = None,
                    start_pose: str = "lying", progress: Callable[[str], None] | None = None) -> SweepReport:
     """Each scenario ``trials`` times in lockstep, each trial on a robot drawn from ``randomization``.
 
     Args:
-        policy_path: The ``.onnx`` file.
+        policy_path: The ``.onnx`` file, or a policy object (:func:`~masq_deploy.reference.scoring.load_policy`).
         scenarios: Which scenarios.
         trials: Trials per scenario (at least 1).
         seed: Seed of the draws: trial k draws from a generator seeded with (seed, k).
@@ -143,13 +143,11 @@ def sweep_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario], *, tr
     Raises:
         ValueError: ``trials`` below 1.
     """
-    from masq_deploy.runtime.onnx_policy import OnnxPolicy
-
     if trials < 1:
         raise ValueError(f"trials must be at least 1, got {trials}")
     robot = robot if robot is not None else load_robot_config("go2")
     rnd = randomization if randomization is not None else Randomization()
-    policy = OnnxPolicy.load(policy_path)
+    policy, name = load_policy(policy_path)
     decimation = max(1, round(policy.contract.policy.dt * robot.rates.command_hz))
     draws = [draw_rig(np.random.default_rng([seed, k]), rnd, decimation) for k in range(trials)]
     out: list[Trial] = []
@@ -161,7 +159,7 @@ def sweep_lockstep(policy_path: str | Path, scenarios: Sequence[Scenario], *, tr
             if progress is not None:
                 progress(f"{sc.name} #{k}")
     notes = [f"start pose: {start_pose}; {_ranges_note(rnd)}; a scenario's own latency replaces the drawn one"]
-    return SweepReport(mode="lockstep", policy=str(policy_path), trials_per_scenario=trials, trials=out, notes=notes)
+    return SweepReport(mode="lockstep", policy=name, trials_per_scenario=trials, trials=out, notes=notes)
 
 
 def sweep_hil(policy_path: str | Path, scenarios: Sequence[Scenario], *, trials: int,

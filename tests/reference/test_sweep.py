@@ -10,9 +10,12 @@ from dds_helpers import PATIENT
 
 from masq_deploy.cli import main
 from masq_deploy.config import load_robot_config
-from masq_deploy.reference.dagger import Randomization, RigDraw, draw_rig
-from masq_deploy.reference.evaluate import Push, Scenario, Trace, fall_time, fell
+from masq_deploy.reference.dagger import DaggerAgent, Randomization, RigDraw, draw_rig, expert_policy
+from masq_deploy.reference.evaluate import SCENARIOS, Push, Scenario, Trace, fall_time, fell
+from masq_deploy.reference.gait_controller import GaitController
+from masq_deploy.reference.scoring import evaluate_lockstep
 from masq_deploy.reference.sweep import sweep_hil, sweep_lockstep
+from masq_deploy.reference.train import reference_contract
 from masq_deploy.runtime.session import DEFAULT_POLICY
 
 ROBOT = load_robot_config("go2")
@@ -101,6 +104,40 @@ def test_the_cli_prints_the_sweep_and_fails_when_a_trial_fails(capsys: pytest.Ca
     assert main(["evaluate", "--trials", "2", "--scenario", "zero", "--seed", "3"]) == 0
     out = capsys.readouterr().out
     assert re.search(r"^zero\s+2\s+2\s+0\s", out, re.M) and "2/2 trials pass" in out, out
+
+
+def test_the_expert_runs_in_the_policy_slot_on_the_same_rigs_and_walks_the_bound_where_students_fell() -> None:
+    expert = expert_policy(ROBOT, reference_contract(ROBOT))
+    # The sweep's first two robots carry +0.89 and +0.94 kg: two students of the recipe fell in bound_0.3 on both,
+    # at 1.9-2.2 s, and their teacher must walk them (the gap is the student's to close, not a limit of the expert).
+    bound = next(sc for sc in SCENARIOS if sc.name == "bound_0.3")
+    report = sweep_lockstep(expert, [bound], trials=2, robot=ROBOT)
+    assert [t.draw.payload_kg > 0.85 for t in report.trials] == [True, True]
+    assert report.passed and report.policy == "expert (gait controller)", report.table()
+    assert all(t.max_tilt < 0.3 for t in report.trials), report.table()
+    # It records nothing while it is evaluated: a sweep of many trials holds no growing dataset.
+    assert expert.obs == [] and expert.labels == []
+    table = evaluate_lockstep(expert, [bound], robot=ROBOT)
+    assert table.passed and table.policy == "expert (gait controller)"
+
+
+def test_a_dagger_agent_outside_a_loop_says_so() -> None:
+    contract = reference_contract(ROBOT)
+    agent = DaggerAgent(contract, GaitController(ROBOT, contract))
+    with pytest.raises(RuntimeError, match="not bound to a loop"):
+        agent.step(np.zeros((4, 35), np.float32))
+
+
+def test_the_cli_scores_the_expert_in_lockstep_only(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["evaluate", "--expert", "--scenario", "zero"]) == 0
+    out = capsys.readouterr().out
+    assert "lockstep evaluation of expert (gait controller)" in out and "3/3 rows pass" in out, out
+    for argv, why in ((["evaluate", "--expert", "--hil"], "--expert: lockstep only"),
+                      (["evaluate", "--expert", "--policy", str(DEFAULT_POLICY)], "--expert: scores the gait "
+                                                                                  "controller in the policy's place")):
+        assert main(argv) == 1
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and why in err, err
 
 
 @pytest.mark.slow
