@@ -115,6 +115,7 @@ def evaluate(args: argparse.Namespace) -> int:
             refuse_lockstep_latency(scenarios)
         except ValueError as exc:
             raise ConfigError(f"--scenario: {exc}") from None
+
     def progress(name: str) -> None:
         print(f"  {name} done", file=sys.stderr, flush=True)
 

@@ -530,7 +530,7 @@ class DaggerAgent:
         beta: Chance per control segment that the expert's action is executed.
         segment_steps: Policy steps per control segment.
         seed: Seed of the segment draws.
-        record: Keep each step's observation, label and actor (collection); off for an evaluation of the expert.
+        record: Keep each step's observation, label and who acted (collection); off to evaluate the expert alone.
 
     With no student it is the expert alone in the policy slot (:func:`expert_policy`): the gait controller
     deployed as the students are, on the same rig, scored by the same table.
