@@ -35,11 +35,7 @@ from masq_deploy.contract import PolicyContract
 from masq_deploy.drivers.base import JointCommand
 from masq_deploy.drivers.mujoco_sim.driver import SimDriver
 from masq_deploy.drivers.mujoco_sim.physics import Go2Sim, SimFaults, quat_to_rpy
-from masq_deploy.reference.evaluate import (
-    FALL_HEIGHT_M,
-    FALL_TILT_RAD,
-    Push,
-)
+from masq_deploy.reference.evaluate import Push, is_down
 from masq_deploy.runtime.clock import FakeClock
 from masq_deploy.runtime.estimator import StateEstimator
 from masq_deploy.runtime.loop import ControlLoop
@@ -433,9 +429,7 @@ class LockstepRig:
     def fallen(self) -> bool:
         """The evaluator's fall test on the ground truth, or the supervisor latched DAMPING."""
         gt = self.sim.ground_truth()
-        roll, pitch, _ = quat_to_rpy(gt.base_quat)
-        return bool(gt.base_pos[2] < FALL_HEIGHT_M or max(abs(roll), abs(pitch)) > FALL_TILT_RAD
-                    or self.sup.mode is Mode.DAMPING)
+        return bool(is_down(gt.base_pos[2], quat_to_rpy(gt.base_quat)) or self.sup.mode is Mode.DAMPING)
 
     def close(self) -> None:
         """Shut the driver down (damping command)."""

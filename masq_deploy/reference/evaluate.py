@@ -142,11 +142,23 @@ def _metric(name: str) -> Callable[[Metric], Metric]:
     return deco
 
 
+def is_down(height: Any, rpy: Any) -> Any:
+    """The fall test: the trunk down to :data:`FALL_HEIGHT_M` or tilted to :data:`FALL_TILT_RAD` (roll or pitch).
+
+    Args:
+        height: Trunk height (m): one sample, or an array of them.
+        rpy: Roll, pitch, yaw (rad): shape (3,), or (..., 3) beside ``height``.
+
+    Returns:
+        A bool per sample (a numpy bool for one sample).
+    """
+    tilt = np.abs(np.asarray(rpy, dtype=np.float64)[..., :2]).max(axis=-1)
+    return (np.asarray(height) <= FALL_HEIGHT_M) | (tilt >= FALL_TILT_RAD)
+
+
 def fall_time(trace: Trace) -> float | None:
-    """Time (s) of the first sample at which the trunk was down to :data:`FALL_HEIGHT_M` or tilted to
-    :data:`FALL_TILT_RAD` (roll or pitch); None when it never was."""
-    down = (trace.base_pos[:, 2] <= FALL_HEIGHT_M) | (np.abs(trace.rpy[:, :2]).max(axis=1) >= FALL_TILT_RAD)
-    hits = np.flatnonzero(down)
+    """Time (s) of the first sample that :func:`is_down`; None when none was."""
+    hits = np.flatnonzero(is_down(trace.base_pos[:, 2], trace.rpy))
     return float(trace.time[hits[0]]) if len(hits) else None
 
 

@@ -11,7 +11,7 @@ from dds_helpers import PATIENT
 from masq_deploy.cli import main
 from masq_deploy.config import load_robot_config
 from masq_deploy.reference.dagger import DaggerAgent, Randomization, RigDraw, draw_rig, expert_policy
-from masq_deploy.reference.evaluate import SCENARIOS, Push, Scenario, Trace, fall_time, fell
+from masq_deploy.reference.evaluate import SCENARIOS, Push, Scenario, Trace, fall_time, fell, is_down
 from masq_deploy.reference.gait_controller import GaitController
 from masq_deploy.reference.scoring import evaluate_lockstep
 from masq_deploy.reference.sweep import sweep_hil, sweep_lockstep
@@ -55,6 +55,9 @@ def test_fall_time_is_the_first_sample_at_or_past_either_limit() -> None:
     # The scenario metrics' fall test is the same one.
     assert not fell(_trace([0.1, 0.3, -0.59, 0.2], [0.3] * 4))
     assert fell(_trace([0.1, 0.1, 0.1, 0.1], [0.3, 0.17, 0.3, 0.3]))
+    # And the collection rig's, on one ground-truth sample: at either limit is down, inside both is up.
+    assert is_down(0.18, (0.0, 0.0, 0.0)) and is_down(0.3, (-0.6, 0.0, 3.0)) and is_down(0.3, (0.0, 0.6, 0.0))
+    assert not is_down(0.181, (0.59, -0.59, 3.0))
 
 
 def test_a_lockstep_sweep_meets_the_same_robots_in_every_scenario_and_names_each_failed_trial() -> None:
