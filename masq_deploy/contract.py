@@ -110,6 +110,10 @@ class PolicySection:
     #: Free text.
     description: str = ""
 
+    def ticks_per_step(self, command_hz: float) -> int:
+        """Command ticks per policy step on a loop of ``command_hz``: dt in ticks, rounded, at least one."""
+        return max(1, round(self.dt * command_hz))
+
     def __post_init__(self) -> None:
         if self.activation is None:
             self.activation = "relu" if self.kind == "multi_agent" else "elu"

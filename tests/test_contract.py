@@ -68,6 +68,11 @@ def test_bad_spec_names_file_and_key(tmp_path: Path, text: str, message: str) ->
     assert str(path) in str(info.value) and "\n" not in str(info.value)
 
 
+@pytest.mark.parametrize(("dt", "hz", "ticks"), [(0.02, 500, 10), (0.02, 50, 1), (0.01, 500, 5), (0.001, 200, 1)])
+def test_ticks_per_step_is_dt_in_command_ticks_and_at_least_one(dt: float, hz: int, ticks: int) -> None:
+    assert PolicySection(dt=dt).ticks_per_step(hz) == ticks
+
+
 def test_sdk_policy_sdk_is_identity_and_fl_hip_reads_sdk_3() -> None:
     robot = load_robot_config("go2")
     jm = JointMap.build(robot, PolicyContract())

@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     jm = JointMap.build(robot, c)
     print(f"policy {policy.path} ({c.policy.name}, {c.policy.kind}) fits robot {robot.robot.name}")
     print(
-        f"  rates: policy every {round(c.policy.dt * robot.rates.command_hz)} command ticks "
+        f"  rates: policy every {c.policy.ticks_per_step(robot.rates.command_hz)} command ticks "
         f"({1 / c.policy.dt:.0f} Hz of {robot.rates.command_hz} Hz)"
     )
     print(

@@ -299,7 +299,7 @@ class LockstepEvaluator:
         self.contract = contract if contract is not None else PolicyContract()
         self.options = options if options is not None else EvalOptions()
         self.joints = JointMap.build(self.robot, self.contract)
-        self.decimation = max(1, round(self.contract.policy.dt * self.robot.rates.command_hz))
+        self.decimation = self.contract.policy.ticks_per_step(self.robot.rates.command_hz)
 
     def _gains(self, controller: Any) -> tuple[np.ndarray, np.ndarray]:
         kp, kd = getattr(controller, "kp", None), getattr(controller, "kd", None)

@@ -148,7 +148,7 @@ def sweep_lockstep(policy_path: str | Path | Any, scenarios: Sequence[Scenario],
     robot = robot if robot is not None else load_robot_config("go2")
     rnd = randomization if randomization is not None else Randomization()
     policy, name = load_policy(policy_path)
-    decimation = max(1, round(policy.contract.policy.dt * robot.rates.command_hz))
+    decimation = policy.contract.policy.ticks_per_step(robot.rates.command_hz)
     draws = [draw_rig(np.random.default_rng([seed, k]), rnd, decimation) for k in range(trials)]
     out: list[Trial] = []
     for sc in scenarios:

@@ -630,7 +630,7 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
     actor = build_student(cfg.hidden, cfg.seed)
     optim = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
-    decimation = max(1, round(contract.policy.dt * base_robot.rates.command_hz))
+    decimation = contract.policy.ticks_per_step(base_robot.rates.command_hz)
     data: list[EpisodeData] = []
     history: list[dict[str, float]] = []
     try:

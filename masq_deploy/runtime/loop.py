@@ -79,7 +79,7 @@ class ControlLoop:
         if policy is not None:
             c = policy.contract
             self.contract = c
-            self.decimation = max(1, round(c.policy.dt / self.period))
+            self.decimation = c.policy.ticks_per_step(robot.rates.command_hz)
             self.builder = ObservationBuilder(c, robot)
             self.decoder = ActionDecoder(c, robot)
             self.inputs = ObsInputs.zeros(c)
