@@ -120,22 +120,9 @@ class GainsSection:
 
 @dataclasses.dataclass(kw_only=True, frozen=True)
 class RatesSection:
-    """Loop rates (Hz)."""
+    """Loop rate (Hz). The policy's own rate is its contract's ``dt``: the policy was trained at it."""
 
     command_hz: int = dataclasses.field(metadata={"min": 1, "max": 2000})
-    policy_hz: int = dataclasses.field(metadata={"min": 1, "max": 1000})
-
-    def __post_init__(self) -> None:
-        check(
-            self.command_hz % self.policy_hz == 0,
-            "policy_hz",
-            f"a divisor of command_hz ({self.command_hz}), got {self.policy_hz}",
-        )
-
-    @property
-    def decimation(self) -> int:
-        """Command ticks per policy step."""
-        return self.command_hz // self.policy_hz
 
 
 @dataclasses.dataclass(kw_only=True, frozen=True)

@@ -25,7 +25,7 @@ def _variant(tmp_path: Path, old: str, new: str) -> Path:
 def test_go2_config_loads_with_expected_figures() -> None:
     cfg = load_robot_config("go2")
     assert cfg.robot.joint_names[3] == "FL_hip_joint"
-    assert cfg.rates.command_hz == 500 and cfg.rates.policy_hz == 50 and cfg.rates.decimation == 10
+    assert cfg.rates.command_hz == 500
     assert cfg.joint_map.policy_to_sdk == [3, 4, 5, 0, 1, 2, 9, 10, 11, 6, 7, 8]
     assert cfg.joints.tau_max[2] == pytest.approx(45.43)
     assert cfg.dds.domain == 0 and cfg.dds.lowcmd_topic == "rt/lowcmd"
@@ -51,7 +51,8 @@ def test_go2_config_loads_with_expected_figures() -> None:
             "policy_to_sdk = [0, 1, 2, 3, 4, 5",
             r"joint_map.policy_to_sdk: expected \[3, 4, 5, 0, 1, 2, 9, 10, 11, 6, 7, 8\]",
         ),
-        (r"^policy_hz = 50", "policy_hz = 60", r"rates.policy_hz: expected a divisor of command_hz"),
+        (r"^command_hz = 500", "command_hz = 5000", r"rates.command_hz: expected a value <= 2000, got int 5000"),
+        (r"^command_hz = 500", "command_hz = 500\npolicy_hz = 50", r"rates.policy_hz: expected one of the known keys"),
         (r"^domain = 0", 'domain = "zero"', r"dds.domain: expected an integer, got str 'zero'"),
         (r"^\[dds\]", "[dds\n", r"go2_bad.toml: not valid TOML"),
         (r"^interface = \"eth0\"\n", "", r"dds.interface: expected this key \(it is required\)"),
