@@ -355,9 +355,13 @@ def test_hil_dry_run_records_over_dds_with_ground_truth(tmp_path, example_policy
     for leg in LEGS:
         assert len(rec.series(paths.foot_force(leg)).t) == delivered == len(cap.ticks)
         assert len(rec.series(paths.contact_expected(leg)).t) == delivered
-    # real time: the period error is real, and small next to a 2 ms period for most ticks
+    # real time: the period error is real, in microseconds, and the loop's own (timing.json) however loaded the
+    # host is; the recorder measures it from the snapshots' times, the loop from its deadlines
     pe = rec.series(paths.TIMING_PERIOD_ERROR).values[:, 0]
-    assert pe.max() > 0.0 and np.median(pe) < 2000.0
+    loop = result.timing["period_error"]
+    assert pe.max() > 0.0
+    for ours, theirs in ((np.median(pe), loop["p50_us"]), (pe.max(), loop["max_us"])):
+        assert abs(ours - theirs) <= 0.25 * theirs + 200.0, (ours, theirs, loop)
     # ground truth at about 100 Hz over the whole run, on the same timeline
     true_vel, true_pos = rec.series(paths.BODY_VELOCITY_TRUE), rec.series(paths.BODY_POSITION_TRUE)
     duration = rec.series(paths.foot_force("FL")).t[-1]
