@@ -22,8 +22,9 @@ def check_contract(contract: PolicyContract, robot: RobotConfig) -> None:
     missing = [n for n in contract.policy_joint_names() if n not in names]
     if missing:
         raise SafetyError(f"startup check: policy joints {missing} are not joints of {robot.robot.name}")
+    # The loop steps the policy every ticks_per_step ticks: refused unless that is dt exactly.
     ticks = contract.policy.dt * robot.rates.command_hz
-    if abs(ticks - round(ticks)) > 1e-6 or round(ticks) < 1:
+    if abs(ticks - contract.policy.ticks_per_step(robot.rates.command_hz)) > 1e-6:
         raise SafetyError(
             f"startup check: policy dt {contract.policy.dt} s is not a whole number of "
             f"{robot.rates.command_hz} Hz command ticks"
