@@ -95,6 +95,10 @@ class CommandRanges:
     #: students distilled with the expert's stance bound in trot and 0.25 here fell in bound_0.3 after 2.3 s.
     cruise_prob: float = 0.4
     cruise_vx: tuple[float, float] = (0.2, 0.3)
+    #: Chance that the first command of such an episode is a cruise command; None: ``cruise_prob``. Each episode
+    #: has one start, and the evaluation's falls of the other gaits come at theirs (a bound on a heavy robot
+    #: falls 2-3 s after POLICY entry, where the teacher walks on).
+    start_cruise_prob: float | None = None
     #: Chance that a trot command is an edge command: along one axis (``edge_axis_probs``), at one end of its
     #: range, ``edge_span`` of the way out. A uniform draw reaches the last quarter of the yaw range in about 3
     #: of 100 trot commands, and students distilled so turned 51-74 % of a 1 rad/s command that the expert
@@ -118,6 +122,8 @@ class CommandRanges:
             raise ValueError(f"CommandRanges.base_vx {self.base_vx} must overlap vx {self.vx}")
         if not 0.0 < self.fast_span[0] <= self.fast_span[1] <= 1.0:
             raise ValueError(f"CommandRanges.fast_span {self.fast_span} must be fractions 0 < lo <= hi <= 1")
+        if self.start_cruise_prob is not None and not 0.0 <= self.start_cruise_prob <= 1.0:
+            raise ValueError(f"CommandRanges.start_cruise_prob must be in [0, 1] or None, got {self.start_cruise_prob}")
 
     @property
     def held_vx(self) -> tuple[float, float]:
@@ -148,12 +154,22 @@ class Randomization:
     friction_scale: tuple[float, float] = (0.8, 1.2)
     #: Mass added to the trunk (kg), uniform in this range.
     payload_kg: tuple[float, float] = (-0.3, 1.0)
+    #: Per gait, a payload range (kg) in place of ``payload_kg`` for that gait's episodes.
+    payload_kg_by_gait: dict[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
     #: Chance that an episode starts lying and stands up through the supervisor's STAND, as a session on the
     #: robot does, instead of starting in the standing pose. The feet grip the floor as the legs unfold, so such
     #: a stand ends with the hips about 0.07 rad narrower than the default pose and the thighs 0.06-0.10 rad off
     #: it; a student that only ever started standing has not seen that stance, and one distilled so trotted
     #: 1.0 m/s in lockstep but tipped over in HIL (whose fake robot starts lying) in four runs of five.
     lying_prob: float = 0.5
+
+    def __post_init__(self) -> None:
+        for gait, (lo, hi) in self.payload_kg_by_gait.items():
+            if gait not in GAIT_WEIGHTS:
+                raise ValueError(f"Randomization.payload_kg_by_gait: unknown gait {gait!r}, expected one of "
+                                 f"{', '.join(sorted(GAIT_WEIGHTS))}")
+            if lo > hi:
+                raise ValueError(f"Randomization.payload_kg_by_gait[{gait!r}] {(lo, hi)} must be a range lo <= hi")
 
     @classmethod
     def none(cls) -> Randomization:
@@ -235,7 +251,8 @@ def sample_episode(seed: int, *, duration_s: float, beta: float, commands: Comma
     gait = names[int(rng.choice(len(names), p=p / p.sum()))]
     schedule, t = [], 0.0
     while t < duration_s:
-        if gait != "trot" and rng.random() < c.cruise_prob:
+        cruise = c.cruise_prob if schedule or c.start_cruise_prob is None else c.start_cruise_prob
+        if gait != "trot" and rng.random() < cruise:
             schedule.append((t, (float(rng.uniform(*c.cruise_vx)), 0.0, 0.0)))
         elif gait == "trot" and rng.random() < c.edge_prob:
             schedule.append((t, _edge_command(rng, c)))
@@ -254,7 +271,7 @@ def sample_episode(seed: int, *, duration_s: float, beta: float, commands: Comma
             pushes.append(Push(at_s=t, force=(mag * math.cos(ang), mag * math.sin(ang), 0.0),
                                duration_s=float(rng.uniform(*r.push_s))))
             t += float(rng.exponential(r.push_every_s))
-    rig = draw_rig(rng, r, decimation)
+    rig = draw_rig(rng, r, decimation, gait=gait)
     # Drawn last, so that the draws before it are those of a seed without it.
     pose = "lying" if rng.random() < r.lying_prob else "standing"
     return EpisodeSpec(seed=seed, gait=gait, duration_s=duration_s, commands=schedule, pushes=pushes,
@@ -278,13 +295,15 @@ class RigDraw:
                 f"friction x{self.friction_scale:.2f}, payload {self.payload_kg:+.2f} kg")
 
 
-def draw_rig(rng: np.random.Generator, randomization: Randomization, decimation: int = 10) -> RigDraw:
+def draw_rig(rng: np.random.Generator, randomization: Randomization, decimation: int = 10, *,
+             gait: str | None = None) -> RigDraw:
     """Draw a rig's sensor noise, command latency, friction and payload from a :class:`Randomization`.
 
     Args:
         rng: The draws' generator (advanced by four to six draws).
         randomization: The chances and ranges.
         decimation: Command ticks per policy step (a whole policy step of latency is this many ticks).
+        gait: The episode's gait, for ``payload_kg_by_gait``; None draws from ``payload_kg``.
     """
     r = randomization
     noise = float(rng.uniform(0.0, r.noise_std_max)) if rng.random() < r.noise_prob else 0.0
@@ -295,7 +314,8 @@ def draw_rig(rng: np.random.Generator, randomization: Randomization, decimation:
         delay = int(rng.integers(1, r.latency_ticks_max + 1))
     else:
         delay = 0
-    friction, payload = float(rng.uniform(*r.friction_scale)), float(rng.uniform(*r.payload_kg))
+    payload_range = r.payload_kg_by_gait.get(gait, r.payload_kg) if gait is not None else r.payload_kg
+    friction, payload = float(rng.uniform(*r.friction_scale)), float(rng.uniform(*payload_range))
     return RigDraw(sensor_noise_std=noise, delay_ticks=delay, friction_scale=friction, payload_kg=payload)
 
 

@@ -145,6 +145,50 @@ def test_a_lying_start_is_drawn_last_and_changes_nothing_else_of_the_episode() -
                == "standing" for seed in range(60))
 
 
+def test_the_start_cruise_chance_moves_only_the_first_command_of_the_other_gaits() -> None:
+    base, keen = CommandRanges(), CommandRanges(start_cruise_prob=1.0)
+    first_cruise = 0
+    for seed in range(80):
+        a = sample_episode(seed, duration_s=30.0, beta=1.0, commands=base)
+        same = sample_episode(seed, duration_s=30.0, beta=1.0, commands=CommandRanges(start_cruise_prob=0.4))
+        b = sample_episode(seed, duration_s=30.0, beta=1.0, commands=keen)
+        assert same == a  # the chance of cruise_prob is the draw of no start chance at all
+        assert b.gait == a.gait
+        if a.gait == "trot":
+            assert b == a
+            continue
+        vx, vy, wz = b.commands[0][1]
+        assert vy == wz == 0.0 and keen.cruise_vx[0] <= vx <= keen.cruise_vx[1]
+        # Where the default start already was a cruise command (about 40 % of them), the episode is the same.
+        if a.commands[0][1] == b.commands[0][1]:
+            first_cruise += 1
+            assert b == a
+    assert 0 < first_cruise < 40
+    with pytest.raises(ValueError, match="start_cruise_prob must be in"):
+        CommandRanges(start_cruise_prob=1.5)
+
+
+def test_a_gait_payload_range_replaces_the_payload_draw_of_that_gait_alone() -> None:
+    heavy = Randomization(payload_kg_by_gait={"bound": (0.6, 1.0)})
+    seen = set()
+    for seed in range(60):
+        a = sample_episode(seed, duration_s=30.0, beta=1.0)
+        b = sample_episode(seed, duration_s=30.0, beta=1.0, randomization=heavy)
+        seen.add(a.gait)
+        if a.gait != "bound":
+            assert b == a
+            continue
+        assert 0.6 <= b.payload_kg <= 1.0
+        # The same draw, mapped onto the other range: every other property of the episode is unchanged.
+        assert (b.payload_kg - 0.6) / 0.4 == pytest.approx((a.payload_kg + 0.3) / 1.3)
+        assert dataclasses.replace(b, payload_kg=a.payload_kg) == a
+    assert "bound" in seen
+    with pytest.raises(ValueError, match="unknown gait 'gallop'"):
+        Randomization(payload_kg_by_gait={"gallop": (0.0, 1.0)})
+    with pytest.raises(ValueError, match=r"payload_kg_by_gait\['bound'\] \(1.0, 0.5\) must be a range"):
+        Randomization(payload_kg_by_gait={"bound": (1.0, 0.5)})
+
+
 def test_an_episode_started_lying_stands_up_through_the_supervisor_into_a_narrower_stance() -> None:
     contract = reference_contract(ROBOT)
     hip = contract.term_slices()["dof_pos"].start
