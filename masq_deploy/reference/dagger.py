@@ -96,8 +96,11 @@ class CommandRanges:
     cruise_prob: float = 0.4
     cruise_vx: tuple[float, float] = (0.2, 0.3)
     #: Chance that the first command of such an episode is a cruise command; None: ``cruise_prob``. Each episode
-    #: has one start, and the evaluation's falls of the other gaits come at theirs (a bound on a heavy robot
-    #: falls 2-3 s after POLICY entry, where the teacher walks on).
+    #: has one start, and the evaluation's falls of the other gaits come at theirs: a student bounding 0.3 m/s
+    #: on a heavy robot falls 2-3 s after POLICY entry, where the teacher walks on. With 0.8 here and the
+    #: bound's payload from 0.3-1.0 kg (``Randomization.payload_kg_by_gait``), two seeds' students passed 27
+    #: and 19 of 30 randomized bound_0.3 trials, against 24 and 14 without, and 26 and 30 of 30 trot_1.0
+    #: trials, against 30 and 27 (the policy README, "Where it stands"): not the default.
     start_cruise_prob: float | None = None
     #: Chance that a trot command is an edge command: along one axis (``edge_axis_probs``), at one end of its
     #: range, ``edge_span`` of the way out. A uniform draw reaches the last quarter of the yaw range in about 3
@@ -154,7 +157,9 @@ class Randomization:
     friction_scale: tuple[float, float] = (0.8, 1.2)
     #: Mass added to the trunk (kg), uniform in this range.
     payload_kg: tuple[float, float] = (-0.3, 1.0)
-    #: Per gait, a payload range (kg) in place of ``payload_kg`` for that gait's episodes.
+    #: Per gait, a payload range (kg) in place of ``payload_kg`` for that gait's episodes. Of 20,000 episodes
+    #: drawn with the bound's at 0.3-1.0 kg and ``CommandRanges.start_cruise_prob`` 0.8, 2.6 % are bound starts
+    #: at 0.27 m/s or more with 0.7 kg or more (about 18 in a run of 680 episodes); with the defaults, 0.66 %.
     payload_kg_by_gait: dict[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
     #: Chance that an episode starts lying and stands up through the supervisor's STAND, as a session on the
     #: robot does, instead of starting in the standing pose. The feet grip the floor as the legs unfold, so such
@@ -175,7 +180,7 @@ class Randomization:
     def none(cls) -> Randomization:
         """No randomization at all: the nominal robot, started standing."""
         return cls(noise_prob=0.0, latency_prob=0.0, step_latency_prob=0.0, push_prob=0.0, friction_scale=(1.0, 1.0),
-                   payload_kg=(0.0, 0.0), lying_prob=0.0)
+                   payload_kg=(0.0, 0.0), payload_kg_by_gait={}, lying_prob=0.0)
 
 
 @dataclasses.dataclass(kw_only=True)

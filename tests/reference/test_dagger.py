@@ -141,8 +141,10 @@ def test_a_lying_start_is_drawn_last_and_changes_nothing_else_of_the_episode() -
     assert 20 <= starts.count("lying") <= 40
     # The recipe starts about half of its episodes lying; the nominal robot never.
     assert 20 <= sum(sample_episode(seed, duration_s=30.0, beta=1.0).start_pose == "lying" for seed in range(60)) <= 40
-    assert all(sample_episode(seed, duration_s=30.0, beta=1.0, randomization=Randomization.none()).start_pose
-               == "standing" for seed in range(60))
+    none = Randomization.none()
+    nominal = [sample_episode(seed, duration_s=30.0, beta=1.0, randomization=none) for seed in range(60)]
+    assert all(e.start_pose == "standing" and e.payload_kg == 0.0 for e in nominal)
+    assert "bound" in {e.gait for e in nominal}
 
 
 def test_the_start_cruise_chance_moves_only_the_first_command_of_the_other_gaits() -> None:
@@ -169,10 +171,10 @@ def test_the_start_cruise_chance_moves_only_the_first_command_of_the_other_gaits
 
 
 def test_a_gait_payload_range_replaces_the_payload_draw_of_that_gait_alone() -> None:
-    heavy = Randomization(payload_kg_by_gait={"bound": (0.6, 1.0)})
+    uniform, heavy = Randomization(), Randomization(payload_kg_by_gait={"bound": (0.6, 1.0)})
     seen = set()
     for seed in range(60):
-        a = sample_episode(seed, duration_s=30.0, beta=1.0)
+        a = sample_episode(seed, duration_s=30.0, beta=1.0, randomization=uniform)
         b = sample_episode(seed, duration_s=30.0, beta=1.0, randomization=heavy)
         seen.add(a.gait)
         if a.gait != "bound":
