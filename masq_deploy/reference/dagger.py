@@ -100,7 +100,7 @@ class CommandRanges:
     #: on a heavy robot falls 2-3 s after POLICY entry, where the teacher walks on. With 0.8 here and the
     #: bound's payload from 0.3-1.0 kg (``Randomization.payload_kg_by_gait``), two seeds' students passed 27
     #: and 19 of 30 randomized bound_0.3 trials, against 24 and 14 without, and 26 and 30 of 30 trot_1.0
-    #: trials, against 30 and 27 (the policy README, "Where it stands"): not the default.
+    #: trials, against 30 and 27 (the policy README, "How it was made"): not the default.
     start_cruise_prob: float | None = None
     #: Chance that a trot command is an edge command: along one axis (``edge_axis_probs``), at one end of its
     #: range, ``edge_span`` of the way out. A uniform draw reaches the last quarter of the yaw range in about 3
