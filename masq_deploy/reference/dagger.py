@@ -319,8 +319,8 @@ def draw_rig(rng: np.random.Generator, randomization: Randomization, decimation:
         delay = int(rng.integers(1, r.latency_ticks_max + 1))
     else:
         delay = 0
-    payload_range = r.payload_kg_by_gait.get(gait, r.payload_kg) if gait is not None else r.payload_kg
-    friction, payload = float(rng.uniform(*r.friction_scale)), float(rng.uniform(*payload_range))
+    friction = float(rng.uniform(*r.friction_scale))
+    payload = float(rng.uniform(*r.payload_kg_by_gait.get(gait, r.payload_kg)))
     return RigDraw(sensor_noise_std=noise, delay_ticks=delay, friction_scale=friction, payload_kg=payload)
 
 
