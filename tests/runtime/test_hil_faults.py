@@ -114,13 +114,18 @@ def test_nan_action_damps_on_that_tick_over_dds(tmp_path, example_policy_path) -
     seen = {}
 
     def on_tick(loop) -> None:
-        if probe.steps == 20 and "mode" not in seen:
+        # The end of every tick before the one that took the 20th step, then the end of that tick.
+        if probe.steps < 20:
+            seen["before"] = loop.clock.now()
+        elif "mode" not in seen:
             seen["mode"], seen["t"] = loop.sup.mode.value, loop.clock.now()
 
     result, stats = _hil(tmp_path, None, policy=probe, on_tick=on_tick)
     assert seen["mode"] == "DAMPING"
     ev = next(e for e in _events(result.run_dir) if e["kind"] == "policy_nan")
-    assert ev["t"] == pytest.approx(seen["t"])
+    # The fault is stamped with its tick's start: after the tick before it ended, before its own tick ended
+    # (events.jsonl keeps microseconds).
+    assert seen["before"] - 1e-6 < ev["t"] <= seen["t"] + 1e-6, (seen, ev)
     assert stats.get("lowcmd_bad_crc", 0) == 0
 
 

@@ -147,7 +147,10 @@ def test_nan_action_damps_on_that_tick(example_policy_path, tmp_path) -> None:
     seen = {}
 
     def on_tick(loop) -> None:
-        if policy.steps == 5 and "t" not in seen:
+        # The end of every tick before the one that took the 5th step, then the end of that tick.
+        if policy.steps < 5:
+            seen["before"] = loop.clock.now()
+        elif "t" not in seen:
             seen["t"], seen["mode"] = loop.clock.now(), loop.sup.mode.value
 
     result, _ = _run(policy, tmp_path, on_tick=on_tick)
@@ -158,7 +161,8 @@ def test_nan_action_damps_on_that_tick(example_policy_path, tmp_path) -> None:
         for e in map(json.loads, (result.run_dir / "events.jsonl").read_text().splitlines())
         if e["kind"] == "policy_nan"
     ]
-    assert len(damp) == 1 and damp[0]["t"] == pytest.approx(seen["t"])
+    # Stamped with its tick's start: after the tick before it ended, before its own ended (microseconds kept).
+    assert len(damp) == 1 and seen["before"] - 1e-6 < damp[0]["t"] <= seen["t"] + 1e-6, (seen, damp)
 
 
 def test_estop_acts_on_the_next_tick(tmp_path, example_policy_path) -> None:
