@@ -120,9 +120,12 @@ class AutoPilot:
         elif self.phase == "standing":
             if mode is Mode.STAND and self.sup.interpolation_done():
                 if self.use_policy:
-                    if self.gait:
-                        self.op.set_gait(self.gait)
-                    self.op.set_velocity(*self.velocity)
+                    # The policy's first step already runs on the profile's first segment.
+                    first = self.profile.at(0.0) if self.profile is not None else None
+                    gait = first.gait if first is not None and first.gait else self.gait
+                    if gait:
+                        self.op.set_gait(gait)
+                    self.op.set_velocity(*(first.velocity if first is not None else self.velocity))
                     self.op.request("policy", "auto: stood up")
                     self.phase = "walking"
                     self._t_walk = now

@@ -91,6 +91,26 @@ def test_an_auto_run_stops_walking_before_it_sits(tmp_path) -> None:
     assert np.all(vx[-round(1.0 / PERIOD) + 10:] == 0.0) and vx[-round(1.0 / PERIOD) - 10] == pytest.approx(0.8)
 
 
+def test_a_profiles_first_segment_drives_the_policys_first_step(tmp_path) -> None:
+    from masq_deploy.runtime.session import DEFAULT_POLICY
+
+    profile = tmp_path / "p.toml"
+    profile.write_text('[[segment]]\nduration = 1.0\ngait = "bound"\nvelocity = [0.3, 0.0, 0.0]\n'
+                       '[[segment]]\nduration = 1.0\ngait = "pace"\nvelocity = [0.0, 0.2, 0.0]\n')
+    steps: list[tuple[str, float, float]] = []  # (gait, commanded vx, commanded vy) of each policy step
+
+    def on_tick(loop) -> None:
+        if loop.sup.mode.value == "POLICY" and loop.stepped:
+            vx, vy, _ = loop.commands.velocity()
+            steps.append((loop.gait.gait, vx, vy))
+
+    result, _ = _run(OnnxPolicy.load(DEFAULT_POLICY), tmp_path, duration=None, profile=profile, on_tick=on_tick)
+    assert result.exit_code == 0 and result.final_mode == "PASSIVE", result.reason
+    # The loop starts on the contract's first gait at rest; the autopilot must not leave the first step there.
+    assert steps[0] == ("bound", pytest.approx(0.3), 0.0)
+    assert ("pace", 0.0, pytest.approx(0.2)) in steps
+
+
 def test_a_command_beyond_the_policys_range_is_clipped_with_one_warning(tmp_path,
                                                                         caplog: pytest.LogCaptureFixture) -> None:
     from masq_deploy.runtime.session import DEFAULT_POLICY
