@@ -74,7 +74,8 @@ class RobotState:
         rpy: (3,) roll, pitch, yaw (rad).
         foot_force: (4,) foot force sensor readings, SDK leg order (FR, FL, RR, RL).
         wireless_remote: (40,) uint8 raw remote bytes.
-        seq: Count of valid states received so far; a reader sees a new sample when it changes.
+        seq: Count of valid states received so far; a reader sees a new sample when it changes, and one that
+            jumps by more than 1 says how many samples arrived since the last read (only the newest is kept).
     """
 
     stamp: float = 0.0

@@ -125,12 +125,19 @@ def projected_gravity(quat: np.ndarray, out: np.ndarray | None = None) -> np.nda
     return out
 
 
+#: Most command periods one update integrates over (20 ms at 500 Hz); a longer gap counts this many.
+MAX_SPAN = 10
+
+
 class StateEstimator:
     """Estimates what the policy observes about the trunk, once per command tick.
 
-    Call :meth:`update` once per command tick with the newest state; the filter assumes a fixed period ``dt``
-    (a late tick integrates the IMU over ``dt`` all the same). A state whose IMU values are not finite is skipped
-    (counted in :attr:`skipped`); one with non-finite joints or forces is not used to correct the velocity.
+    Call :meth:`update` with each new state (the robot sends one every ``dt``). An update spans as many periods as
+    the state's :attr:`~masq_deploy.drivers.base.RobotState.seq` advanced since the last one: when the loop's tick
+    missed a sample (two arrived in one tick, only the newest kept), the IMU is integrated over both periods, not
+    one. Such updates are counted in :attr:`late`, the samples not seen in :attr:`unseen`. A state whose IMU values
+    are not finite is skipped (counted in :attr:`skipped`); one with non-finite joints or forces is not used to
+    correct the velocity.
 
     Args:
         robot: The robot config; its leg names give the legs' order and sides.
@@ -170,6 +177,11 @@ class StateEstimator:
         self._sums = np.zeros(9)
         #: Ticks skipped because the IMU sample was not finite (since construction).
         self.skipped = 0
+        #: Updates made (since construction); those that came more than one sample after the last, and the samples
+        #: between them that the estimator never saw.
+        self.updates = 0
+        self.late = 0
+        self.unseen = 0
         self.reset()
 
     def reset(self) -> None:
@@ -193,6 +205,7 @@ class StateEstimator:
         self._pvb = 0.0
         self._pbb = cfg.init_bias_std**2
         e.lin_vel_std = math.sqrt(self._pvv)
+        self._seq: int | None = None
 
     def update(self, state: RobotState) -> BodyEstimate:
         """Advance the estimate by one tick.
@@ -205,8 +218,6 @@ class StateEstimator:
         """
         cfg = self.config
         e = self.estimate
-        dt = self.dt
-
         # 3-vectors are cheaper as Python floats than through numpy calls.
         w, x, y, z = state.quat.tolist()
         wx, wy, wz = state.gyro.tolist()
@@ -215,6 +226,20 @@ class StateEstimator:
             # A corrupt IMU sample would stay in the integrated velocity for good: skip the tick instead.
             self.skipped += 1
             return e
+        # Periods since the last update: one, or more where the loop missed samples (a skipped sample's period
+        # included). A sequence that went back (a new driver) counts one, and a long gap no more than MAX_SPAN,
+        # past which the newest sample says little about the periods before it.
+        span = 1 if self._seq is None else state.seq - self._seq
+        self._seq = state.seq
+        self.updates += 1
+        if span > 1:
+            self.late += 1
+            self.unseen += span - 1
+            span = min(span, MAX_SPAN)
+        else:
+            span = 1
+        dt = self.dt * span
+
         # Body -> world rotation from the quaternion (normalised on the way: the wire carries float32).
         n = w * w + x * x + y * y + z * z
         s = 2.0 / n if n > 0.0 else 0.0
@@ -234,7 +259,7 @@ class StateEstimator:
         np.logical_and(self._above_off, e.contacts, out=self._above_off)
         np.logical_or(self._above_on, self._above_off, out=e.contacts)
         ticks = self._stance_ticks
-        ticks += 1.0
+        ticks += span
         ticks *= e.contacts
         wgt = e.stance_weight
         np.subtract(ticks, self._delay_ticks, out=wgt)
@@ -252,9 +277,9 @@ class StateEstimator:
         v[1] += (r10 * ax + r11 * ay + r12 * az) * dt
         v[2] += (r20 * ax + r21 * ay + r22 * az - cfg.gravity) * dt
         pvv, pvb, pbb = self._pvv, self._pvb, self._pbb
-        pvv += dt * (dt * pbb - 2.0 * pvb) + self._qv
+        pvv += dt * (dt * pbb - 2.0 * pvb) + self._qv * span
         pvb -= dt * pbb
-        pbb += self._qb
+        pbb += self._qb * span
 
         kin = self.kin
         kin.update(state.q, state.dq)

@@ -288,6 +288,9 @@ def run_session(
         driver.shutdown()
         stack.close()
         timing = loop.timing.summary() if loop is not None else {}
+        if loop is not None:
+            e = loop.estimator
+            timing["states"] = {"used": e.updates, "late": e.late, "unseen": e.unseen, "imu_skipped": e.skipped}
         rundir.write_json("timing.json", timing)
         counts = dict(sup.counts)
         driver_stats = dict(getattr(driver, "stats", {}))

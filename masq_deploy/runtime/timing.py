@@ -86,6 +86,10 @@ class LoopTiming:
             lines.append(
                 f"  {name:11s} p50 {v['p50_us']:8.1f} us  p99 {v['p99_us']:8.1f} us  max {v['max_us']:8.1f} us"
             )
+        if "states" in s:
+            st = s["states"]
+            lines.append(f"states        {st['used']} used, {st['late']} after a missed sample ({st['unseen']} samples "
+                         f"unseen), {st['imu_skipped']} with a non-finite IMU skipped")
         return "\n".join(lines)
 
     def to_json(self) -> str:

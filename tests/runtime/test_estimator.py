@@ -22,7 +22,13 @@ import pytest
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.base import RobotState
 from masq_deploy.drivers.mujoco_sim import Go2Sim, SimFaults
-from masq_deploy.runtime.estimator import BodyEstimate, EstimatorConfig, StateEstimator, projected_gravity
+from masq_deploy.runtime.estimator import (
+    MAX_SPAN,
+    BodyEstimate,
+    EstimatorConfig,
+    StateEstimator,
+    projected_gravity,
+)
 from masq_deploy.runtime.kinematics import Go2Kinematics
 
 ROBOT = load_robot_config("go2")
@@ -137,6 +143,42 @@ def test_without_stance_the_imu_is_integrated() -> None:
     # Its uncertainty grows while nothing corrects it.
     first = StateEstimator(ROBOT, dt=DT).update(state).lin_vel_std
     assert e.lin_vel_std > first
+
+
+def test_an_update_after_missed_samples_spans_their_periods() -> None:
+    # The robot sends a state every tick; a loop that missed one sees seq jump by two and must integrate both
+    # periods, or the velocity falls behind by what the missed samples carried and a touchdown ramps up late.
+    state = RobotState()
+    state.acc[:] = (0.5, 0.0, 9.81)
+    for force in (0.0, 50.0):  # in flight: the IMU alone; leg 0 touching down: its stance weight
+        state.foot_force[0] = force
+        every, halves = StateEstimator(ROBOT, dt=DT), StateEstimator(ROBOT, dt=DT)
+        seen: dict[int, tuple[float, float]] = {}
+        for seq in range(1, 501):
+            state.seq = seq
+            e = every.update(state)
+            seen[seq] = (e.base_lin_vel[0], e.stance_weight[0])
+        for seq in range(2, 501, 2):
+            state.seq = seq
+            e = halves.update(state)
+            # Its first update counted one period, so it stays one behind: as the other was one sample before.
+            got = (e.base_lin_vel[0], e.stance_weight[0])
+            if force:
+                assert got[1] == seen[seq - 1][1]
+            else:
+                assert got == pytest.approx(seen[seq - 1], abs=1e-12)
+        assert (every.late, every.unseen, every.updates) == (0, 0, 500)
+        assert (halves.late, halves.unseen, halves.updates) == (249, 249, 250)
+        if not force:
+            assert seen[500][0] == pytest.approx(0.5 * 500 * DT, abs=1e-12)
+    assert seen[20][1] == 1.0 > seen[8][1] > 0.0  # the ramp was under way in the samples compared
+    # A long gap counts MAX_SPAN periods, and a sequence that went back (a new driver) one.
+    state.foot_force[:] = 0.0
+    gap = StateEstimator(ROBOT, dt=DT)
+    for seq, v in ((1, 0.5 * DT), (1 + 50, 0.5 * DT * (1 + MAX_SPAN)), (3, 0.5 * DT * (2 + MAX_SPAN))):
+        state.seq = seq
+        assert gap.update(state).base_lin_vel[0] == pytest.approx(v, abs=1e-12)
+    assert (gap.late, gap.unseen) == (1, 49)
 
 
 def test_accelerometer_bias_is_learned_in_stance_and_used_in_flight() -> None:

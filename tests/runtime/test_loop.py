@@ -15,6 +15,7 @@ from masq_deploy.runtime.clock import FakeClock
 from masq_deploy.runtime.onnx_policy import OnnxPolicy
 from masq_deploy.runtime.operator import OperatorInput
 from masq_deploy.runtime.session import RunOptions, preflight, run_session
+from masq_deploy.runtime.timing import LoopTiming
 
 ROBOT = load_robot_config("go2")
 PERIOD = 1.0 / ROBOT.rates.command_hz
@@ -66,6 +67,12 @@ def test_auto_run_stands_enters_policy_sits_and_exits_clean(example_policy_path,
     for name in ("config.json", "contract.json", "events.jsonl", "timing.json", "summary.json"):
         assert (result.run_dir / name).exists(), name
     assert result.timing["ticks"] > 2000 and "policy" in result.timing["sections"]
+    # In lockstep every tick brings the state the physics just stepped to: none is missed.
+    states = result.timing["states"]
+    assert states == {"used": result.timing["ticks"], "late": 0, "unseen": 0, "imu_skipped": 0}
+    saved = json.loads((result.run_dir / "timing.json").read_text())["states"]
+    assert saved == states and f"states        {states['used']} used, 0 after a missed sample" in (
+        LoopTiming.format_dict(result.timing))
     # the policy ran at the contract's rate: one step per 10 ticks during the ~2 s in POLICY and the 1 s stop
     assert 130 <= policy.steps <= 160 and policy.resets == 1
     assert driver.lifecycle.value == "finalized"

@@ -125,11 +125,13 @@ class Go2Driver(Driver):
     # ---- I/O --------------------------------------------------------------------------------------
     def _poll(self) -> None:
         # Every frame is checked so each bad one is counted; only the newest valid one becomes the state.
-        if self._filter.feed(self.transport.take_lowstate()):
-            self._publish_state()
+        valid = self._filter.feed(self.transport.take_lowstate())
+        if valid:
+            self._publish_state(valid)
             self._state.stamp = self.clock()
 
-    def _publish_state(self) -> None:
+    def _publish_state(self, valid: int) -> None:
+        # seq counts every valid frame, so a reader that sees it jump knows how many samples it did not see.
         rx, st = self._rx, self._state
         st.tick = int(rx.tick)
         st.q[:] = rx.q[:NUM_JOINTS]
@@ -141,7 +143,7 @@ class Go2Driver(Driver):
         st.rpy[:] = rx.rpy
         st.foot_force[:] = rx.foot_force
         st.wireless_remote[:] = rx.wireless_remote
-        st.seq += 1
+        st.seq += valid
 
     def _read(self) -> RobotState:
         self._poll()

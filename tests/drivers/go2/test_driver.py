@@ -54,6 +54,18 @@ def test_corrupt_lowstate_is_dropped_and_counted() -> None:
     assert drv.stats["crc_errors"] == 1 and drv.stats["frame_errors"] == 1
 
 
+def test_seq_counts_every_valid_frame_so_a_reader_knows_what_it_missed() -> None:
+    drv, t = make_driver()
+    drv.configure()
+    before = drv.read().seq
+    # Three frames arrived between two reads, one of them corrupt: the newest valid one is the state, and seq
+    # says two samples came.
+    t.inbox += [lowstate(q0=0.3), lowstate(q0=5.0, corrupt=True), lowstate(q0=0.4)]
+    st = drv.read()
+    assert st.q[0] == pytest.approx(0.4) and st.seq == before + 2
+    assert drv.read().seq == before + 2  # nothing new: seq stays
+
+
 def test_configure_times_out_naming_the_link() -> None:
     t = FakeTransport()
     t.inbox.append(lowstate(corrupt=True))
