@@ -130,7 +130,7 @@ MAX_SPAN = 10
 
 
 class StateEstimator:
-    """Estimates what the policy observes about the trunk, once per command tick.
+    """Estimates what the policy observes about the trunk, once per new state (every command tick).
 
     Call :meth:`update` with each new state (the robot sends one every ``dt``). An update spans as many periods as
     the state's :attr:`~masq_deploy.drivers.base.RobotState.seq` advanced since the last one: when the loop's tick
@@ -208,7 +208,7 @@ class StateEstimator:
         self._seq: int | None = None
 
     def update(self, state: RobotState) -> BodyEstimate:
-        """Advance the estimate by one tick.
+        """Advance the estimate to a new state: by one period, or by every period since the last update.
 
         Args:
             state: The latest robot state (SDK order, SI units; foot force in the unit of the thresholds).
@@ -277,7 +277,8 @@ class StateEstimator:
         v[1] += (r10 * ax + r11 * ay + r12 * az) * dt
         v[2] += (r20 * ax + r21 * ay + r22 * az - cfg.gravity) * dt
         pvv, pvb, pbb = self._pvv, self._pvb, self._pbb
-        pvv += dt * (dt * pbb - 2.0 * pvb) + self._qv * span
+        # One accelerometer sample stands for every period of the span: its noise grows with the span, squared.
+        pvv += dt * (dt * pbb - 2.0 * pvb) + self._qv * (span * span)
         pvb -= dt * pbb
         pbb += self._qb * span
 
