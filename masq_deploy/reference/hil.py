@@ -138,6 +138,12 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
     return attempt
 
 
+def _clip(reason: str, limit: int = 160) -> str:
+    """A session's reason for the table: whole where it fits (a watchdog trip names how late the loop's own tick
+    started at its end), else cut with an ellipsis."""
+    return reason if len(reason) <= limit else reason[:limit - 3] + "..."
+
+
 def host_stall(attempt: _Attempt, state_timeout_s: float) -> float | None:
     """Length (ms) of the host stall (of the fake robot or of the loop) that ended this attempt through the state
     watchdog, or None."""
@@ -258,7 +264,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
                 # A run that ended otherwise than by its profile (a fault, a lost link) is a failure of its own, and
                 # its reason belongs in the table.
                 rows.append(Row(scenario=sc.name, metric="session", value=float(att.exit_code),
-                                target=f"exit 0 ({att.reason[:80]})", passed=False))
+                                target=f"exit 0 ({_clip(att.reason)})", passed=False))
             if progress is not None:
                 progress(sc.name)
     notes = [entry_note(start_pose, list(offsets.values()))]

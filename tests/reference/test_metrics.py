@@ -67,3 +67,13 @@ def test_the_hil_table_leaves_out_the_lockstep_latency_scenarios() -> None:
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1 and proc.stderr.strip().count("\n") == 0, proc.stderr
     assert "--scenario: trot_0.8_lag adds a latency in lockstep only" in proc.stderr
+
+
+def test_a_sessions_reason_stays_whole_in_the_hil_table_unless_it_is_long() -> None:
+    from masq_deploy.reference.hil import _clip
+
+    trip = ("damping: state_timeout: no fresh LowState for 21.2 ms (limit 20 ms); "
+            "this tick started 18.4 ms late")
+    assert _clip(trip) == trip  # how late the loop's own tick was is the part that tells a host stall apart
+    long = "RuntimeError: " + "x" * 400
+    assert len(_clip(long)) == 160 and _clip(long).endswith("...") and _clip(long).startswith("RuntimeError: x")
