@@ -71,6 +71,11 @@ def test_state_stream_stop_damps_within_25_ms(tmp_path, example_policy_path) -> 
             return f"tripped {(fired - trip.t) * 1e3:.1f} ms before the fault fired ({trip.reason})"
         if trip.tick_late_s > 0.005:
             return f"the tripping tick started {trip.tick_late_s * 1e3:.1f} ms late"
+        # The watchdog counts from the last state the loop read, which went out just before the fault (it is read
+        # within a millisecond of it on a quiet host); read more than 2 ms after, the host held up its delivery.
+        silence_s = float(re.search(r"for ([0-9.]+) ms", trip.reason).group(1)) / 1e3
+        if trip.t - silence_s - fired > 0.002:
+            return f"the last state was read {(trip.t - silence_s - fired) * 1e3:.1f} ms after the fault fired"
         return None
 
     result, stats = on_a_quiet_host(attempt, spoiled)
