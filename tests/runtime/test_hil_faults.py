@@ -52,6 +52,11 @@ def _fired(stats: dict, kind: str) -> float | None:
     return next((t for k, t, _ in stats.get("faults_fired", []) if k == kind), None)
 
 
+def _silence_ms(reason: str) -> float:
+    """How long the loop had gone without a fresh state, from a state-watchdog trip's reason (ms)."""
+    return float(re.search(r"for ([0-9.]+) ms", reason).group(1))
+
+
 def test_state_stream_stop_damps_within_25_ms(tmp_path, example_policy_path) -> None:
     # The real 20 ms watchdog on a shared machine. A run whose watchdog the host tripped before the fault fired,
     # or whose tripping tick started late, measured the host: it is run again.
@@ -73,16 +78,16 @@ def test_state_stream_stop_damps_within_25_ms(tmp_path, example_policy_path) -> 
             return f"the tripping tick started {trip.tick_late_s * 1e3:.1f} ms late"
         # The watchdog counts from the last state the loop read, which went out just before the fault (it is read
         # within a millisecond of it on a quiet host); read more than 2 ms after, the host held up its delivery.
-        silence_s = float(re.search(r"for ([0-9.]+) ms", trip.reason).group(1)) / 1e3
-        if trip.t - silence_s - fired > 0.002:
-            return f"the last state was read {(trip.t - silence_s - fired) * 1e3:.1f} ms after the fault fired"
+        read_after_s = trip.t - _silence_ms(trip.reason) / 1e3 - fired
+        if read_after_s > 0.002:
+            return f"the last state was read {read_after_s * 1e3:.1f} ms after the fault fired"
         return None
 
     result, stats = on_a_quiet_host(attempt, spoiled)
     assert result.final_mode == "DAMPING" and result.exit_code == 1
     assert result.fault is not None and result.fault.kind == "state_timeout", result.fault
     ev = next(e for e in _events(result.run_dir) if e["kind"] == "state_timeout")
-    silence_ms = float(re.search(r"for ([0-9.]+) ms", ev["reason"]).group(1))
+    silence_ms = _silence_ms(ev["reason"])
     assert 20.0 < silence_ms <= 25.0, ev
     assert stats["lowstate_withheld"] > 0
     # On the one monotonic clock: the last state went out one 2 ms tick before the fault, so the loop damps
