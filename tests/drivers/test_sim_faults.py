@@ -100,26 +100,33 @@ def test_dead_motor_fault_stops_that_joint_responding() -> None:
 
 
 @pytest.mark.slow
-def test_a_stall_of_the_fake_robot_is_measured_and_reported() -> None:
-    """A fake robot the host does not run is a robot gone silent to the controller: its own record says so."""
+@pytest.mark.parametrize("stall_s", [0.04, 0.3], ids=["caught-up", "skipped"])
+def test_a_stall_of_the_fake_robot_is_measured_and_reported(stall_s: float) -> None:
+    """A fake robot the host does not run is a robot gone silent to the controller: its own record says so, for a
+    stall it catches up on and for one past 100 ms, whose ticks it skips."""
     loopback_dds()
     domain = free_domain()
-    with FakeRobotProcess(domain, duration=20, extra=["--no-sport-mode", "--fault", "1.0:stall:0.04"]) as robot:
+    with FakeRobotProcess(domain, duration=20, extra=["--no-sport-mode", "--fault", f"1.0:stall:{stall_s}"]) as robot:
         with Go2Driver(ROBOT, interface="lo", domain=domain, release_sport_mode=False) as drv:
             seen = _receive_for(drv, 2.5)
         stats = robot.stop()
     stamps = np.array([s for s, _ in seen])
     gaps = np.diff(stamps)
     i = int(np.argmax(gaps))
-    assert 0.035 < gaps[i] < 0.1, f"the driver saw a {gaps[i] * 1e3:.1f} ms gap"
+    assert stall_s - 0.005 < gaps[i] < stall_s + 0.06, f"the driver saw a {gaps[i] * 1e3:.1f} ms gap"
     # At least the injected one: a virtual machine's host can add a stall of its own past the watchdog.
     assert stats["stalls_over_state_timeout"] >= 1, stats
     (t_stall, ms) = max(stats["stalls"], key=lambda s: s[1])
-    assert 38.0 < ms < 60.0, stats["stalls"]
+    assert stall_s * 1e3 - 2.0 < ms < stall_s * 1e3 + 20.0, stats["stalls"]
     assert stats["stall_max_ms"] == ms
-    # It starts where the fault fired, on the fake robot's own clock: the tick after the frozen one is late.
+    assert (stats["resyncs"] >= 1) == (stall_s > 0.1), stats
+    # It starts where the fault fired, on the fake robot's own clock: at the deadline of the tick after the frozen
+    # one, 2 ms after the frozen tick's deadline. That tick fired the fault when it started, late by what the host
+    # held it up; 5 ms or more, that delay is a stall the fault's joins, from the frozen tick's deadline (a busy
+    # host here: 10.5 ms).
     (kind, fired, sim_t), = stats["faults_fired"]
-    assert kind == "stall" and sim_t == pytest.approx(1.0, abs=0.003) and 0.0 <= t_stall - fired < 0.005
+    assert kind == "stall" and sim_t == pytest.approx(1.0, abs=0.003), stats["faults_fired"]
+    assert -0.02 < t_stall - fired <= 0.0021, (t_stall, fired)
     # Both clocks are this host's monotonic clock: the stall begins where the driver's silence does, within the
     # delivery delay of a busy host (13 ms seen here) and well inside the 40 ms stall.
     assert abs(t_stall - stamps[i]) < 0.02, (t_stall, stamps[i])

@@ -377,35 +377,42 @@ class SimServer:
         stalled = False
         while True:
             now = time.monotonic()
-            lag = now - (start + k * period)
-            if lag > STALL_S:
-                # One stall, however many late ticks it takes to catch up; its length is the largest lag.
-                if not stalled:
-                    self.stalls.append([now - lag, lag])
-                    self.stats["stalls"] += 1
-                elif lag > self.stalls[-1][1]:
-                    self.stalls[-1][1] = lag
-                stalled = True
-            elif stalled:
-                self._end_stall()
-                stalled = False
+            stalled = self._track_stall(now, now - (start + k * period), stalled)
             # Checked after the stall bookkeeping, so a stall that ends in a stop request is still recorded.
             if self._stop.is_set() or (duration is not None and now - start >= duration):
                 break
             self.step(now, k)
             k += 1
             deadline = start + k * period
-            delay = deadline - time.monotonic()
+            now = time.monotonic()
+            delay = deadline - now
             if delay > 0:
                 time.sleep(delay)
             elif delay < -0.1:
-                # Far behind (a stall): skip ahead instead of bursting to catch up.
+                # Far behind (a stall): recorded at its whole length, then skipped instead of caught up in a burst
+                # (the next tick then starts on time, and so ends the stall).
+                stalled = self._track_stall(now, -delay, stalled)
                 late += 1
                 start += -delay
         if stalled:
             self._end_stall()
         self.stats["ticks"] += k
         self.stats["resyncs"] += late
+
+    def _track_stall(self, now: float, lag: float, stalled: bool) -> bool:
+        """Book a tick that starts ``lag`` s after its deadline at monotonic time ``now``; returns whether the fake
+        robot is in a stall now. One stall lasts however many late ticks it takes to catch up; its length is the
+        largest lag."""
+        if lag > STALL_S:
+            if not stalled:
+                self.stalls.append([now - lag, lag])
+                self.stats["stalls"] += 1
+            elif lag > self.stalls[-1][1]:
+                self.stalls[-1][1] = lag
+            return True
+        if stalled:
+            self._end_stall()
+        return False
 
     def _end_stall(self) -> None:
         lag = self.stalls[-1][1]
