@@ -19,10 +19,12 @@ from masq_deploy.drivers.mujoco_sim.process import SimProcess
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 _GO2 = load_robot_config("go2")
-#: The Go2 config for real-time tests of anything but the state watchdog itself: a 100 ms watchdog. The test
-#: machines are shared virtual machines whose host takes the CPU away for 20-50 ms at times; that must not read
-#: as a lost robot in a test about walking, standing or recording. The watchdog's own tests keep the real 20 ms.
-PATIENT = dataclasses.replace(_GO2, safety=dataclasses.replace(_GO2.safety, state_timeout_s=0.1))
+#: The state watchdog's limit (s) for real-time tests of anything but that watchdog's 20 ms. The test machines are
+#: shared virtual machines whose host takes the CPU away for 20-50 ms at times, and once for 101 ms in a CI run;
+#: that must not read as a lost robot in a test about walking, standing or recording.
+PATIENT_STATE_TIMEOUT_S = 0.25
+#: The Go2 config with that watchdog.
+PATIENT = dataclasses.replace(_GO2, safety=dataclasses.replace(_GO2.safety, state_timeout_s=PATIENT_STATE_TIMEOUT_S))
 
 T = TypeVar("T")
 
@@ -42,6 +44,19 @@ def on_a_quiet_host(attempt: Callable[[int], T], spoiled: Callable[[T], str | No
             return run
         why.append(reason)
     pytest.fail(f"the host held up all {attempts} attempts: " + "; ".join(why))
+
+
+def patient_config_file(directory: Path, state_timeout_s: float = PATIENT_STATE_TIMEOUT_S) -> Path:
+    """The Go2's firmware config as a file in ``directory`` with its state watchdog at ``state_timeout_s``, for
+    ``--robot`` on the command line (the run path and the fake robot both read it)."""
+    text = (REPO_ROOT / "firmware_configs" / "go2.toml").read_text()
+    line = f"state_timeout_s = {_GO2.safety.state_timeout_s:g}\n"
+    start = text.index("\n[safety]\n")
+    at = text.index(line, start)
+    path = directory / "go2_patient.toml"
+    path.write_text(text[:at] + f"state_timeout_s = {state_timeout_s:g}\n" + text[at + len(line):])
+    assert load_robot_config(path).safety.state_timeout_s == state_timeout_s
+    return path
 
 
 def loopback_dds() -> None:

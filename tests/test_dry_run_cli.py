@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
-from dds_helpers import on_a_quiet_host
+from dds_helpers import on_a_quiet_host, patient_config_file
 
 REPO = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
@@ -45,9 +45,12 @@ HOST_STALL_NOTE = "itself was held up"
 
 
 def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_policy_path: Path) -> None:
-    args = _cli("dry-run", "--policy", str(example_policy_path), "--auto", "--duration", "8", "--runs", str(tmp_path))
-    # A shared or virtual host can hold the fake robot or the loop up past the 20 ms watchdog (see `masq-deploy
-    # check --latency`); the dry run says so, and that run tells nothing about the run path: it is run again.
+    # The Go2's config but for a 250 ms state watchdog: the subject is the run path, and a shared or virtual host
+    # holds the fake robot or the loop up past 20 ms at times (see `masq-deploy check --latency`).
+    args = _cli("dry-run", "--robot", str(patient_config_file(tmp_path)), "--policy", str(example_policy_path),
+                "--auto", "--duration", "8", "--runs", str(tmp_path))
+    # A host that held a side up past even that says so, and that run tells nothing about the run path: it is run
+    # again.
     proc = on_a_quiet_host(
         lambda i: subprocess.run(args, capture_output=True, text=True, timeout=90, cwd=REPO),
         lambda p: next((line for line in p.stderr.splitlines() if HOST_STALL_NOTE in line), None)
@@ -57,11 +60,13 @@ def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_p
     out = proc.stdout
     assert "timing summary:" in out and "period error" in out and "overruns" in out
     assert "ended: finished (mode PASSIVE)" in out
-    # The fake robot's command log joined with what the loop sent: the policy steps' targets reached the motors
-    # (a target is sent ten times over 20 ms: only a host that held the fake robot up that long loses one).
+    # The fake robot's command log joined with what the loop sent: the policy steps' targets reached the motors.
+    # A target is sent ten times over 20 ms: only a host that held the fake robot up that long loses one (a CI run
+    # lost 7 of 251 so), and a fault of the link would lose most.
     latency = next(line for line in out.splitlines() if line.startswith("command latency (LowState tick to motors"))
     counted = re.search(r"max (\d+) ticks over (\d+) policy steps(?:, (\d+) never applied)?$", latency)
-    assert counted and int(counted[2]) > 50 and int(counted[3] or 0) <= 2, latency
+    assert counted and int(counted[2]) > 50, latency
+    assert int(counted[3] or 0) <= max(2, int(counted[2]) // 20), latency
     run_dir = Path(next(line.split(": ", 1)[1] for line in out.splitlines() if line.startswith("run directory:")))
     kinds = [
         json.loads(line)["reason"].split(":")[0]
@@ -75,10 +80,13 @@ def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_p
 def test_a_stalled_fake_robot_trips_the_watchdog_and_the_dry_run_names_the_cause(
     tmp_path: Path, example_policy_path: Path
 ) -> None:
-    # The fake robot freezes for 50 ms (physics and publishing) while walking, as a host that does not run it would.
+    # The fake robot freezes for 400 ms (physics and publishing) while walking, as a host that does not run it
+    # would, past a 250 ms state watchdog that the test host's own stalls do not reach.
     proc = subprocess.run(
         _cli(
             "dry-run",
+            "--robot",
+            str(patient_config_file(tmp_path)),
             "--policy",
             str(example_policy_path),
             "--auto",
@@ -87,7 +95,7 @@ def test_a_stalled_fake_robot_trips_the_watchdog_and_the_dry_run_names_the_cause
             "--runs",
             str(tmp_path),
             "--no-record",
-            "--sim-arg=--fault=6:stall:0.05",
+            "--sim-arg=--fault=6:stall:0.4",
         ),
         capture_output=True,
         text=True,
@@ -98,16 +106,18 @@ def test_a_stalled_fake_robot_trips_the_watchdog_and_the_dry_run_names_the_cause
     assert "ended: damping: state_timeout" in proc.stdout
     note = next(line for line in proc.stderr.splitlines() if line.startswith("note: the fake robot itself was held up"))
     held_ms = float(note.split("held up ", 1)[1].split(" ms", 1)[0])
-    assert 45.0 < held_ms < 70.0, note
+    assert 395.0 < held_ms < 450.0, note
     assert "check --latency" in note
     summary = json.loads(next(line for line in proc.stdout.splitlines() if "sim: stopped" in line).split("stopped ")[1])
     assert summary["fault_stall"] == 1 and summary["stalls_over_state_timeout"] >= 1
 
 
 def _interrupted_dry_run(runs: Path, policy: Path) -> tuple[subprocess.Popen, str, str]:
-    """A dry run, Ctrl-C'd once it walks; returns the process and its output."""
+    """A dry run with a 250 ms state watchdog, Ctrl-C'd once it walks; returns the process and its output."""
+    runs.mkdir(parents=True, exist_ok=True)
     proc = subprocess.Popen(
-        _cli("dry-run", "--policy", str(policy), "--auto", "--runs", str(runs)),
+        _cli("dry-run", "--robot", str(patient_config_file(runs)), "--policy", str(policy), "--auto", "--runs",
+             str(runs)),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -130,7 +140,7 @@ def _interrupted_dry_run(runs: Path, policy: Path) -> tuple[subprocess.Popen, st
 
 
 def test_ctrl_c_sits_then_exits_and_the_fake_robot_goes_with_it(tmp_path: Path, example_policy_path: Path) -> None:
-    # The host can hold a side up past the watchdog before the Ctrl-C (the dry run says which): run it again.
+    # The host can hold a side up past even that watchdog before the Ctrl-C (the dry run says which): run it again.
     proc, out, err = on_a_quiet_host(
         lambda i: _interrupted_dry_run(tmp_path / f"try{i}", example_policy_path),
         lambda run: next((line for line in run[2].splitlines() if HOST_STALL_NOTE in line), None)
