@@ -17,8 +17,9 @@ from masq_deploy.errors import ConfigError
 NUM_JOINTS = 12
 _J = {"length": NUM_JOINTS}
 
-#: Where firmware configs live: $MASQ_DEPLOY_CONFIG_DIR, else the repository's firmware_configs/.
-CONFIG_DIR = Path(os.environ.get("MASQ_DEPLOY_CONFIG_DIR", Path(__file__).resolve().parent.parent / "firmware_configs"))
+#: Where firmware configs live: $MASQ_DEPLOY_CONFIG_DIR, else the package's firmware_configs/ (the repository's
+#: top-level firmware_configs/, which a wheel carries as package data).
+CONFIG_DIR = Path(os.environ.get("MASQ_DEPLOY_CONFIG_DIR", Path(__file__).resolve().parent / "firmware_configs"))
 
 
 @dataclasses.dataclass(kw_only=True, frozen=True)
