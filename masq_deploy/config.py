@@ -19,7 +19,8 @@ _J = {"length": NUM_JOINTS}
 
 #: Where firmware configs live: $MASQ_DEPLOY_CONFIG_DIR, else the package's firmware_configs/ (the repository's
 #: top-level firmware_configs/, which a wheel carries as package data).
-CONFIG_DIR = Path(os.environ.get("MASQ_DEPLOY_CONFIG_DIR", Path(__file__).resolve().parent / "firmware_configs"))
+_PACKAGED_CONFIGS = (Path(__file__).resolve().parent / "firmware_configs").resolve()
+CONFIG_DIR = Path(os.environ.get("MASQ_DEPLOY_CONFIG_DIR", _PACKAGED_CONFIGS))
 
 
 @dataclasses.dataclass(kw_only=True, frozen=True)
