@@ -19,7 +19,7 @@ _J = {"length": NUM_JOINTS}
 
 #: Where firmware configs live: $MASQ_DEPLOY_CONFIG_DIR, else the package's firmware_configs/ (the repository's
 #: top-level firmware_configs/, which a wheel carries as package data).
-_PACKAGED_CONFIGS = (Path(__file__).resolve().parent / "firmware_configs").resolve()
+_PACKAGED_CONFIGS = (Path(__file__).parent / "firmware_configs").resolve()
 CONFIG_DIR = Path(os.environ.get("MASQ_DEPLOY_CONFIG_DIR", _PACKAGED_CONFIGS))
 
 

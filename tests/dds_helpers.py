@@ -12,7 +12,7 @@ from typing import TypeVar
 
 import pytest
 
-from masq_deploy.config import load_robot_config
+from masq_deploy.config import CONFIG_DIR, RobotConfig, load_robot_config
 from masq_deploy.drivers.go2.transport import configure_cyclonedds
 from masq_deploy.drivers.mujoco_sim.process import SimProcess
 
@@ -23,8 +23,15 @@ _GO2 = load_robot_config("go2")
 #: shared virtual machines whose host takes the CPU away for 20-50 ms at times, and once for 101 ms in a CI run;
 #: that must not read as a lost robot in a test about walking, standing or recording.
 PATIENT_STATE_TIMEOUT_S = 0.25
+
+
+def go2_with_state_timeout(state_timeout_s: float) -> RobotConfig:
+    """The Go2 config with its state watchdog at ``state_timeout_s`` (s)."""
+    return dataclasses.replace(_GO2, safety=dataclasses.replace(_GO2.safety, state_timeout_s=state_timeout_s))
+
+
 #: The Go2 config with that watchdog.
-PATIENT = dataclasses.replace(_GO2, safety=dataclasses.replace(_GO2.safety, state_timeout_s=PATIENT_STATE_TIMEOUT_S))
+PATIENT = go2_with_state_timeout(PATIENT_STATE_TIMEOUT_S)
 
 T = TypeVar("T")
 
@@ -49,7 +56,7 @@ def on_a_quiet_host(attempt: Callable[[int], T], spoiled: Callable[[T], str | No
 def patient_config_file(directory: Path, state_timeout_s: float = PATIENT_STATE_TIMEOUT_S) -> Path:
     """The Go2's firmware config as a file in ``directory`` with its state watchdog at ``state_timeout_s``, for
     ``--robot`` on the command line (the run path and the fake robot both read it)."""
-    text = (REPO_ROOT / "firmware_configs" / "go2.toml").read_text()
+    text = (CONFIG_DIR / "go2.toml").read_text()
     line = f"state_timeout_s = {_GO2.safety.state_timeout_s:g}\n"
     start = text.index("\n[safety]\n")
     at = text.index(line, start)

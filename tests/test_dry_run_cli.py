@@ -61,8 +61,8 @@ def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_p
     assert "timing summary:" in out and "period error" in out and "overruns" in out
     assert "ended: finished (mode PASSIVE)" in out
     # The fake robot's command log joined with what the loop sent: the policy steps' targets reached the motors.
-    # A target is sent ten times over 20 ms: only a host that held the fake robot up that long loses one (a CI run
-    # lost 7 of 251 so), and a fault of the link would lose most.
+    # A target is sent ten times over 20 ms: only a host that held the fake robot up that long loses one (the HIL
+    # walk test lost 7 of 251 so in one CI run), and a fault of the link would lose most.
     latency = next(line for line in out.splitlines() if line.startswith("command latency (LowState tick to motors"))
     counted = re.search(r"max (\d+) ticks over (\d+) policy steps(?:, (\d+) never applied)?$", latency)
     assert counted and int(counted[2]) > 50, latency

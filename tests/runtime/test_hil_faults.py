@@ -6,22 +6,26 @@ does, so scheduled faults fire a few seconds in, while the robot stands or walks
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import re
 import time
 
 import pytest
-from dds_helpers import PATIENT, FakeRobotProcess, free_domain, loopback_dds, on_a_quiet_host
+from dds_helpers import (
+    PATIENT,
+    FakeRobotProcess,
+    free_domain,
+    go2_with_state_timeout,
+    loopback_dds,
+    on_a_quiet_host,
+)
 
 from masq_deploy.cli import main
-from masq_deploy.config import load_robot_config
 from masq_deploy.runtime.onnx_policy import OnnxPolicy
 from masq_deploy.runtime.operator import OperatorInput
 from masq_deploy.runtime.session import RunOptions, run_session
 
 pytestmark = pytest.mark.slow
-ROBOT = load_robot_config("go2")
 
 
 def _events(run_dir) -> list[dict]:
@@ -67,7 +71,7 @@ WATCHDOG_S = 0.06
 def test_state_stream_stop_damps_within_a_tick_of_the_watchdogs_limit(tmp_path, example_policy_path) -> None:
     # The real watchdog on a shared machine. A run whose watchdog the host tripped before the fault fired, or whose
     # tripping tick started late, measured the host: it is run again.
-    robot = dataclasses.replace(ROBOT, safety=dataclasses.replace(ROBOT.safety, state_timeout_s=WATCHDOG_S))
+    robot = go2_with_state_timeout(WATCHDOG_S)
 
     def attempt(i: int):
         return _hil(tmp_path / f"try{i}", example_policy_path, sim_args=["--fault", "4.5:stop_state"],
