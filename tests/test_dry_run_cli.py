@@ -112,6 +112,11 @@ def test_a_stalled_fake_robot_trips_the_watchdog_and_the_dry_run_names_the_cause
     assert summary["fault_stall"] == 1 and summary["stalls_over_state_timeout"] >= 1
 
 
+def _entered_policy(runs: Path) -> bool:
+    """Whether a dry run writing under ``runs`` has logged its STAND -> POLICY transition."""
+    return any("STAND -> POLICY" in events.read_text() for events in runs.glob("*/events.jsonl"))
+
+
 def _interrupted_dry_run(runs: Path, policy: Path) -> tuple[subprocess.Popen, str, str]:
     """A dry run with a 250 ms state watchdog, Ctrl-C'd once it walks; returns the process and its output."""
     runs.mkdir(parents=True, exist_ok=True)
@@ -130,7 +135,12 @@ def _interrupted_dry_run(runs: Path, policy: Path) -> tuple[subprocess.Popen, st
         if not _sim_processes(proc.pid):
             proc.kill()
             raise AssertionError("the fake robot did not start: " + " ".join(proc.communicate()))
-        time.sleep(5.0)  # standing and walking by now
+        # Walking: the run directory's events (flushed as they happen) show POLICY entered, or the run already
+        # ended by itself. A fixed wait lost the race on a slow host, whose dry run was still starting at 5 s.
+        deadline = time.monotonic() + 40
+        while proc.poll() is None and not _entered_policy(runs) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)
     finally:
