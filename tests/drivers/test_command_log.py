@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
+from dds_helpers import FakeRobotProcess, free_domain, loopback_dds, on_a_quiet_host
 
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.base import JointCommand
@@ -133,6 +133,66 @@ def test_commands_sent_over_dds_are_found_in_the_fake_robots_log(tmp_path) -> No
     # Each target was sent ten times over 20 ms: only a host that held the fake robot up that long loses one.
     assert len(lat.ticks) >= 98 and np.all(lat.ticks >= 0), lat.summary()
     assert np.all(lat.ticks == np.round(lat.ticks)), "the fake robot's clock moves in whole ticks"
+
+
+@pytest.mark.slow
+def test_the_ticks_that_catch_up_on_a_stall_act_on_the_frames_written_during_it(tmp_path) -> None:
+    """A fake robot the host held up 60 ms runs the missed ticks back to back: each acts on the frame the
+    controller had written by its deadline, so the frames written during the stall are not lost, and none acts
+    early."""
+    loopback_dds()
+    stall_s = 0.06
+
+    def attempt(i: int):
+        path = tmp_path / f"commands{i}.npz"
+        sent = []  # (monotonic time written, CRC): a new target every 2 ms
+        with FakeRobotProcess(free_domain(), duration=20, extra=["--no-sport-mode", f"--command-log={path}",
+                                                                 "--fault", f"2.0:stall:{stall_s}"]) as robot:
+            with Go2Driver(ROBOT, interface="lo", domain=robot.domain, release_sport_mode=False) as drv:
+                drv.activate()
+                q0 = drv.read().q.copy()
+                due = time.monotonic()
+                # Until the fake robot's clock is well past the stall at 2 s (its tick is its simulator time, ms).
+                for k in range(5000):
+                    if drv.read().tick > 2300:
+                        break
+                    # Stamped before the write: a writer held up between the two can only seem to write early.
+                    t = time.monotonic()
+                    drv.write(JointCommand.damping(q0 + 1e-4 * (k + 1), ROBOT.gains.damping_kd))
+                    sent.append((t, drv.last_crc))
+                    # Paced like the control loop: 2 ms apart, and never in a burst after a late one.
+                    due = max(due, time.monotonic()) + 0.002
+                    time.sleep(max(0.0, due - time.monotonic()))
+            stats = robot.stop()
+        (kind, fired, sim_t), = stats["faults_fired"]
+        assert kind == "stall"
+        # Written while the fake robot slept, a tick's margin at each end.
+        during = [(t, crc) for t, crc in sent if fired + 0.003 < t < fired + stall_s - 0.003]
+        return during, fired, sim_t, stats, load_command_log(path)
+
+    def spoiled(run) -> str | None:
+        during, _, _, stats, _ = run
+        if stats["resyncs"]:
+            return "the host held the fake robot up past 100 ms: it skipped the missed ticks"
+        if len(during) < 10:
+            return f"the host held the writer up: it wrote {len(during)} frames during the stall"
+        return None
+
+    during, fired, sim_t, stats, log = on_a_quiet_host(attempt, spoiled)
+    where = {crc: i for i, crc in enumerate(log.crc.tolist())}
+    # Two written within one tick's 2 ms are that tick's newest and one superseded, as on a robot on time, so a
+    # writer whose sleeps overshoot loses some; ticks that caught up in one burst once acted on none of them.
+    acted = [(t, where[crc]) for t, crc in during if crc in where]
+    assert len(acted) >= len(during) // 2, f"{len(acted)} of {len(during)} frames written during the stall acted"
+    at = [i for _, i in acted]
+    assert at == sorted(at), "they acted in the order written"
+    # Each from a simulator tick no earlier than the one whose deadline followed its writing, give or take how late
+    # the host ran the tick that took it (a tick's 2 ms, and 1 ms more): none acted early. Taking every frame in
+    # the first tick that caught up would act on the last ones over 50 ms early.
+    written_ms = np.array([(t - fired) * 1e3 for t, _ in acted])
+    acted_ms = log.applied_ms[at] - round(sim_t * 1e3)
+    assert np.all(acted_ms >= written_ms - 3.0), list(zip(written_ms.round(1), acted_ms, strict=True))
+    assert stats["lowcmd_held_ticks"] > 0, stats
 
 
 def test_a_command_log_in_a_missing_directory_is_refused_in_one_line(tmp_path) -> None:

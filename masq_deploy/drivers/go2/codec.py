@@ -595,10 +595,16 @@ def take_raw(reader: Any, max_samples: int = 16) -> list[bytes]:
     Raises:
         cyclonedds.core.DDSException: the C layer refused the take.
     """
+    return [data for data, _ in take_raw_stamped(reader, max_samples)]
+
+
+def take_raw_stamped(reader: Any, max_samples: int = 16) -> list[tuple[bytes, int]]:
+    """:func:`take_raw`, each sample with its source timestamp: when the writer wrote it, in ns since the Unix epoch
+    on the writer's clock (its ``CLOCK_REALTIME``)."""
     ret = ddspy_take(reader._ref, _ANY_STATE, max_samples)
     if isinstance(ret, int):
         raise DDSException(ret, f"while taking raw samples from {reader!r}")
-    return [data for data, info in ret if info.valid_data]
+    return [(data, info.source_timestamp) for data, info in ret if info.valid_data]
 
 
 class FrameFilter:

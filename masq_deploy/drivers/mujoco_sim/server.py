@@ -2,7 +2,9 @@
 
 Every 2 ms: take the LowCmd frames that arrived (CRC checked; bad frames are ignored and counted, as the
 robot does), hand the newest valid one to the motors, advance the physics, publish rt/lowstate (with CRC
-and tick) and, more slowly, rt/sportmodestate with ground truth (for evaluation only). The
+and tick) and, more slowly, rt/sportmodestate with ground truth (for evaluation only). A tick the host ran late
+takes the newest frame written by its deadline instead, so the ticks that catch up on a stall act on the
+frames written during it, as a robot that had run on time would have. The
 motion_switcher service is answered as on the robot: sport mode is active after boot, low-level commands
 are ignored until it is released.
 
@@ -40,6 +42,9 @@ STALL_S = 0.005
 STALL_SHARE = 0.75
 #: How many of the latest stalls are kept.
 STALLS_KEPT = 64
+#: Most LowCmd frames kept waiting for the ticks that catch up on a stall: a controller's 128 ms at 500 Hz, past
+#: the 100 ms after which :meth:`SimServer.run` skips the missed ticks instead.
+CMD_BACKLOG = 64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,6 +149,10 @@ class SimServer:
         self._dead_until: float | None = None
         self._drop_until: float | None = None
         self._delayed: collections.deque[tuple[float, bytes]] = collections.deque()
+        #: LowCmd frames taken from DDS and not yet fed to the motors, oldest first (see :meth:`_take_commands`).
+        self._backlog: collections.deque[tuple[bytes, int]] = collections.deque(maxlen=CMD_BACKLOG)
+        #: The deadline (monotonic s) of the tick :meth:`run` is in; None outside it.
+        self._deadline: float | None = None
         # The robot ignores frames with a bad CRC; so does the fake, and it counts them.
         self._cmds = FrameFilter(
             LowCmdBuffer, self.stats, ("lowcmd_received", "lowcmd_bad_frame", "lowcmd_bad_crc", "lowcmd_valid")
@@ -173,6 +182,7 @@ class SimServer:
         """Create the participant, endpoints and RPC services."""
         from cyclonedds.domain import DomainParticipant
         from cyclonedds.pub import DataWriter
+        from cyclonedds.qos import Policy, Qos
         from cyclonedds.sub import DataReader
         from cyclonedds.topic import Topic
 
@@ -183,7 +193,8 @@ class SimServer:
         configure_cyclonedds(self.interface)
         dds = self.robot.dds
         self._dp = dp = DomainParticipant(self.domain)
-        self._cmd_reader = DataReader(dp, Topic(dp, dds.lowcmd_topic, LowCmd_), qos=rpc.READER_QOS)
+        backlog = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(CMD_BACKLOG))
+        self._cmd_reader = DataReader(dp, Topic(dp, dds.lowcmd_topic, LowCmd_), qos=backlog)
         self._state_writer = DataWriter(dp, Topic(dp, dds.lowstate_topic, LowState_), qos=rpc.WRITER_QOS)
         self._sport_writer = DataWriter(dp, Topic(dp, dds.sportstate_topic, SportModeState_), qos=rpc.WRITER_QOS)
         self._servers = [
@@ -260,9 +271,30 @@ class SimServer:
 
     # ---- one tick ---------------------------------------------------------------------------------
     def _take_commands(self) -> None:
-        from masq_deploy.drivers.go2.codec import take_raw
+        """Feed the motors the newest frame that has arrived; in a tick that started a period or more late, the
+        newest one written by the tick's deadline.
 
-        if not self._cmds.feed(take_raw(self._cmd_reader, 32)):
+        Such a tick is the host's doing (it held the fake robot up, and the ticks after run back to back to catch
+        up). The controller went on writing through the stall, so each tick that catches up acts on the frame that
+        was newest at its deadline, as a robot that ran on time would have, and keeps the later ones for the ticks
+        after it: a stall of the fake robot loses no policy step's targets, and adds no latency. The check is made
+        here, after any ``stall`` fault of this tick has slept.
+        """
+        from masq_deploy.drivers.go2.codec import take_raw_stamped
+
+        backlog = self._backlog
+        backlog.extend(take_raw_stamped(self._cmd_reader, CMD_BACKLOG))
+        due = len(backlog)
+        if self._deadline is not None and backlog:
+            late_ns = time.monotonic_ns() - round(self._deadline * 1e9)
+            if late_ns >= self.period * 1e9:
+                # The deadline on the writers' clock (this host's real-time clock, where the controller runs).
+                cutoff = time.time_ns() - late_ns
+                due = next((i for i, (_, stamp) in enumerate(backlog) if stamp > cutoff), due)
+        if due < len(backlog):
+            self.stats["lowcmd_held_ticks"] += 1
+        valid = self._cmds.feed([backlog.popleft()[0] for _ in range(due)])
+        if not valid:
             return
         if self.sport_mode:
             # The sport service owns the motors: low-level commands are not followed.
@@ -381,6 +413,7 @@ class SimServer:
             # Checked after the stall bookkeeping, so a stall that ends in a stop request is still recorded.
             if self._stop.is_set() or (duration is not None and now - start >= duration):
                 break
+            self._deadline = start + k * period
             self.step(now, k)
             k += 1
             deadline = start + k * period
@@ -394,6 +427,7 @@ class SimServer:
                 stalled = self._track_stall(now, -delay, stalled)
                 late += 1
                 start += -delay
+        self._deadline = None
         if stalled:
             self._end_stall()
         self.stats["ticks"] += k
