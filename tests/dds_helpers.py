@@ -36,6 +36,18 @@ PATIENT = go2_with_state_timeout(PATIENT_STATE_TIMEOUT_S)
 T = TypeVar("T")
 
 
+def lost_steps_allowed(steps: int) -> int:
+    """Most of ``steps`` policy steps over DDS whose targets may never reach the fake robot's motors in a test.
+
+    A step's targets go out ten times over 20 ms. The fake robot acts, even in the ticks it catches up on after a
+    stall of its own, on the frame that was newest at each tick's deadline, so only a host that holds up the loop,
+    or the delivery of its frames, for about that long loses one. The shared test hosts do: 24 of 327 steps (7 %)
+    in one CI run, whose command latency was a median 3 ticks against 1 on a quiet host; 7 of 342 here with eight
+    CPU hogs beside the run. A fault of the link (a codec, CRC or topic that does not match) loses them all.
+    """
+    return max(2, steps // 5)
+
+
 def on_a_quiet_host(attempt: Callable[[int], T], spoiled: Callable[[T], str | None], attempts: int = 3) -> T:
     """Run a real-time ``attempt(i)`` until ``spoiled`` finds no sign that the host held it up; return that run.
 

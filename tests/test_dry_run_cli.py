@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
-from dds_helpers import on_a_quiet_host, patient_config_file
+from dds_helpers import lost_steps_allowed, on_a_quiet_host, patient_config_file
 
 REPO = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
@@ -60,13 +60,12 @@ def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_p
     out = proc.stdout
     assert "timing summary:" in out and "period error" in out and "overruns" in out
     assert "ended: finished (mode PASSIVE)" in out
-    # The fake robot's command log joined with what the loop sent: the policy steps' targets reached the motors.
-    # A target is sent ten times over 20 ms: only a host that held the fake robot up that long loses one (the HIL
-    # walk test lost 7 of 251 so in one CI run), and a fault of the link would lose most.
+    # The fake robot's command log joined with what the loop sent: the policy steps' targets reached the motors
+    # (see `lost_steps_allowed` for the few a shared host loses).
     latency = next(line for line in out.splitlines() if line.startswith("command latency (LowState tick to motors"))
     counted = re.search(r"max (\d+) ticks over (\d+) policy steps(?:, (\d+) never applied)?$", latency)
     assert counted and int(counted[2]) > 50, latency
-    assert int(counted[3] or 0) <= max(2, int(counted[2]) // 20), latency
+    assert int(counted[3] or 0) <= lost_steps_allowed(int(counted[2])), latency
     run_dir = Path(next(line.split(": ", 1)[1] for line in out.splitlines() if line.startswith("run directory:")))
     kinds = [
         json.loads(line)["reason"].split(":")[0]

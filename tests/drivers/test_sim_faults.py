@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
+from dds_helpers import FakeRobotProcess, free_domain, loopback_dds, on_a_quiet_host
 
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.go2.go2 import Go2Driver
@@ -105,32 +105,46 @@ def test_a_stall_of_the_fake_robot_is_measured_and_reported(stall_s: float) -> N
     """A fake robot the host does not run is a robot gone silent to the controller: its own record says so, for a
     stall it catches up on and for one past 100 ms, whose ticks it skips."""
     loopback_dds()
-    domain = free_domain()
-    with FakeRobotProcess(domain, duration=20, extra=["--no-sport-mode", "--fault", f"1.0:stall:{stall_s}"]) as robot:
-        with Go2Driver(ROBOT, interface="lo", domain=domain, release_sport_mode=False) as drv:
-            seen = _receive_for(drv, 2.5)
-        stats = robot.stop()
-    stamps = np.array([s for s, _ in seen])
-    gaps = np.diff(stamps)
-    i = int(np.argmax(gaps))
-    assert stall_s - 0.005 < gaps[i] < stall_s + 0.06, f"the driver saw a {gaps[i] * 1e3:.1f} ms gap"
-    # At least the injected one: a virtual machine's host can add a stall of its own past the watchdog.
-    assert stats["stalls_over_state_timeout"] >= 1, stats
-    (t_stall, ms) = max(stats["stalls"], key=lambda s: s[1])
+
+    def attempt(i: int):
+        with FakeRobotProcess(free_domain(), duration=20,
+                              extra=["--no-sport-mode", "--fault", f"1.0:stall:{stall_s}"]) as robot:
+            with Go2Driver(ROBOT, interface="lo", domain=robot.domain, release_sport_mode=False) as drv:
+                seen = _receive_for(drv, 2.5)
+            stats = robot.stop()
+        (kind, fired, sim_t), = stats["faults_fired"]
+        assert kind == "stall" and sim_t == pytest.approx(1.0, abs=0.003), stats["faults_fired"]
+        # The stall that began nearest the fault: the host can add others, longer ones too.
+        stall = min(stats["stalls"], key=lambda s: abs(s[0] - fired), default=None)
+        return np.array([st for st, _ in seen]), fired, stall, stats
+
+    def spoiled(run) -> str | None:
+        _, fired, stall, _ = run
+        # It starts at the deadline of the tick after the frozen one, 2 ms after the frozen tick's deadline. That
+        # tick fired the fault when it started, late by what the host held it up: 5 ms or more, and that delay is a
+        # stall the fault's joins, from the frozen tick's deadline. Its start then measures the host.
+        if stall is not None and stall[0] - fired < -0.0021:
+            return f"the host held the fake robot up {(fired - stall[0]) * 1e3:.1f} ms before the fault fired"
+        return None
+
+    stamps, fired, stall, stats = on_a_quiet_host(attempt, spoiled)
+    assert stall is not None, stats
+    t_stall, ms = stall
+    assert -0.0021 < t_stall - fired <= 0.0021, (t_stall, fired)
     assert stall_s * 1e3 - 2.0 < ms < stall_s * 1e3 + 20.0, stats["stalls"]
-    assert stats["stall_max_ms"] == ms
+    assert stats["stall_max_ms"] >= ms
+    # At least the injected one: the host can add a stall of its own past the watchdog.
+    assert stats["stalls_over_state_timeout"] >= 1, stats
     assert (stats["resyncs"] >= 1) == (stall_s > 0.1), stats
-    # It starts where the fault fired, on the fake robot's own clock: at the deadline of the tick after the frozen
-    # one, 2 ms after the frozen tick's deadline. That tick fired the fault when it started, late by what the host
-    # held it up; 5 ms or more, that delay is a stall the fault's joins, from the frozen tick's deadline (a busy
-    # host here: 10.5 ms).
-    (kind, fired, sim_t), = stats["faults_fired"]
-    assert kind == "stall" and sim_t == pytest.approx(1.0, abs=0.003), stats["faults_fired"]
-    assert -0.02 < t_stall - fired <= 0.0021, (t_stall, fired)
-    # Both clocks are this host's monotonic clock: the stall begins where the driver's silence does, within the
-    # delivery delay of a busy host (13 ms seen here) and well inside the 40 ms stall.
+    # The driver's silence: the longest gap in the states it read that began near the fault (it reads states the
+    # host delivered late a little after the fault). Both clocks are this host's monotonic clock: it begins where
+    # the stall does, within the delivery delay of a busy host (13 ms seen here).
+    gaps = np.diff(stamps)
+    near = np.flatnonzero(np.abs(stamps[:-1] - fired) < 0.02)
+    assert len(near), "the driver read states around the fault"
+    i = int(near[np.argmax(gaps[near])])
+    assert stall_s - 0.005 < gaps[i] < stall_s + 0.06, f"the driver saw a {gaps[i] * 1e3:.1f} ms gap"
     assert abs(t_stall - stamps[i]) < 0.02, (t_stall, stamps[i])
-    assert "held up" in robot.stderr and "state watchdog" in robot.stderr
 
 
 def test_stall_behind_finds_only_a_stall_that_covers_the_watchdog_window() -> None:

@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from dds_helpers import PATIENT  # noqa: E402
+from dds_helpers import PATIENT, lost_steps_allowed  # noqa: E402
 
 from masq_deploy.config import load_robot_config  # noqa: E402
 from masq_deploy.contract import MASQ_DEFAULT_OBS, load_policy_spec  # noqa: E402
@@ -422,12 +422,11 @@ def test_shipped_default_policy_walks_over_dds_measured_from_the_fake_robots_gro
     assert next(r.value for r in report.rows if r.metric == "forward_info") >= 1.2, report.table()
     assert not fell(trace), report.table()
     # The policy steps' targets were found in the fake robot's command log (4 s at 50 Hz), none applied before the
-    # state they came from; the table gives the latency per scenario and in all. A target is sent ten times over
-    # 20 ms: only a host that held the fake robot up that long loses one (7 of 251 in one CI run), and a fault of
-    # the link would lose most.
+    # state they came from, and all but the few a shared host loses (`lost_steps_allowed`); the table gives the
+    # latency per scenario and in all.
     lat = report.latency["trot_4s"]
     assert len(lat.ticks) >= 180 and lat.ticks.min() >= 0, lat.summary()
-    assert lat.unmatched <= max(2, len(lat.ticks) // 20), lat.summary()
+    assert lat.unmatched <= lost_steps_allowed(len(lat.ticks)), lat.summary()
     row = next(r for r in report.rows if r.metric == "cmd_latency")
     assert row.value == float(np.median(lat.ticks))
     assert report.notes[1:] == [f"command latency over DDS (state tick to motors, 2 ms ticks; lockstep is 0): "

@@ -89,11 +89,15 @@ def test_state_stream_stop_damps_within_a_tick_of_the_watchdogs_limit(tmp_path, 
             return f"tripped {(fired - trip.t) * 1e3:.1f} ms before the fault fired ({trip.reason})"
         if trip.tick_late_s > 0.005:
             return f"the tripping tick started {trip.tick_late_s * 1e3:.1f} ms late"
-        # The watchdog counts from the last state the loop read, which went out just before the fault (it is read
-        # within a millisecond of it on a quiet host); read more than 2 ms after, the host held up its delivery.
+        # The watchdog counts from the last state the loop read, which went out one 2 ms tick or less before the
+        # fault (it is read within a millisecond of the fault on a quiet host). Read more than 2 ms after, the host
+        # held up its delivery; more than two ticks before, it held up the fake robot or the loop before the fault
+        # (a CI run: 5.2 ms before, and the loop damped 54.8 ms after the fault).
         read_after_s = trip.t - _silence_ms(trip.reason) / 1e3 - fired
         if read_after_s > 0.002:
             return f"the last state was read {read_after_s * 1e3:.1f} ms after the fault fired"
+        if read_after_s < -0.004:
+            return f"the last state was read {-read_after_s * 1e3:.1f} ms before the fault fired"
         return None
 
     result, stats = on_a_quiet_host(attempt, spoiled, attempts=4)
