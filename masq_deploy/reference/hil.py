@@ -221,6 +221,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
     entries: list[float] = []
     latency: dict[str, CommandLatency] = {}
     offsets: dict[str, np.ndarray] = {}
+    host_stalls: dict[str, float] = {}
     with tempfile.TemporaryDirectory(prefix="masq-hil-") as tmp:
         root = run_root if run_root is not None else Path(tmp)
         for sc in scenarios:
@@ -239,6 +240,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
                     break
                 stalls.append(stall)
             walls[sc.name] = wall
+            host_stalls[sc.name] = float((att.sim_summary or {}).get("stall_max_ms", 0.0))
             rec = att.rec
             extra = {}
             if rec.t_start is not None:
@@ -274,4 +276,4 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
         notes.append(f"command latency over DDS (state tick to motors, {1e3 / robot.rates.command_hz:g} ms ticks; "
                      f"lockstep is 0): {every.summary()}")
     return EvalReport(mode="hil", rows=rows, walls=walls, policy=str(policy_path), traces=traces, notes=notes,
-                      latency=latency, entry_offsets=offsets)
+                      latency=latency, entry_offsets=offsets, host_stall_ms=host_stalls)

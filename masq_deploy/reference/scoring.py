@@ -181,6 +181,9 @@ class EvalReport:
     latency: dict[str, CommandLatency] = dataclasses.field(default_factory=dict)
     #: Scenario -> :attr:`TraceRecorder.entry_offset`: where STAND left the joints (absent when POLICY never started).
     entry_offsets: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    #: Scenario -> the fake robot's longest stall (ms) in the run scored, from its own record (HIL only): a silence
+    #: its host made, which the policy walked through blind.
+    host_stall_ms: dict[str, float] = dataclasses.field(default_factory=dict)
 
     @property
     def passed(self) -> bool:

@@ -43,6 +43,8 @@ class Trial:
     #: Largest |roll| or |pitch| (rad) over the run; NaN when POLICY never started.
     max_tilt: float
     wall_s: float
+    #: The fake robot's longest stall (ms) in the trial, from its own record; 0 in lockstep.
+    host_stall_ms: float = 0.0
 
     @property
     def passed(self) -> bool:
@@ -58,16 +60,18 @@ class Trial:
         what += "failed " + ", ".join(f"{r.metric} {r.value:.3g} against {r.target}" for r in failed)
         if self.draw is not None:
             what += f"; {self.draw.describe()}"
+        if self.host_stall_ms:
+            what += f"; the host held the fake robot up {self.host_stall_ms:.0f} ms at most"
         return f"{self.scenario} #{self.index}: {what}"
 
 
 def _trial(sc: Scenario, index: int, rows: list[Row], trace: Trace | None, draw: RigDraw | None,
-           wall: float) -> Trial:
+           wall: float, host_stall_ms: float = 0.0) -> Trial:
     if trace is None:
         return Trial(scenario=sc.name, index=index, rows=rows, draw=draw, fell_at_s=None, max_tilt=math.nan,
-                     wall_s=wall)
+                     wall_s=wall, host_stall_ms=host_stall_ms)
     return Trial(scenario=sc.name, index=index, rows=rows, draw=draw, fell_at_s=fall_time(trace),
-                 max_tilt=float(np.abs(trace.rpy[:, :2]).max()), wall_s=wall)
+                 max_tilt=float(np.abs(trace.rpy[:, :2]).max()), wall_s=wall, host_stall_ms=host_stall_ms)
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -189,7 +193,8 @@ def sweep_hil(policy_path: str | Path, scenarios: Sequence[Scenario], *, trials:
     for sc in scenarios:
         for k in range(trials):
             report = evaluate_hil(policy_path, [sc], **hil)
-            out.append(_trial(sc, k, report.rows, report.traces.get(sc.name), None, report.walls.get(sc.name, 0.0)))
+            out.append(_trial(sc, k, report.rows, report.traces.get(sc.name), None, report.walls.get(sc.name, 0.0),
+                              report.host_stall_ms.get(sc.name, 0.0)))
             if progress is not None:
                 progress(f"{sc.name} #{k}")
     notes = [f"start pose: {start_pose}; each trial a fresh fake robot over DDS, the nominal one"]

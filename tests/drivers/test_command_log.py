@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from dds_helpers import FakeRobotProcess, free_domain, loopback_dds, on_a_quiet_host
+from dds_helpers import FakeRobotProcess, free_domain, loopback_dds, lost_steps_allowed, on_a_quiet_host
 
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.base import JointCommand
@@ -126,12 +126,14 @@ def test_commands_sent_over_dds_are_found_in_the_fake_robots_log(tmp_path) -> No
     log = load_command_log(path)
     assert stats["command_log_entries"] == len(log.crc) and not log.full
     # Once per run of identical frames: a thousand writes of a hundred targets (and the driver's own damping
-    # commands on activate and deactivate) are about a hundred entries, and the simulator clock only moves on.
-    assert 90 <= len(log.crc) <= 103 and np.all(log.crc[1:] != log.crc[:-1]) and np.all(np.diff(log.applied_ms) > 0)
-    assert set(crcs) <= set(log.crc.tolist())
+    # commands on activate and deactivate) are about a hundred entries, and the simulator clock only moves on. All
+    # the targets but the few a shared host loses (`lost_steps_allowed`) are there.
+    lost = len(set(crcs) - set(log.crc.tolist()))
+    assert lost <= lost_steps_allowed(100), f"{lost} of 100 targets never acted"
+    assert 100 - lost <= len(log.crc) <= 103 and np.all(log.crc[1:] != log.crc[:-1])
+    assert np.all(np.diff(log.applied_ms) > 0)
     lat = command_latency(np.array(crcs), np.array(steps), np.array(ticks), log, 0.002)
-    # Each target was sent ten times over 20 ms: only a host that held the fake robot up that long loses one.
-    assert len(lat.ticks) >= 98 and np.all(lat.ticks >= 0), lat.summary()
+    assert len(lat.ticks) == 100 - lost and lat.unmatched == lost and np.all(lat.ticks >= 0), lat.summary()
     assert np.all(lat.ticks == np.round(lat.ticks)), "the fake robot's clock moves in whole ticks"
 
 

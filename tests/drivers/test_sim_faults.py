@@ -96,7 +96,9 @@ def test_dead_motor_fault_stops_that_joint_responding() -> None:
             q1 = drv.read().q
     moved = q0 - q1
     assert moved[4] > 0.15, f"a live motor follows its target: moved {moved[4]:.3f} rad of 0.5"
-    assert abs(moved[1]) < 0.05, f"the dead motor does not: moved {moved[1]:.3f} rad"
+    # The dead one is moved only by the body it is part of: 0.005-0.009 rad on a quiet host, 0.055 once beside four
+    # CPU hogs, where the live one moved 0.19 rad (it stops on the ground).
+    assert abs(moved[1]) < 0.5 * moved[4], f"the dead motor does not: moved {moved[1]:.3f} rad, the live {moved[4]:.3f}"
 
 
 @pytest.mark.slow

@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from dds_helpers import PATIENT, lost_steps_allowed  # noqa: E402
+from dds_helpers import PATIENT, lost_steps_allowed, on_a_quiet_host, walked_blind  # noqa: E402
 
 from masq_deploy.config import load_robot_config  # noqa: E402
 from masq_deploy.contract import MASQ_DEFAULT_OBS, load_policy_spec  # noqa: E402
@@ -412,8 +412,13 @@ def test_shipped_default_policy_walks_over_dds_measured_from_the_fake_robots_gro
 
     walk = Scenario(name="trot_4s", gait="trot", command=(0.5, 0.0, 0.0), duration_s=4.0,
                     metrics=("forward_info",))
-    # The subject is the walk, not the 20 ms state watchdog: a host that takes the CPU away must not end it.
-    report = evaluate_hil(DEFAULT_POLICY, [walk], robot=PATIENT, realtime=False)
+    # The subject is the walk, not the 20 ms state watchdog: a host that takes the CPU away must not end it, and a
+    # walk it failed that way is run again.
+    report = on_a_quiet_host(
+        lambda i: evaluate_hil(DEFAULT_POLICY, [walk], robot=PATIENT, realtime=False),
+        lambda r: walked_blind(not r.passed or "trot_4s" not in r.traces or fell(r.traces["trot_4s"]),
+                               r.host_stall_ms["trot_4s"]),
+    )
     assert all(r.passed for r in report.rows if r.metric == "session"), report.table()
     trace = report.traces["trot_4s"]
     # rt/sportmodestate arrives at 100 Hz over the whole walk, and the LowState foot forces show steps.

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 
 import numpy as np
 import pytest
-from dds_helpers import PATIENT
+from dds_helpers import PATIENT, on_a_quiet_host, walked_blind
 
 from masq_deploy.cli import main
 from masq_deploy.config import load_robot_config
@@ -79,6 +80,10 @@ def test_a_lockstep_sweep_meets_the_same_robots_in_every_scenario_and_names_each
     assert failure.startswith("shove #0: fell at ") and "max_tilt" in failure and expected[0].describe() in failure
     assert f"  {failure}" in table and re.search(r"\n2/4 trials pass; [0-9.]+ s wall in all$", table), table
     assert "start pose: lying; per lockstep trial: sensor noise 0..0.01 in 70% of trials" in table
+    # A trial over DDS names the longest stall its fake robot's host made: the policy walked that long blind.
+    held = dataclasses.replace(shoved[0], draw=None, host_stall_ms=64.4)
+    assert held.failure() == failure.replace(f"; {expected[0].describe()}", "") + (
+        "; the host held the fake robot up 64 ms at most")
     # The draws are the sweep's own: another seed meets other robots.
     other = sweep_lockstep(DEFAULT_POLICY, [walk], trials=1, seed=6, robot=ROBOT)
     assert other.trials[0].draw != expected[0]
@@ -146,8 +151,12 @@ def test_the_cli_scores_the_expert_in_lockstep_only(capsys: pytest.CaptureFixtur
 @pytest.mark.slow
 def test_a_hil_sweep_runs_each_trial_on_a_fresh_fake_robot_over_dds() -> None:
     walk = Scenario(name="trot_2s", gait="trot", command=(0.4, 0.0, 0.0), duration_s=2.0, metrics=("max_tilt",))
-    # The subject is the repetition, not the 20 ms state watchdog: a busy host must not end a trial.
-    report = sweep_hil(DEFAULT_POLICY, [walk], trials=2, robot=PATIENT, realtime=False)
+    # The subject is the repetition, not the 20 ms state watchdog: a busy host must not end a trial, and a sweep
+    # whose trial it failed that way is run again.
+    report = on_a_quiet_host(
+        lambda i: sweep_hil(DEFAULT_POLICY, [walk], trials=2, robot=PATIENT, realtime=False),
+        lambda r: next(filter(None, (walked_blind(not t.passed, t.host_stall_ms) for t in r.trials)), None),
+    )
     assert [t.index for t in report.trials] == [0, 1] and report.mode == "hil"
     assert all(t.passed and t.draw is None and t.fell_at_s is None for t in report.trials), report.table()
     # Each trial scored its own walk: the latency row of each came from its own fake robot's command log.

@@ -104,9 +104,10 @@ def test_state_stream_stop_damps_within_a_tick_of_the_watchdogs_limit(tmp_path, 
     assert result.final_mode == "DAMPING" and result.exit_code == 1
     assert result.fault is not None and result.fault.kind == "state_timeout", result.fault
     ev = next(e for e in _events(result.run_dir) if e["kind"] == "state_timeout")
-    # The first 2 ms tick past the limit trips, and a tick that started late was run again above.
+    # The first 2 ms tick past the limit trips, and a tick that started late was run again above. The reason gives
+    # the silence to 0.1 ms: 60.04 ms reads 60.0.
     silence_ms = _silence_ms(ev["reason"])
-    assert WATCHDOG_S * 1e3 < silence_ms <= WATCHDOG_S * 1e3 + 5.0, ev
+    assert WATCHDOG_S * 1e3 <= silence_ms <= WATCHDOG_S * 1e3 + 5.0, ev
     assert stats["lowstate_withheld"] > 0
     # On the one monotonic clock: the last state went out one 2 ms tick before the fault, so the loop damps about
     # 2 ms before the limit at the earliest, and within 5 ms after it.
