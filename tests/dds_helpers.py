@@ -38,12 +38,13 @@ T = TypeVar("T")
 
 def walked_blind(failed: bool, host_stall_ms: float) -> str | None:
     """For :func:`on_a_quiet_host` around a walk over DDS with the :data:`PATIENT` watchdog: a failed walk through
-    a stall of the fake robot longer than the Go2's own state watchdog measured the host. On the robot that stall
-    would have damped the run; here the policy walked on for that long without a state (falls were seen beside
-    CPU hogs, after stalls of 60-70 ms)."""
+    a stall of the fake robot or the loop longer than the Go2's own state watchdog measured the host. On the robot
+    that stall would have damped the run; here the policy walked on for that long without a fresh state (falls
+    were seen beside four CPU hogs, after stalls of 60-70 ms)."""
     limit_ms = _GO2.safety.state_timeout_s * 1e3
     if failed and host_stall_ms > limit_ms:
-        return f"the host held the fake robot up {host_stall_ms:.0f} ms, past the Go2's {limit_ms:.0f} ms watchdog"
+        return (f"the host held the fake robot or the loop up {host_stall_ms:.0f} ms, past the Go2's {limit_ms:.0f} "
+                "ms watchdog")
     return None
 
 

@@ -79,6 +79,8 @@ class _Attempt:
     sim_summary: dict = dataclasses.field(default_factory=dict)
     #: How late the policy's targets reached the motors (None when POLICY never ran or the log is missing).
     latency: Any = None
+    #: How late the loop's latest tick started (ms): the longest the host held the loop up.
+    loop_late_ms: float = 0.0
 
 
 def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract: Any, policy_path: Path,
@@ -122,6 +124,7 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
         with quiet_supervisor():
             result = run_session(opts, robot=robot, install_signals=False, on_tick=on_tick)
         attempt.exit_code, attempt.reason, attempt.fault = result.exit_code, result.reason, result.fault
+        attempt.loop_late_ms = result.timing.get("period_error", {}).get("max_us", 0.0) / 1e3
     except MasqDeployError as exc:
         # One scenario that cannot run (no fake robot, a refused start) fails its rows; the rest still run.
         attempt.reason = f"{type(exc).__name__}: {exc}"
@@ -240,7 +243,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
                     break
                 stalls.append(stall)
             walls[sc.name] = wall
-            host_stalls[sc.name] = float((att.sim_summary or {}).get("stall_max_ms", 0.0))
+            host_stalls[sc.name] = max(float((att.sim_summary or {}).get("stall_max_ms", 0.0)), att.loop_late_ms)
             rec = att.rec
             extra = {}
             if rec.t_start is not None:

@@ -181,8 +181,8 @@ class EvalReport:
     latency: dict[str, CommandLatency] = dataclasses.field(default_factory=dict)
     #: Scenario -> :attr:`TraceRecorder.entry_offset`: where STAND left the joints (absent when POLICY never started).
     entry_offsets: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
-    #: Scenario -> the fake robot's longest stall (ms) in the run scored, from its own record (HIL only): a silence
-    #: its host made, which the policy walked through blind.
+    #: Scenario -> the longest the host held up the fake robot (its own stall record) or the control loop (its
+    #: latest tick start), in ms, in the run scored (HIL only): a silence the policy walked through blind.
     host_stall_ms: dict[str, float] = dataclasses.field(default_factory=dict)
 
     @property

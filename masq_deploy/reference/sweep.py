@@ -43,7 +43,8 @@ class Trial:
     #: Largest |roll| or |pitch| (rad) over the run; NaN when POLICY never started.
     max_tilt: float
     wall_s: float
-    #: The fake robot's longest stall (ms) in the trial, from its own record; 0 in lockstep.
+    #: The longest the host held up the fake robot or the loop (ms) in the trial
+    #: (:attr:`~masq_deploy.reference.scoring.EvalReport.host_stall_ms`); 0 in lockstep.
     host_stall_ms: float = 0.0
 
     @property
@@ -61,7 +62,7 @@ class Trial:
         if self.draw is not None:
             what += f"; {self.draw.describe()}"
         if self.host_stall_ms:
-            what += f"; the host held the fake robot up {self.host_stall_ms:.0f} ms at most"
+            what += f"; the host held the fake robot or the loop up {self.host_stall_ms:.0f} ms at most"
         return f"{self.scenario} #{self.index}: {what}"
 
 

@@ -80,10 +80,10 @@ def test_a_lockstep_sweep_meets_the_same_robots_in_every_scenario_and_names_each
     assert failure.startswith("shove #0: fell at ") and "max_tilt" in failure and expected[0].describe() in failure
     assert f"  {failure}" in table and re.search(r"\n2/4 trials pass; [0-9.]+ s wall in all$", table), table
     assert "start pose: lying; per lockstep trial: sensor noise 0..0.01 in 70% of trials" in table
-    # A trial over DDS names the longest stall its fake robot's host made: the policy walked that long blind.
+    # A trial over DDS names the longest stall its host made: the policy walked that long blind.
     held = dataclasses.replace(shoved[0], draw=None, host_stall_ms=64.4)
     assert held.failure() == failure.replace(f"; {expected[0].describe()}", "") + (
-        "; the host held the fake robot up 64 ms at most")
+        "; the host held the fake robot or the loop up 64 ms at most")
     # The draws are the sweep's own: another seed meets other robots.
     other = sweep_lockstep(DEFAULT_POLICY, [walk], trials=1, seed=6, robot=ROBOT)
     assert other.trials[0].draw != expected[0]
