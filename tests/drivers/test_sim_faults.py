@@ -118,10 +118,10 @@ def test_a_stall_of_the_fake_robot_is_measured_and_reported(stall_s: float) -> N
         assert kind == "stall" and sim_t == pytest.approx(1.0, abs=0.003), stats["faults_fired"]
         # The stall that began nearest the fault: the host can add others, longer ones too.
         stall = min(stats["stalls"], key=lambda s: abs(s[0] - fired), default=None)
-        return np.array([st for st, _ in seen]), fired, stall, stats
+        return np.array([st for st, _ in seen]), fired, stall, stats, robot.stderr
 
     def spoiled(run) -> str | None:
-        _, fired, stall, _ = run
+        _, fired, stall, _, _ = run
         # It starts at the deadline of the tick after the frozen one, 2 ms after the frozen tick's deadline. That
         # tick fired the fault when it started, late by what the host held it up: 5 ms or more, and that delay is a
         # stall the fault's joins, from the frozen tick's deadline. Its start then measures the host.
@@ -129,7 +129,7 @@ def test_a_stall_of_the_fake_robot_is_measured_and_reported(stall_s: float) -> N
             return f"the host held the fake robot up {(fired - stall[0]) * 1e3:.1f} ms before the fault fired"
         return None
 
-    stamps, fired, stall, stats = on_a_quiet_host(attempt, spoiled)
+    stamps, fired, stall, stats, stderr = on_a_quiet_host(attempt, spoiled)
     assert stall is not None, stats
     t_stall, ms = stall
     assert -0.0021 < t_stall - fired <= 0.0021, (t_stall, fired)
@@ -147,6 +147,7 @@ def test_a_stall_of_the_fake_robot_is_measured_and_reported(stall_s: float) -> N
     i = int(near[np.argmax(gaps[near])])
     assert stall_s - 0.005 < gaps[i] < stall_s + 0.06, f"the driver saw a {gaps[i] * 1e3:.1f} ms gap"
     assert abs(t_stall - stamps[i]) < 0.02, (t_stall, stamps[i])
+    assert "held up" in stderr and "state watchdog" in stderr
 
 
 def test_stall_behind_finds_only_a_stall_that_covers_the_watchdog_window() -> None:

@@ -106,10 +106,10 @@ def test_state_stream_stop_damps_within_a_tick_of_the_watchdogs_limit(tmp_path, 
     assert result.final_mode == "DAMPING" and result.exit_code == 1
     assert result.fault is not None and result.fault.kind == "state_timeout", result.fault
     ev = next(e for e in _events(result.run_dir) if e["kind"] == "state_timeout")
-    assert _silence_ms(ev["reason"]) == _silence_ms(result.fault.reason)
     # The first 2 ms tick past the limit trips: the silence is the limit, plus at most that tick's period and how
     # late it started. The reason gives the silence to 0.1 ms (60.04 ms reads 60.0).
     silence_ms = _silence_ms(ev["reason"])
+    assert silence_ms == _silence_ms(result.fault.reason)
     late_ms = result.fault.tick_late_s * 1e3
     assert WATCHDOG_S * 1e3 <= silence_ms <= WATCHDOG_S * 1e3 + 2.0 + late_ms + 0.1, (ev, late_ms)
     # The silence is the fault's: the fake robot withheld states, and the run kept (above) read its last state
