@@ -76,14 +76,17 @@ def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_p
     assert json.loads((run_dir / "timing.json").read_text())["ticks"] > 4000
 
 
+@pytest.mark.realtime
 def test_a_stalled_fake_robot_trips_the_watchdog_and_the_dry_run_names_the_cause(
     tmp_path: Path, example_policy_path: Path
 ) -> None:
-    # The fake robot freezes for 400 ms (physics and publishing) while walking, as a host that does not run it
-    # would, past a 250 ms state watchdog that the test host's own stalls do not reach.
+    # In real time: the fake robot freezes for 400 ms (physics and publishing) while walking, as a host that does
+    # not run it would, past a 250 ms state watchdog that the test host's own stalls do not reach.
     proc = subprocess.run(
         _cli(
             "dry-run",
+            "--clock",
+            "wall",
             "--robot",
             str(patient_config_file(tmp_path)),
             "--policy",
@@ -109,6 +112,27 @@ def test_a_stalled_fake_robot_trips_the_watchdog_and_the_dry_run_names_the_cause
     assert "check --latency" in note
     summary = json.loads(next(line for line in proc.stdout.splitlines() if "sim: stopped" in line).split("stopped ")[1])
     assert summary["fault_stall"] == 1 and summary["stalls_over_state_timeout"] >= 1
+
+
+def test_on_sim_time_a_stalled_fake_robot_pauses_the_clock_and_the_dry_run_finishes(
+    tmp_path: Path, example_policy_path: Path
+) -> None:
+    # The same 400 ms freeze on the simulated clock (the default), against the Go2's own 20 ms watchdog: a host that
+    # does not run the fake robot stops its time too, so the controller sees no silence at all.
+    proc = subprocess.run(
+        _cli("dry-run", "--policy", str(example_policy_path), "--auto", "--duration", "10", "--runs", str(tmp_path),
+             "--no-record", "--sim-arg=--fault=6:stall:0.4"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "ended: finished (mode PASSIVE)" in proc.stdout
+    summary = json.loads(next(line for line in proc.stdout.splitlines() if "sim: stopped" in line).split("stopped ")[1])
+    assert summary["fault_stall"] == 1
+    assert "state_timeout" not in proc.stdout
+    assert "max 0 ticks" in next(line for line in proc.stdout.splitlines() if line.startswith("command latency"))
 
 
 def _entered_policy(runs: Path) -> bool:

@@ -74,7 +74,10 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", action="append", default=None, metavar="NAME",
                    help="run only these scenarios (repeatable)")
     p.add_argument("--runs", type=Path, default=None, help="keep the HIL run directories here (default: discard)")
-    p.add_argument("--no-rt", action="store_true", help="HIL: do not ask for real-time priority")
+    p.add_argument("--clock", choices=("sim", "wall"), default="sim",
+                   help="HIL: sim (default), the fake robot's simulated clock, in lockstep over DDS, so the host's "
+                        "timing changes nothing; wall: real time, as on the robot")
+    p.add_argument("--no-rt", action="store_true", help="HIL with --clock wall: do not ask for real-time priority")
     p.add_argument("--robot", default="go2", help="robot config name or .toml path (default go2)")
     p.add_argument("--start-pose", choices=REST_POSES, default="lying",
                    help="the fake robot's pose before STAND stands it up (default lying, as a robot is powered on)")
@@ -134,6 +137,8 @@ def evaluate(args: argparse.Namespace) -> int:
         policy = expert_policy(robot, reference_contract(robot))
     else:
         policy = args.policy or DEFAULT_POLICY
+    if args.clock != "sim" and not args.hil:
+        raise ConfigError("--clock: only HIL (--hil) has a choice of clocks; lockstep runs on its own")
     if args.seed is not None and (args.trials is None or args.hil):
         raise ConfigError("--seed: only a lockstep sweep (--trials without --hil) draws robots")
     if args.trials is not None:
@@ -141,7 +146,8 @@ def evaluate(args: argparse.Namespace) -> int:
 
         if args.hil:
             sweep = sweep_hil(policy, scenarios, trials=args.trials, progress=progress, robot_name=args.robot,
-                              robot=robot, realtime=not args.no_rt, run_root=args.runs, start_pose=args.start_pose)
+                              robot=robot, realtime=not args.no_rt, run_root=args.runs, start_pose=args.start_pose,
+                              clock=args.clock)
         else:
             sweep = sweep_lockstep(policy, scenarios, trials=args.trials, seed=args.seed or 0, robot=robot,
                                    start_pose=args.start_pose, progress=progress)
@@ -150,7 +156,7 @@ def evaluate(args: argparse.Namespace) -> int:
         return 0 if sweep.passed else 1
     if args.hil:
         report = evaluate_hil(policy, scenarios, robot_name=args.robot, robot=robot, realtime=not args.no_rt,
-                              run_root=args.runs, progress=progress, start_pose=args.start_pose)
+                              run_root=args.runs, progress=progress, start_pose=args.start_pose, clock=args.clock)
     else:
         report = evaluate_lockstep(policy, scenarios, robot=robot, progress=progress, start_pose=args.start_pose)
     print(f"heading hold: {'on' if robot.heading.hold else 'off'}")

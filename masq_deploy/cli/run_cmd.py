@@ -86,6 +86,14 @@ def _add_dry(p: argparse.ArgumentParser) -> None:
     _common(p)
     p.add_argument("--iface", default="lo", help="interface for the fake robot link (default lo)")
     p.add_argument(
+        "--clock",
+        choices=("sim", "wall"),
+        default="sim",
+        help="sim (default): the fake robot owns the clock and the loop runs on it, in lockstep over the same DDS "
+        "link, so no host stall reads as a robot fault; wall: both sides in real time, as on the robot (with "
+        "'check --latency', whether this host can run it)",
+    )
+    p.add_argument(
         "--sim-arg",
         action="append",
         default=[],
@@ -94,7 +102,7 @@ def _add_dry(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _options(args: argparse.Namespace, *, interface: str | None, domain: int | None) -> Any:
+def _options(args: argparse.Namespace, *, interface: str | None, domain: int | None, clock: str = "wall") -> Any:
     """The run's options from the flags (and the log level from -v)."""
     from masq_deploy.runtime.session import RunOptions
 
@@ -115,6 +123,7 @@ def _options(args: argparse.Namespace, *, interface: str | None, domain: int | N
         realtime=not args.no_rt,
         cpu=args.cpu,
         heading_hold=args.heading_hold,
+        clock=clock,
     )
 
 
@@ -179,7 +188,7 @@ def dry_run(args: argparse.Namespace) -> int:
     from masq_deploy.runtime.session import preflight
 
     domain = args.domain if args.domain is not None else random.Random(os.getpid() ^ time.time_ns()).randrange(100, 230)
-    opts = _options(args, interface=args.iface, domain=domain)
+    opts = _options(args, interface=args.iface, domain=domain, clock=args.clock)
     # A bad config, policy or profile ends here, before the fake robot starts.
     checked = preflight(opts)
     # The fake robot logs the commands that reached its motors, and the loop what it sent: the command latency.
@@ -191,7 +200,7 @@ def dry_run(args: argparse.Namespace) -> int:
         domain,
         robot=args.robot,
         interface=args.iface,
-        args=[*args.sim_arg, f"--command-log={command_log}"],
+        args=[f"--clock={args.clock}", *args.sim_arg, f"--command-log={command_log}"],
         parent_pid=os.getpid(),
         own_session=True,
     )

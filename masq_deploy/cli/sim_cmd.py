@@ -11,6 +11,7 @@ from pathlib import Path
 
 from masq_deploy.cli import command
 from masq_deploy.config import REST_POSES
+from masq_deploy.drivers.mujoco_sim.server import ANSWER_TIMEOUT_S, CLOCKS
 
 
 def _add(p: argparse.ArgumentParser) -> None:
@@ -43,6 +44,27 @@ def _add(p: argparse.ArgumentParser) -> None:
         metavar="MOTOR:RAD",
         help="add a constant error to one motor's reported position (repeatable)",
     )
+    p.add_argument(
+        "--clock",
+        choices=CLOCKS,
+        default="wall",
+        help="wall: serve in real time (default, as the robot); sim: own a simulated clock on rt/masq_sim/clock and "
+        "step each tick once the controller has answered it (lockstep; what dry-run uses)",
+    )
+    p.add_argument(
+        "--answer-timeout",
+        type=float,
+        default=ANSWER_TIMEOUT_S,
+        metavar="S",
+        help=f"with --clock sim: wall seconds a tick waits for a controller that has answered before (default "
+        f"{ANSWER_TIMEOUT_S:g}); a hung controller still sees time pass",
+    )
+    p.add_argument(
+        "--trace",
+        default=None,
+        metavar="FILE.npz",
+        help="on exit, write the ground truth of every tick (simulator time, qpos, qvel), to compare two runs",
+    )
     p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
     p.add_argument("--quiet", action="store_true", help="print only the ready line and the summary")
     p.add_argument("--parent-pid", type=int, default=None, help="exit when this process is gone")
@@ -61,15 +83,14 @@ def run(args: argparse.Namespace) -> int:
     """Serve until SIGINT/SIGTERM or --duration, then print the counters as JSON."""
     from masq_deploy.config import load_robot_config
     from masq_deploy.drivers.mujoco_sim.physics import SimFaults
-    from masq_deploy.drivers.mujoco_sim.server import ScheduledFault, SimServer
+    from masq_deploy.drivers.mujoco_sim.server import ScheduledFault, SimServer, save_trace
     from masq_deploy.errors import ConfigError
 
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="sim: %(message)s")
     robot = load_robot_config(args.robot)
-    if args.command_log is not None:
-        log_dir = Path(args.command_log).resolve().parent
-        if not log_dir.is_dir():
-            raise ConfigError(f"--command-log {args.command_log}: directory {log_dir} does not exist")
+    for flag, value in (("--command-log", args.command_log), ("--trace", args.trace)):
+        if value is not None and not Path(value).resolve().parent.is_dir():
+            raise ConfigError(f"{flag} {value}: directory {Path(value).resolve().parent} does not exist")
     schedule = [ScheduledFault.parse(f) for f in args.fault]
     offsets = {}
     for text in args.encoder_offset:
@@ -96,6 +117,9 @@ def run(args: argparse.Namespace) -> int:
         pose=args.pose,
         seed=args.seed,
         command_log=args.command_log is not None,
+        clock=args.clock,
+        answer_timeout_s=args.answer_timeout,
+        trace=args.trace is not None,
     )
     if args.viewer:
         server.sim.open_viewer()
@@ -118,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         print(
             f"masq-deploy sim: ready on {args.iface} domain {args.domain} "
-            f"({robot.dds.lowstate_topic} at {robot.rates.command_hz} Hz)",
+            f"({robot.dds.lowstate_topic} at {robot.rates.command_hz} Hz, {args.clock} clock)",
             flush=True,
         )
         server.run(args.duration)
@@ -126,6 +150,8 @@ def run(args: argparse.Namespace) -> int:
         server.close()
         if args.command_log is not None:
             server.stats["command_log_entries"] = server.command_log.save(args.command_log, server.sim_ms)
+        if args.trace is not None:
+            server.stats["trace_ticks"] = save_trace(args.trace, server.trace)
     summary = {**dict(sorted(server.stats.items())), **server.timing_report()}
     print("masq-deploy sim: stopped " + json.dumps(summary), flush=True)
     sys.stdout.flush()

@@ -1,4 +1,5 @@
-"""The scenario table in real time over DDS: ``masq-deploy sim`` in its own process, the run path here.
+"""The scenario table over DDS: ``masq-deploy sim`` in its own process, the run path here, on the fake robot's
+simulated clock (lockstep, the default) or in real time.
 
 Each scenario starts a fresh fake robot, runs :func:`~masq_deploy.runtime.session.run_session` against it with
 the scenario as a command profile, and records what the loop measured beside the ground truth the fake robot
@@ -84,7 +85,8 @@ class _Attempt:
 
 
 def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract: Any, policy_path: Path,
-                  entry: float, realtime: bool, root: Path, tmp: Path, start_pose: str) -> _Attempt:
+                  entry: float, realtime: bool, root: Path, tmp: Path, start_pose: str, clock: str,
+                  model: Path | None) -> _Attempt:
     from masq_deploy.drivers.mujoco_sim.latency import SentCommands
     from masq_deploy.drivers.mujoco_sim.process import SimProcess
     from masq_deploy.errors import MasqDeployError
@@ -99,8 +101,12 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
               for p in sc.pushes]
     command_log = tmp / f"{sc.name}.commands.npz"
     command_log.unlink(missing_ok=True)
-    sim = SimProcess(domain, robot=robot_name, args=[*faults, f"--command-log={command_log}", f"--pose={start_pose}"],
-                     duration=sc.duration_s + 30.0, parent_pid=os.getpid())
+    sim_args = [f"--clock={clock}", *faults, f"--command-log={command_log}", f"--pose={start_pose}"]
+    if model is not None:
+        sim_args.append(f"--model={model}")
+    # A bound on the fake robot's wall time: a lockstep run on a slow host takes longer than its simulated time.
+    sim = SimProcess(domain, robot=robot_name, args=sim_args, duration=3 * sc.duration_s + 60.0,
+                     parent_pid=os.getpid())
     rec = TraceRecorder(robot, contract)
     attempt = _Attempt(exit_code=1, reason="not started", rec=rec, wall_s=0.0)
     reader = None
@@ -109,8 +115,9 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
     try:
         sim.start()
         # Real-time priority from before the first participant on this domain: CycloneDDS's receive
-        # threads start with it and inherit it, so the states reach the loop on time.
-        if realtime:
+        # threads start with it and inherit it, so the states reach the loop on time. On simulated time the host's
+        # timing changes nothing.
+        if realtime and clock == "wall":
             stack.enter_context(realtime_priority())
         reader = _SportStateReader(robot, domain, rec)
 
@@ -120,7 +127,8 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
             sent.on_tick(loop)
 
         opts = RunOptions(robot=robot_name, policy=policy_path, interface="lo", domain=domain, auto=True,
-                          profile=profile, run_root=root, realtime=realtime, keyboard=False, use_remote=False)
+                          profile=profile, run_root=root, realtime=realtime and clock == "wall", keyboard=False,
+                          use_remote=False, clock=clock)
         with quiet_supervisor():
             result = run_session(opts, robot=robot, install_signals=False, on_tick=on_tick)
         attempt.exit_code, attempt.reason, attempt.fault = result.exit_code, result.reason, result.fault
@@ -169,8 +177,8 @@ def refuse_lockstep_latency(scenarios: Sequence[Scenario]) -> None:
 def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SCENARIOS, *, robot_name: str = "go2",
                  robot: RobotConfig | None = None, realtime: bool = True, run_root: Path | None = None,
                  stall_reruns: int = 1, progress: Callable[[str], None] | None = None,
-                 start_pose: str = "lying") -> EvalReport:
-    """The scenario table in real time over DDS: ``masq-deploy sim`` in its own process, the run path here.
+                 start_pose: str = "lying", clock: str = "sim", model: str | Path | None = None) -> EvalReport:
+    """The scenario table over DDS: ``masq-deploy sim`` in its own process, the run path here.
 
     Per scenario: start the fake robot on a fresh loopback domain (a push scenario schedules its push there, at
     the simulator time POLICY is expected to start plus the push's ``at_s``), run
@@ -178,10 +186,11 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
     (stand, walk ``duration_s``, sit), and record the ground truth the fake robot publishes on
     rt/sportmodestate beside what the loop measured.
 
-    A scenario whose run the state watchdog ended while the host held up the fake robot (its own record shows a
-    stall covering the watchdog's window) or the control loop (the tripping tick started that late) says nothing
-    about the policy; it is run again, up to ``stall_reruns`` times, and the table says so in a
-    ``host_stall_rerun`` row.
+    On the fake robot's simulated clock (``clock="sim"``) the host's timing changes nothing: two runs of a scenario
+    are the same run. In real time (``clock="wall"``), a scenario whose run the state watchdog ended while the host
+    held up the fake robot (its own record shows a stall covering the watchdog's window) or the control loop (the
+    tripping tick started that late) says nothing about the policy; it is run again, up to ``stall_reruns`` times,
+    and the table says so in a ``host_stall_rerun`` row.
 
     Args:
         policy_path: The ``.onnx`` file.
@@ -190,12 +199,14 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
         robot_name: Robot config of both sides.
         robot: The control side's config, when it differs from ``robot_name``'s (the fake robot still loads
             ``robot_name``): e.g. with the heading hold switched off.
-        realtime: Ask for real-time priority for the control loop, as ``masq-deploy dry-run`` does.
+        realtime: With ``clock="wall"``: ask for real-time priority for the control loop.
         run_root: Where the run directories go; a temporary directory when None.
-        stall_reruns: How many times a scenario ended by a stall of the fake robot is run again.
+        stall_reruns: With ``clock="wall"``: how many times a scenario ended by a host stall is run again.
         progress: Called with each finished scenario's name.
         start_pose: The fake robot's pose at rest before the session stands it up (``masq-deploy sim --pose``):
             "lying", as the robot is powered on, or "standing".
+        clock: "sim", the fake robot's simulated clock (lockstep), or "wall", real time.
+        model: Another Go2 MJCF for the fake robot (``masq-deploy sim --model``), or None for the bundled one.
 
     Returns:
         The report. A push scenario adds the push's measured start after POLICY entry (``push_at_s``). Each
@@ -214,6 +225,9 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
     refuse_lockstep_latency(scenarios)
     if start_pose not in REST_POSES:
         raise ValueError(f"start pose must be one of {', '.join(REST_POSES)}, got {start_pose!r}")
+    if clock not in ("sim", "wall"):
+        raise ValueError(f"clock must be sim or wall, got {clock!r}")
+    model = Path(model).resolve() if model is not None else None
     configure_cyclonedds("lo")
     robot = robot if robot is not None else load_robot_config(robot_name)
     policy_path = Path(policy_path)
@@ -228,22 +242,24 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
     with tempfile.TemporaryDirectory(prefix="masq-hil-") as tmp:
         root = run_root if run_root is not None else Path(tmp)
         for sc in scenarios:
-            # The fake robot's clock starts with its process; POLICY starts after discovery, sport-mode release
-            # and STAND, so a push is timed from the entries seen so far.
+            # POLICY starts after sport-mode release and STAND, so a push is timed from the entries seen so far (on
+            # simulated time the first scenario's entry is every scenario's; in real time the fake robot's clock
+            # starts with its process, and discovery takes a host-dependent while).
             entry = float(np.median(entries)) if entries else 3.0
             stalls: list[float] = []
             wall = 0.0
             while True:
                 att = _run_scenario(sc, robot=robot, robot_name=robot_name, contract=contract,
                                     policy_path=policy_path, entry=entry, realtime=realtime, root=root,
-                                    tmp=Path(tmp), start_pose=start_pose)
+                                    tmp=Path(tmp), start_pose=start_pose, clock=clock, model=model)
                 wall += att.wall_s
-                stall = host_stall(att, robot.safety.state_timeout_s)
+                stall = host_stall(att, robot.safety.state_timeout_s) if clock == "wall" else None
                 if stall is None or len(stalls) >= stall_reruns:
                     break
                 stalls.append(stall)
             walls[sc.name] = wall
-            host_stalls[sc.name] = max(float((att.sim_summary or {}).get("stall_max_ms", 0.0)), att.loop_late_ms)
+            if clock == "wall":
+                host_stalls[sc.name] = max(float((att.sim_summary or {}).get("stall_max_ms", 0.0)), att.loop_late_ms)
             rec = att.rec
             extra = {}
             if rec.t_start is not None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -37,7 +38,8 @@ class ControlLoop:
         estimator: ``update(state) -> estimate`` with projected_gravity, base_ang_vel, base_lin_vel.
         policy: An OnnxPolicy (``contract``, ``reset()``, ``step(obs)``), or None to only stand and sit.
         operator: Operator input shared with input threads.
-        clock: Time source; a :class:`MonotonicClock` when None.
+        clock: Time source; a :class:`MonotonicClock` when None. Deadlines, watchdogs, the gait clock and telemetry
+            run on it (a simulated clock in lockstep); each section's compute cost is measured on the wall clock.
         telemetry: Called with a dict per tick; must not block (a bounded queue's put_nowait).
         use_remote: Decode the Go2's wireless remote from LowState into operator input.
         on_tick: Called after each tick with the loop (for the autopilot and tests).
@@ -156,21 +158,22 @@ class ControlLoop:
     # ---- one tick ---------------------------------------------------------------------------------
     def tick(self, deadline: float) -> None:
         """Run one tick whose nominal start is ``deadline``."""
-        clk, tm = self.clock, self.timing
+        clk, tm, wall = self.clock, self.timing, time.perf_counter
         start = clk.now()
+        w0 = wall()
         tm.begin(deadline, start)
         k = self.tick_count
 
         self.state = st = self.driver.read()
-        t1 = clk.now()
-        tm.section("read", t1 - start)
+        t1 = wall()
+        tm.section("read", t1 - w0)
 
         if st.seq != self._last_seq:
             self.estimate = self.estimator.update(st)
             self._last_seq = st.seq
             if self.remote is not None:
                 self.remote.update(st.wireless_remote, start)
-        t2 = clk.now()
+        t2 = wall()
         tm.section("estimate", t2 - t1)
 
         for reason in self.operator.pop_estops():
@@ -187,7 +190,7 @@ class ControlLoop:
                 self._enter_policy(k)
             if self.sup.mode is Mode.POLICY and (k - self._policy_phase) % self.decimation == 0:
                 self._policy_step()
-        t3 = clk.now()
+        t3 = wall()
         tm.section("policy", t3 - t2)
 
         cmd = self.sup.tick(
@@ -200,21 +203,21 @@ class ControlLoop:
         )
         if self.sup.mode is not Mode.POLICY:
             self._policy_ok = True
-        t4 = clk.now()
+        t4 = wall()
         tm.section("safety", t4 - t3)
 
         sent = self.driver.write(cmd)
-        t5 = clk.now()
+        t5 = wall()
         tm.section("write", t5 - t4)
 
         if self.telemetry is not None:
             self.telemetry(self._record(start, sent))
         if self.on_tick is not None:
             self.on_tick(self)
-        end = clk.now()
+        end = wall()
         tm.section("telemetry", end - t5)
-        if tm.end(deadline, start, end):
-            self.sup.note("overrun", f"tick {k} took {(end - start) * 1e3:.2f} ms", throttle=True)
+        if tm.end(deadline, start, clk.now(), compute=end - w0):
+            self.sup.note("overrun", f"tick {k} took {(end - w0) * 1e3:.2f} ms", throttle=True)
         self.tick_count += 1
 
     def _check_operator(self, now: float) -> None:
@@ -254,6 +257,9 @@ class ControlLoop:
         raised again.
         """
         clk = self.clock
+        # The schedule starts at the first instant the clock lets the loop act: at once on a wall clock; on a
+        # simulated one, the first tick the loop has not answered yet (activation's command answered the current one).
+        clk.sleep_until(clk.now())
         t0 = clk.now()
         k = 0
         try:

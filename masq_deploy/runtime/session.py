@@ -56,6 +56,9 @@ class RunOptions:
     sit_timeout_s: float = 6.0
     #: Heading hold on or off for this run; None keeps the robot config's [heading] hold.
     heading_hold: bool | None = None
+    #: Whose clock the loop runs on: "wall" (the robot's only one), or "sim", the fake robot's simulated clock
+    #: (lockstep over the same DDS link; see :mod:`~masq_deploy.drivers.mujoco_sim.simtime`).
+    clock: str = "wall"
 
 
 @dataclasses.dataclass
@@ -139,7 +142,8 @@ def run_session(
     Args:
         opts: The run's options.
         driver: The robot link; a :class:`~masq_deploy.drivers.go2.go2.Go2Driver` on the options' interface
-            and domain when None (tests pass a lockstep SimDriver).
+            and domain when None (on the fake robot's simulated clock with ``opts.clock == "sim"``; tests pass a
+            lockstep SimDriver).
         robot: The robot config; loaded from ``opts.robot`` when None.
         clock: The loop's clock; the real monotonic clock when None.
         estimator: The state estimator; the Go2 estimator when None.
@@ -165,7 +169,11 @@ def run_session(
     rundir.write_json("contract.json", policy.contract.to_dict())
     rundir.write_json("options.json", dataclasses.asdict(opts))
     telemetry = None
-    if driver is None:
+    if driver is None and opts.clock == "sim":
+        from masq_deploy.drivers.mujoco_sim.simtime import sim_time_driver
+
+        driver, clock = sim_time_driver(robot, interface=opts.interface, domain=opts.domain)
+    elif driver is None:
         from masq_deploy.drivers.go2.go2 import Go2Driver
 
         driver = Go2Driver(robot, interface=opts.interface, domain=opts.domain)

@@ -39,9 +39,10 @@ class LoopTiming:
         """Add ``seconds`` of compute to a section of the current tick."""
         self.sections[name][self._i] += seconds
 
-    def end(self, deadline: float, start: float, end: float) -> bool:
-        """The tick's work is done; returns True when it overran (finished past the next deadline)."""
-        self.compute[self._i] = end - start
+    def end(self, deadline: float, start: float, end: float, compute: float | None = None) -> bool:
+        """The tick's work is done at ``end`` (the loop's clock); returns True when it overran (finished past the
+        next deadline). ``compute`` is the tick's cost on the wall clock (s), when the loop's clock is another."""
+        self.compute[self._i] = end - start if compute is None else compute
         self.ticks += 1
         over = end > deadline + self.period
         if over:

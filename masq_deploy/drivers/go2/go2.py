@@ -32,7 +32,8 @@ class Go2Driver(Driver):
         domain: DDS domain id; defaults to the config's ``dds.domain``.
         transport: The network seam; a :class:`DdsTransport` on ``interface``/``domain`` when None.
         release_sport_mode: Release sport mode through motion_switcher in :meth:`activate`.
-        clock: Time source (s) used to stamp states.
+        clock: Time source (s) used to stamp states: the loop's clock (a simulated one in lockstep). The wait for
+            the first state in :meth:`configure` is always on the wall clock.
     """
 
     name = "go2"
@@ -86,8 +87,8 @@ class Go2Driver(Driver):
     def _on_configure(self) -> None:
         self.transport.open()
         timeout = self.robot.dds.state_timeout_s
-        deadline = self.clock() + timeout
-        while self.clock() < deadline:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
             self._poll()
             if self._state.seq:
                 return

@@ -45,6 +45,14 @@ STALLS_KEPT = 64
 #: Most LowCmd frames kept waiting for the ticks that catch up on a stall: a controller's 128 ms at 500 Hz, past
 #: the 100 ms after which :meth:`SimServer.run` skips the missed ticks instead.
 CMD_BACKLOG = 64
+#: The clocks the fake robot can run on: real time, or a simulated clock of its own (lockstep).
+CLOCKS = ("sim", "wall")
+#: In lockstep, how long (wall-clock s) a tick waits for a controller that has answered before: longer than any
+#: stall a busy host inflicts on a live controller, short enough that a hung one still sees time pass.
+ANSWER_TIMEOUT_S = 0.25
+#: In lockstep, before the first answer, how often (wall-clock s) the first LowState and clock sample go out again
+#: for a controller that is still starting (a DDS reader misses what was published before it matched).
+IDLE_REPUBLISH_S = 0.02
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,6 +120,11 @@ class SimServer:
         encoder_offset: Constant error added to some motors' reported q (rad), SDK index -> offset: a
             miscalibrated encoder, or a joint that reads outside its limits.
         command_log: Keep the :attr:`command_log`.
+        clock: "wall" to serve in real time; "sim" to own a simulated clock and step once the controller has
+            answered each tick (lockstep, see :mod:`~masq_deploy.drivers.mujoco_sim.simtime`).
+        answer_timeout_s: With ``clock="sim"``: wall-clock seconds to wait for the controller's answer to a tick,
+            once it has answered one, before the tick goes ahead without it.
+        trace: Keep the :attr:`trace` (the ground truth of every tick), to compare two runs.
     """
 
     def __init__(
@@ -129,7 +142,15 @@ class SimServer:
         sportstate_hz: float = 100.0,
         encoder_offset: dict[int, float] | None = None,
         command_log: bool = False,
+        clock: str = "wall",
+        answer_timeout_s: float = ANSWER_TIMEOUT_S,
+        trace: bool = False,
     ) -> None:
+        if clock not in CLOCKS:
+            raise ConfigError(f"clock {clock!r}: expected one of {', '.join(CLOCKS)}")
+        if not answer_timeout_s > 0:
+            raise ConfigError(f"answer timeout {answer_timeout_s!r}: expected a number of seconds > 0")
+        self.clock, self.answer_timeout_s = clock, float(answer_timeout_s)
         self.robot = robot
         self.sim = Go2Sim(robot, model_path, faults=faults, seed=seed)
         self.sim.reset(pose)
@@ -148,7 +169,9 @@ class SimServer:
         self._state_stopped_until: float | None = None
         self._dead_until: float | None = None
         self._drop_until: float | None = None
-        self._delayed: collections.deque[tuple[float, bytes]] = collections.deque()
+        self._delayed: collections.deque[tuple[float, bytes, int]] = collections.deque()
+        #: ``tick`` of the newest LowState published (ms); -1 before the first. The simulated clock carries it.
+        self.state_tick_sent = -1
         #: LowCmd frames taken from DDS and not yet fed to the motors, oldest first (see :meth:`_take_commands`).
         self._backlog: collections.deque[tuple[bytes, int]] = collections.deque(maxlen=CMD_BACKLOG)
         #: The deadline (monotonic s) of the tick :meth:`run` is in; None outside it.
@@ -176,6 +199,8 @@ class SimServer:
         #: With ``command_log``: the LowCmds that reached the motors, from which a controller that kept what it
         #: sent gets its command latency (:mod:`~masq_deploy.drivers.mujoco_sim.latency`). None when off.
         self.command_log: CommandLog | None = CommandLog() if command_log else None
+        #: With ``trace``: per tick, ``(simulator time (s), qpos, qvel)`` after its physics step. None when off.
+        self.trace: list[tuple[float, np.ndarray, np.ndarray]] | None = [] if trace else None
 
     # ---- DDS --------------------------------------------------------------------------------------
     def open(self) -> None:
@@ -197,6 +222,15 @@ class SimServer:
         self._cmd_reader = DataReader(dp, Topic(dp, dds.lowcmd_topic, LowCmd_), qos=backlog)
         self._state_writer = DataWriter(dp, Topic(dp, dds.lowstate_topic, LowState_), qos=rpc.WRITER_QOS)
         self._sport_writer = DataWriter(dp, Topic(dp, dds.sportstate_topic, SportModeState_), qos=rpc.WRITER_QOS)
+        if self.clock == "sim":
+            from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet
+
+            from masq_deploy.drivers.mujoco_sim.simtime import CLOCK_TOPIC, SimClock_
+
+            self._clock_writer = DataWriter(dp, Topic(dp, CLOCK_TOPIC, SimClock_), qos=rpc.WRITER_QOS)
+            self._cmd_waitset = WaitSet(dp)
+            mask = SampleState.Any | ViewState.Any | InstanceState.Any
+            self._cmd_waitset.attach(ReadCondition(self._cmd_reader, mask))
         self._servers = [
             rpc.RpcServer(
                 dp,
@@ -316,8 +350,6 @@ class SimServer:
             self.command_log.add(int(rx.crc), self.sim_ms)
 
     def _publish_state(self, now: float) -> None:
-        from masq_deploy.drivers.go2.codec import write_raw
-
         s = self.sim.state()
         tx = self._tx
         tx.q[:NUM_JOINTS] = s.q + self.encoder_offset
@@ -346,12 +378,18 @@ class SimServer:
             self.stats["lowstate_dropped"] += 1
             return
         if faults.latency_s > 0 or self._delayed:
-            self._delayed.append((now + faults.latency_s, bytes(frame)))
+            self._delayed.append((now + faults.latency_s, bytes(frame), tx.tick))
             while self._delayed and self._delayed[0][0] <= now:
-                write_raw(self._state_writer, self._delayed.popleft()[1])
-                self.stats["lowstate_sent"] += 1
+                _, late, tick = self._delayed.popleft()
+                self._send_state(late, tick)
             return
+        self._send_state(frame, tx.tick)
+
+    def _send_state(self, frame: bytes | memoryview, tick: int) -> None:
+        from masq_deploy.drivers.go2.codec import write_raw
+
         write_raw(self._state_writer, frame)
+        self.state_tick_sent = tick
         self.stats["lowstate_sent"] += 1
 
     def _publish_sport(self) -> None:
@@ -388,6 +426,9 @@ class SimServer:
         self._expire_faults()
         self._take_commands()
         self.sim.step(self.substeps)
+        if self.trace is not None:
+            d = self.sim.data
+            self.trace.append((self.sim.time, d.qpos.copy(), d.qvel.copy()))
         self._publish_state(now)
         if k % self.sport_every == 0:
             self._publish_sport()
@@ -396,6 +437,67 @@ class SimServer:
 
     # ---- real-time loop ----------------------------------------------------------------------------
     def run(self, duration: float | None = None) -> None:
+        """Serve until :meth:`stop` (or for ``duration`` s of wall time), on the server's clock."""
+        if self.clock == "sim":
+            self._run_lockstep(duration)
+        else:
+            self._run_realtime(duration)
+
+    def _run_lockstep(self, duration: float | None) -> None:
+        """Serve on a simulated clock: publish a tick's LowState and clock sample, wait for the controller's
+        answer, step; before the first answer, publish the first instant again and again without stepping.
+
+        ``duration`` bounds the wall time, as in real time: a process that stops by itself.
+        """
+        wall0 = time.monotonic()
+        k = 0
+        answered_once = False
+        self._publish_state(self.sim.time)
+        self._publish_sport()
+        self._send_clock()
+        while not self._stop.is_set() and (duration is None or time.monotonic() - wall0 < duration):
+            t_ns = round(self.sim.time * 1e9)
+            if not answered_once:
+                if not self._await_answer(t_ns, IDLE_REPUBLISH_S):
+                    # The same instant again, past the faults (no random draw depends on how long a start took).
+                    self._send_state(self._tx.encode(), self._tx.tick)
+                    self._send_clock()
+                    continue
+                answered_once = True
+            elif not self._await_answer(t_ns, self.answer_timeout_s):
+                self.stats["answer_timeouts"] += 1
+            self.step(self.sim.time, k)
+            k += 1
+            self._send_clock()
+        self.stats["ticks"] += k
+
+    def _send_clock(self) -> None:
+        from masq_deploy.drivers.go2.codec import write_raw
+        from masq_deploy.drivers.mujoco_sim.simtime import encode_clock
+
+        write_raw(self._clock_writer, encode_clock(round(self.sim.time * 1e9), self.state_tick_sent))
+        self.stats["clock_sent"] += 1
+
+    def _await_answer(self, t_ns: int, timeout_s: float) -> bool:
+        """Take LowCmd frames into the backlog until one answers the instant ``t_ns`` (its source timestamp is at
+        least that) or ``timeout_s`` of wall time has passed; returns whether one did."""
+        from cyclonedds.util import duration
+
+        from masq_deploy.drivers.go2.codec import take_raw_stamped
+
+        backlog = self._backlog
+        give_up = time.monotonic() + timeout_s
+        while True:
+            frames = take_raw_stamped(self._cmd_reader, CMD_BACKLOG)
+            backlog.extend(frames)
+            if any(stamp >= t_ns for _, stamp in frames):
+                return True
+            left = give_up - time.monotonic()
+            if left <= 0 or self._stop.is_set():
+                return False
+            self._cmd_waitset.wait(duration(seconds=min(left, 0.05)))
+
+    def _run_realtime(self, duration: float | None) -> None:
         """Serve in real time until :meth:`stop` (or for ``duration`` s of wall time).
 
         Each tick's start is checked against its deadline. A tick that starts more than ``STALL_S`` late is a
@@ -495,6 +597,18 @@ class SimServer:
         self._servers = []
         self._dp = None
         self.sim.close()
+
+
+def save_trace(path: str | Path, trace: list[tuple[float, np.ndarray, np.ndarray]]) -> int:
+    """Write a :attr:`SimServer.trace` as ``t`` (n,), ``qpos`` (n, nq) and ``qvel`` (n, nv) arrays; returns n."""
+    n = len(trace)
+    np.savez(
+        path,
+        t=np.array([t for t, _, _ in trace]),
+        qpos=np.array([q for _, q, _ in trace]).reshape(n, -1),
+        qvel=np.array([v for _, _, v in trace]).reshape(n, -1),
+    )
+    return n
 
 
 def stall_behind(summary: dict, t: float, state_timeout_s: float) -> tuple[float, float] | None:
