@@ -13,6 +13,7 @@ import argparse
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -64,8 +65,10 @@ def add_robot_link_arguments(p: argparse.ArgumentParser) -> None:
     _add_link_common(g)
 
 
-def robot_link_from_args(args: argparse.Namespace) -> Any:
+def robot_link_from_args(args: argparse.Namespace, clock: Callable[[], float] = time.monotonic) -> Any:
     """The :class:`~masq_deploy.remote.robot.RobotLink` the flags ask for (not open yet), or None.
+
+    ``clock`` is the control loop's: the operator's heartbeats are timed on it.
 
     Raises:
         ConfigError: A malformed endpoint, or one off loopback without credentials.
@@ -79,7 +82,7 @@ def robot_link_from_args(args: argparse.Namespace) -> Any:
     cfg = LinkConfig.for_robot(listen=args.zenoh_listen, connect=args.zenoh_connect, credentials=args.zenoh_credentials)
     # An unattended run (--auto) sets its velocity once; a streaming input would zero it after 0.5 s.
     op = OperatorInput(streaming=not args.auto)
-    return RobotLink(cfg, robot_id=args.robot_id, operator=op, require_operator=args.require_operator)
+    return RobotLink(cfg, robot_id=args.robot_id, operator=op, require_operator=args.require_operator, clock=clock)
 
 
 def _add_teleop(p: argparse.ArgumentParser) -> None:

@@ -136,16 +136,24 @@ def _session(args: argparse.Namespace, opts: Any, checked: Any, *, truth: bool =
     from masq_deploy.telemetry.rerun_sink import GroundTruth, rerun_sink_factory
 
     domain, interface = opts.domain, opts.interface
-    link = robot_link_from_args(args)
+    on_sim_time = {}
+    if opts.clock == "sim":
+        from masq_deploy.drivers.mujoco_sim.simtime import sim_time_driver
+
+        # Built here rather than in the session, so the zenoh link times its operators on the same clock.
+        driver, clock = sim_time_driver(checked.robot, interface=interface, domain=domain)
+        on_sim_time = {"driver": driver, "clock": clock}
+    link = robot_link_from_args(args, **({"clock": on_sim_time["clock"].now} if on_sim_time else {}))
     remote = {} if link is None else {"operator": link.operator, "sinks": [link.sink], "on_tick": link.on_tick}
     if on_tick is not None:
         remote["on_tick"] = _both(remote["on_tick"], on_tick) if "on_tick" in remote else on_tick
     with link if link is not None else contextlib.nullcontext():
         sinks = remote.pop("sinks", [])
         if args.view is not None or not args.no_record:
-            gt = GroundTruth(domain, interface or "lo") if truth and domain is not None else None
+            gt = GroundTruth(domain, interface or "lo", same_clock=bool(on_sim_time)) if truth and domain is not None \
+                else None
             sinks.insert(0, rerun_sink_factory(live=args.view, record=not args.no_record, ground_truth=gt))
-        result = run_session(opts, sinks=sinks, checked=checked, **remote)
+        result = run_session(opts, sinks=sinks, checked=checked, **remote, **on_sim_time)
     from masq_deploy.runtime.timing import LoopTiming
 
     print(f"run directory: {result.run_dir}")
@@ -223,12 +231,13 @@ def dry_run(args: argparse.Namespace) -> int:
         logs.cleanup()
         if sim.failed and sim.stderr.strip():
             print(f"fake robot: {sim.stderr.strip().splitlines()[-1]}", file=sys.stderr)
-        if result is not None:
+        if result is not None and args.clock == "wall":
             _explain(args, result, sim.summary)
 
 
 def _explain(args: argparse.Namespace, result: Any, summary: dict) -> None:
-    """Say so when the host, holding up the fake robot or this loop, caused a state-watchdog trip."""
+    """Say so when the host, holding up the fake robot or this loop, caused a state-watchdog trip (real time only:
+    on the simulated clock a stall of either side stops time for both)."""
     from masq_deploy.config import load_robot_config
     from masq_deploy.drivers.mujoco_sim.server import host_stall_behind
 

@@ -18,6 +18,7 @@ import select
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 from masq_deploy.runtime.operator import OperatorInput
 
@@ -57,8 +58,10 @@ def handle_key(op: OperatorInput, key: str, now: float) -> bool:
 class KeyboardThread:
     """Reads single key presses from a terminal in cbreak mode and applies them; restores the terminal."""
 
-    def __init__(self, op: OperatorInput) -> None:
+    def __init__(self, op: OperatorInput, clock: Callable[[], float] = time.monotonic) -> None:
         self.op = op
+        #: The control loop's clock: key presses are timed on it.
+        self.clock = clock
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="keyboard", daemon=True)
 
@@ -83,7 +86,7 @@ class KeyboardThread:
                 ready, _, _ = select.select([fd], [], [], 0.1)
                 if ready:
                     key = os.read(fd, 1).decode(errors="ignore")
-                    handle_key(self.op, key, time.monotonic())
+                    handle_key(self.op, key, self.clock())
         finally:
             with contextlib.suppress(termios.error):
                 termios.tcsetattr(fd, termios.TCSADRAIN, old)

@@ -243,7 +243,7 @@ def run_session(
 
             if KeyboardThread.available():
                 print("keys:" + HELP, flush=True)
-                keyboard = KeyboardThread(op)
+                keyboard = KeyboardThread(op, clock=loop.clock.now)
                 keyboard.start()
         if install_signals and threading.current_thread() is threading.main_thread():
 

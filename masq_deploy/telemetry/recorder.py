@@ -195,12 +195,12 @@ class _Scene:
 class _TruthReader:
     """A reader of the fake robot's rt/sportmodestate on a participant of its own.
 
-    The samples carry the fake robot's clock; they are placed on the loop's clock (``time.monotonic``, which
-    every DDS run uses and which all processes of the machine share) by the smallest arrival-minus-stamp
-    offset seen so far: the clock offset plus the smallest delivery latency.
+    The samples carry the fake robot's clock. On simulated time that is the loop's clock too (``same_clock``);
+    in real time they are placed on the loop's clock (``time.monotonic``, which all processes of the machine share)
+    by the smallest arrival-minus-stamp offset seen so far: the clock offset plus the smallest delivery latency.
     """
 
-    def __init__(self, topic: str, domain: int, interface: str) -> None:
+    def __init__(self, topic: str, domain: int, interface: str, *, same_clock: bool = False) -> None:
         from cyclonedds.domain import DomainParticipant
         from cyclonedds.sub import DataReader
         from cyclonedds.topic import Topic
@@ -214,7 +214,8 @@ class _TruthReader:
         self._dp = DomainParticipant(domain)
         self._reader = DataReader(self._dp, Topic(self._dp, topic, SportModeState_), qos=READER_QOS)
         self._buf = SportModeStateBuffer()
-        self._offset = float("inf")
+        self._offset = 0.0 if same_clock else float("inf")
+        self._same_clock = same_clock
 
     def poll(self) -> list[tuple[float, np.ndarray, np.ndarray, np.ndarray]]:
         """Samples since the last call: ``(loop time, position (3,), world velocity (3,), quat wxyz (4,))``."""
@@ -228,7 +229,8 @@ class _TruthReader:
             except ValueError:
                 continue
             stamp = b.stamp_sec + 1e-9 * b.stamp_nanosec
-            self._offset = min(self._offset, now - stamp)
+            if not self._same_clock:
+                self._offset = min(self._offset, now - stamp)
             out.append((stamp + self._offset, b.position.copy(), b.velocity.copy(), b.quaternion.copy()))
         return out
 
@@ -273,7 +275,11 @@ class Recorder:
         if self.live is not None and self.live.kind != "grpc":
             self._start_viewer()
         gt = spec.get("ground_truth")
-        self._truth = _TruthReader(spec["sportstate_topic"], gt["domain"], gt["interface"]) if gt else None
+        self._truth = (
+            _TruthReader(spec["sportstate_topic"], gt["domain"], gt["interface"], same_clock=gt["same_clock"])
+            if gt
+            else None
+        )
         self._build_rows(hz)
         self._log_static()
 

@@ -165,10 +165,12 @@ class GroundTruth:
     Attributes:
         domain: DDS domain id of the run.
         interface: Network interface of the run (``lo`` for the fake robot).
+        same_clock: The loop runs on the fake robot's simulated clock, so its stamps are loop time as they are.
     """
 
     domain: int
     interface: str = "lo"
+    same_clock: bool = False
 
 
 def _describe(run_dir: Path, robot: RobotConfig, contract: PolicyContract | None, truth: bool) -> list[str]:

@@ -1,0 +1,145 @@
+"""Simulated time over DDS: the fake robot's clock, the handshake, and what it makes exact.
+
+The end-to-end tests run the real run path (the Go2 driver over CycloneDDS) against ``masq-deploy sim --clock sim``
+in its own process. Nothing here depends on how busy the host is: on simulated time a host that holds either side
+up stops the clock for both.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
+
+from masq_deploy.drivers.go2.codec import FrameError, LowCmdBuffer, LowStateBuffer
+from masq_deploy.drivers.mujoco_sim.latency import SentCommands
+from masq_deploy.drivers.mujoco_sim.simtime import (
+    CLOCK_TOPIC,
+    SimTimeTransport,
+    decode_clock,
+    encode_clock,
+    state_tick,
+)
+from masq_deploy.errors import DriverTimeoutError
+from masq_deploy.runtime.session import RunOptions, run_session
+
+
+def test_a_clock_sample_round_trips_and_a_foreign_frame_is_refused() -> None:
+    frame = encode_clock(123_456_000_000, 123_456)
+    assert len(frame) % 4 == 0
+    assert decode_clock(frame) == (123_456_000_000, 123_456)
+    assert decode_clock(encode_clock(0, -1)) == (0, -1)
+    with pytest.raises(FrameError, match=CLOCK_TOPIC):
+        decode_clock(frame[:-4])
+    with pytest.raises(FrameError, match="00 01 00 00"):
+        decode_clock(b"\x00\x07\x00\x00" + frame[4:])
+
+
+def test_the_tick_of_a_serialized_lowstate_is_read_in_place() -> None:
+    buf = LowStateBuffer()
+    buf.tick = 4_294_967_000
+    assert state_tick(bytes(buf.encode())) == 4_294_967_000
+    assert state_tick(b"\x00\x01\x00\x00") == -1
+
+
+def _walk(tmp_path, tag: str, *, sim_args: tuple[str, ...] = (), duration: float = 4.0):
+    """A dry run's session (default policy, stand, trot, sit) on simulated time, with the fake robot's trace and
+    command log; returns the result, the fake robot's summary, its trace, its command log and the loop's sent CRCs."""
+    loopback_dds()
+    domain = free_domain()
+    trace, commands = tmp_path / f"{tag}.trace.npz", tmp_path / f"{tag}.commands.npz"
+    sent = SentCommands()
+    extra = ["--clock=sim", f"--trace={trace}", f"--command-log={commands}", *sim_args]
+    with FakeRobotProcess(domain, duration=120, extra=extra) as robot:
+        opts = RunOptions(interface="lo", domain=domain, auto=True, duration=duration, command=(0.5, 0.0, 0.0),
+                          gait="trot", run_root=tmp_path / tag, keyboard=False, use_remote=False, clock="sim")
+        result = run_session(opts, install_signals=False, on_tick=sent.on_tick)
+        stats = robot.stop()
+    return result, stats, dict(np.load(trace)), dict(np.load(commands)), sent, commands
+
+
+@pytest.mark.slow
+def test_two_sim_time_runs_with_one_seed_are_the_same_run_over_dds(tmp_path) -> None:
+    # Sensor noise, a push and LowState drops, all drawn from the fake robot's seed: the two runs must still agree
+    # to the bit, in the robot's trajectory and in every LowCmd that reached its motors.
+    faults = ("--seed=7", "--noise=0.01", "--drop-rate=0.05", "--fault=3.0:push:0,40,0:0.2")
+    runs = [_walk(tmp_path, tag, sim_args=faults) for tag in ("a", "b")]
+    (res_a, stats_a, tr_a, cmd_a, sent_a, log_a), (res_b, stats_b, tr_b, cmd_b, _, _) = runs
+    assert res_a.exit_code == res_b.exit_code == 0, (res_a.reason, res_b.reason)
+    assert res_a.timing["ticks"] == res_b.timing["ticks"]
+    ticks = res_a.timing["ticks"]
+    # After the controller has gone, the fake robot steps on each answer timeout until it is stopped: how many such
+    # ticks there are depends on the wall clock, so the comparison ends where the controller's ticks end.
+    assert len(tr_a["t"]) >= ticks and len(tr_b["t"]) >= ticks
+    for key in ("t", "qpos", "qvel"):
+        assert np.array_equal(tr_a[key][:ticks], tr_b[key][:ticks]), key
+    n = min(len(cmd_a["crc"]), len(cmd_b["crc"]))
+    assert n > 1000
+    assert np.array_equal(cmd_a["crc"][:n], cmd_b["crc"][:n])
+    assert np.array_equal(cmd_a["applied_ms"][:n], cmd_b["applied_ms"][:n])
+    # It walked: the trunk went forward (qpos[0] is the free joint's x).
+    assert tr_a["qpos"][ticks - 1, 0] - tr_a["qpos"][0, 0] > 0.5
+    assert stats_a["fault_push"] == 1 and stats_a["lowstate_dropped"] > 0
+    assert stats_a["lowstate_dropped"] == stats_b["lowstate_dropped"]
+    # Every policy step's targets reached the motors. (Their latency counts from the state a step was computed
+    # from, so with states dropped it is that state's age; the dry-run tests assert 0 on a clean link.)
+    lat = sent_a.latency(log_a, 0.002)
+    assert lat.unmatched == 0 and len(lat.ticks) > 100
+
+
+@pytest.mark.slow
+def test_a_controller_that_stops_answering_still_sees_sim_time_pass(tmp_path) -> None:
+    loopback_dds()
+    domain = free_domain()
+    with FakeRobotProcess(domain, duration=30, extra=["--clock=sim", "--answer-timeout=0.02"]) as robot:
+        t = SimTimeTransport(interface="lo", domain=domain, clock_timeout_s=5.0)
+        t.open()
+        frame = bytes(LowCmdBuffer().encode())  # all zero gains: it answers, and the motors stay passive
+        clock = t.clock
+        # Before the first answer the clock does not move, however long it is waited for.
+        give_up = time.monotonic() + 10.0
+        while not t.take_lowstate() and time.monotonic() < give_up:
+            time.sleep(0.01)
+        time.sleep(0.2)
+        t.take_lowstate()
+        assert clock.now() == 0.0
+        for k in range(1, 6):
+            t.write_lowcmd(frame)
+            clock.sleep_until(k * 0.002)
+            assert clock.now() == pytest.approx(k * 0.002, abs=1e-9)
+        # Silent now: each tick waits 20 ms of wall time for an answer, then goes ahead without it.
+        time.sleep(0.5)
+        t.take_lowstate()
+        moved = clock.now() - 0.010
+        t.close()
+        stats = robot.stop()
+    assert 0.010 <= moved <= 0.060, moved
+    assert stats["answer_timeouts"] >= 5
+
+
+@pytest.mark.slow
+def test_a_fake_robot_that_goes_away_ends_the_run_with_the_clock_named(tmp_path) -> None:
+    loopback_dds()
+    domain = free_domain()
+    robot = FakeRobotProcess(domain, duration=30, extra=["--clock=sim"])
+
+    def stop_robot_at_three_seconds(loop) -> None:
+        if loop.clock.now() >= 3.0 and robot.returncode is None:
+            robot.stop()
+
+    opts = RunOptions(interface="lo", domain=domain, auto=True, duration=8.0, run_root=tmp_path, keyboard=False,
+                      use_remote=False, clock="sim")
+    try:
+        with pytest.raises(DriverTimeoutError, match=f"no {CLOCK_TOPIC} sample .* the fake robot stopped"):
+            run_session(opts, install_signals=False, on_tick=stop_robot_at_three_seconds)
+    finally:
+        robot.stop()
+    (run_dir,) = tmp_path.iterdir()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["final_mode"] == "DAMPING" and summary["exit_code"] == 1
+    assert CLOCK_TOPIC in summary["reason"]
+    # The driver's damping frames went out (to nobody, here) after the fault.
+    assert summary["driver"]["commands_sent"] > 1500
