@@ -79,6 +79,10 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
                         "timing changes nothing; wall: real time, as on the robot")
     p.add_argument("--no-rt", action="store_true", help="HIL with --clock wall: do not ask for real-time priority")
     p.add_argument("--robot", default="go2", help="robot config name or .toml path (default go2)")
+    p.add_argument("--model", type=Path, default=None, metavar="MJCF",
+                   help="run the fake robot on another Go2 MuJoCo model (joints matched by name, as 'masq-deploy "
+                        "sim --model'; a file without a ground plane gets one at z = 0), in lockstep or over DDS "
+                        "(default: the bundled model)")
     p.add_argument("--start-pose", choices=REST_POSES, default="lying",
                    help="the fake robot's pose before STAND stands it up (default lying, as a robot is powered on)")
     p.add_argument("--no-heading-hold", action="store_true",
@@ -104,7 +108,7 @@ def evaluate(args: argparse.Namespace) -> int:
     from masq_deploy.errors import ConfigError
     from masq_deploy.reference.evaluate import HIL_SCENARIOS, SCENARIOS
     from masq_deploy.reference.hil import evaluate_hil, refuse_lockstep_latency
-    from masq_deploy.reference.scoring import evaluate_lockstep
+    from masq_deploy.reference.scoring import evaluate_lockstep, model_note
     from masq_deploy.runtime.session import DEFAULT_POLICY
 
     table = {sc.name: sc for sc in SCENARIOS}
@@ -122,6 +126,8 @@ def evaluate(args: argparse.Namespace) -> int:
     def progress(name: str) -> None:
         print(f"  {name} done", file=sys.stderr, flush=True)
 
+    if args.model is not None and not args.model.is_file():
+        raise ConfigError(f"--model: no such file {args.model}")
     robot = load_robot_config(args.robot)
     if args.no_heading_hold:
         robot = robot.with_heading_hold(False)
@@ -147,18 +153,25 @@ def evaluate(args: argparse.Namespace) -> int:
         if args.hil:
             sweep = sweep_hil(policy, scenarios, trials=args.trials, progress=progress, robot_name=args.robot,
                               robot=robot, realtime=not args.no_rt, run_root=args.runs, start_pose=args.start_pose,
-                              clock=args.clock)
+                              clock=args.clock, model=args.model)
+            # evaluate_hil hands the model to the fake robot's process but its notes do not name it.
+            if args.model is not None:
+                sweep.notes.append(model_note(args.model))
         else:
             sweep = sweep_lockstep(policy, scenarios, trials=args.trials, seed=args.seed or 0, robot=robot,
-                                   start_pose=args.start_pose, progress=progress)
+                                   start_pose=args.start_pose, progress=progress, model=args.model)
         print(f"heading hold: {'on' if robot.heading.hold else 'off'}")
         print(sweep.table())
         return 0 if sweep.passed else 1
     if args.hil:
         report = evaluate_hil(policy, scenarios, robot_name=args.robot, robot=robot, realtime=not args.no_rt,
-                              run_root=args.runs, progress=progress, start_pose=args.start_pose, clock=args.clock)
+                              run_root=args.runs, progress=progress, start_pose=args.start_pose, clock=args.clock,
+                              model=args.model)
+        if args.model is not None:
+            report.notes.append(model_note(args.model))
     else:
-        report = evaluate_lockstep(policy, scenarios, robot=robot, progress=progress, start_pose=args.start_pose)
+        report = evaluate_lockstep(policy, scenarios, robot=robot, progress=progress, start_pose=args.start_pose,
+                                   model=args.model)
     print(f"heading hold: {'on' if robot.heading.hold else 'off'}")
     print(report.table())
     return 0 if report.passed else 1

@@ -25,6 +25,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 from typing import Any
 
 import mujoco
@@ -396,18 +397,21 @@ class LockstepRig:
         seed: Seed of the sensor noise.
         pose: The fake robot's pose at rest before :meth:`start_policy`'s STAND, one of
             :data:`~masq_deploy.config.REST_POSES`.
+        model: Another Go2 MJCF for the fake robot (:class:`Go2Sim`'s ``model_path``); the bundled one when None.
 
     Raises:
         ValueError: An unknown pose.
+        ConfigError: ``model`` cannot be loaded as a Go2.
     """
 
     def __init__(self, robot: RobotConfig, policy: Any, *, sensor_noise_std: float = 0.0, delay_ticks: int = 0,
-                 friction_scale: float = 1.0, payload_kg: float = 0.0, seed: int = 0, pose: str = "standing") -> None:
+                 friction_scale: float = 1.0, payload_kg: float = 0.0, seed: int = 0, pose: str = "standing",
+                 model: str | Path | None = None) -> None:
         if pose not in REST_POSES:
             raise ValueError(f"LockstepRig: pose must be one of {', '.join(REST_POSES)}, got {pose!r}")
         self.robot = robot
         self.period = 1.0 / robot.rates.command_hz
-        self.sim = Go2Sim(robot, faults=SimFaults(sensor_noise_std=sensor_noise_std), seed=seed)
+        self.sim = Go2Sim(robot, model, faults=SimFaults(sensor_noise_std=sensor_noise_std), seed=seed)
         _jitter(self.sim, friction_scale, payload_kg)
         self.sim.reset(pose)
         self.clock = FakeClock(0.0)

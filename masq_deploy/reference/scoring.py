@@ -157,6 +157,11 @@ def entry_note(start_pose: str, offsets: Sequence[np.ndarray]) -> str:
     return f"{head}; at POLICY entry the joints were off the default pose by up to {kinds} rad (median of scenarios)"
 
 
+def model_note(model: str | Path) -> str:
+    """The notes' line naming the Go2 model the fake robot ran, when it is not the bundled one."""
+    return f"fake robot model: {model}"
+
+
 def _info(scenario: str, metric: str, value: float, what: str) -> Row:
     return Row(scenario=scenario, metric=metric, value=value, target=f"(info) {what}", passed=True)
 
@@ -219,7 +224,8 @@ def _score(robot: RobotConfig, contract: PolicyContract, sc: Scenario, trace: Tr
 
 
 def run_lockstep_scenario(policy: Any, sc: Scenario, *, robot: RobotConfig, start_pose: str = "lying",
-                          draw: RigDraw | None = None, seed: int = 0) -> tuple[Trace | None, TraceRecorder, float]:
+                          draw: RigDraw | None = None, seed: int = 0,
+                          model: str | Path | None = None) -> tuple[Trace | None, TraceRecorder, float]:
     """Run one scenario with a loaded policy on the lockstep rig: STAND from ``start_pose``, then ``duration_s``
     of POLICY.
 
@@ -230,6 +236,7 @@ def run_lockstep_scenario(policy: Any, sc: Scenario, *, robot: RobotConfig, star
         start_pose: The fake robot's pose before STAND.
         draw: The rig's sensor noise, latency, friction and payload; the nominal robot when None.
         seed: Seed of the sensor noise.
+        model: Another Go2 MJCF for the fake robot; the bundled one when None.
 
     Returns:
         The trace (None when POLICY never started), the recorder, and the run's wall-clock seconds.
@@ -237,7 +244,8 @@ def run_lockstep_scenario(policy: Any, sc: Scenario, *, robot: RobotConfig, star
     wall0 = time.perf_counter()
     d = draw if draw is not None else RigDraw()
     rig = LockstepRig(robot, policy, sensor_noise_std=d.sensor_noise_std, delay_ticks=sc.delay_ticks or d.delay_ticks,
-                      friction_scale=d.friction_scale, payload_kg=d.payload_kg, seed=seed, pose=start_pose)
+                      friction_scale=d.friction_scale, payload_kg=d.payload_kg, seed=seed, pose=start_pose,
+                      model=model)
     rec = TraceRecorder(robot, policy.contract)
     pushes = deque(sorted(sc.pushes, key=lambda p: p.at_s))
     with quiet_supervisor():
@@ -275,7 +283,7 @@ def load_policy(policy: str | Path | Any) -> tuple[Any, str]:
 
 def evaluate_lockstep(policy_path: str | Path | Any, scenarios: Sequence[Scenario] = SCENARIOS, *,
                       robot: RobotConfig | None = None, progress: Callable[[str], None] | None = None,
-                      start_pose: str = "lying") -> EvalReport:
+                      start_pose: str = "lying", model: str | Path | None = None) -> EvalReport:
     """The scenario table with an exported policy on the deployed loop, in lockstep.
 
     Each scenario starts the fake robot at rest in ``start_pose`` and stands it up through the supervisor's STAND,
@@ -288,9 +296,15 @@ def evaluate_lockstep(policy_path: str | Path | Any, scenarios: Sequence[Scenari
         robot: Robot config; "go2" when None.
         progress: Called with each finished scenario's name.
         start_pose: "lying" (as the robot is powered on, and as the HIL table's fake robot starts) or "standing".
+        model: Another Go2 MJCF for the fake robot (joints matched by name, see
+            :mod:`~masq_deploy.drivers.mujoco_sim.model_map`); the bundled one when None.
 
     Returns:
-        The report; its notes give the start pose and the joints' offsets at POLICY entry.
+        The report; its notes give the start pose, the joints' offsets at POLICY entry and the model, when one
+        is given.
+
+    Raises:
+        ConfigError: ``model`` cannot be loaded as a Go2.
     """
     robot = robot if robot is not None else load_robot_config("go2")
     policy, name = load_policy(policy_path)
@@ -299,7 +313,8 @@ def evaluate_lockstep(policy_path: str | Path | Any, scenarios: Sequence[Scenari
     traces: dict[str, Trace] = {}
     offsets: dict[str, np.ndarray] = {}
     for sc in scenarios:
-        trace, rec, walls[sc.name] = run_lockstep_scenario(policy, sc, robot=robot, start_pose=start_pose)
+        trace, rec, walls[sc.name] = run_lockstep_scenario(policy, sc, robot=robot, start_pose=start_pose,
+                                                           model=model)
         if trace is not None:
             traces[sc.name] = trace
         if rec.entry_offset is not None:
@@ -307,5 +322,8 @@ def evaluate_lockstep(policy_path: str | Path | Any, scenarios: Sequence[Scenari
         rows.extend(_score(robot, policy.contract, sc, trace, {}))
         if progress is not None:
             progress(sc.name)
-    return EvalReport(mode="lockstep", rows=rows, walls=walls, policy=name, traces=traces,
-                      notes=[entry_note(start_pose, list(offsets.values()))], entry_offsets=offsets)
+    notes = [entry_note(start_pose, list(offsets.values()))]
+    if model is not None:
+        notes.append(model_note(model))
+    return EvalReport(mode="lockstep", rows=rows, walls=walls, policy=name, traces=traces, notes=notes,
+                      entry_offsets=offsets)

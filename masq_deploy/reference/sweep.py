@@ -23,7 +23,7 @@ import numpy as np
 from masq_deploy.config import RobotConfig, load_robot_config
 from masq_deploy.reference.dagger import Randomization, RigDraw, draw_rig
 from masq_deploy.reference.evaluate import Row, Scenario, Trace, fall_time
-from masq_deploy.reference.scoring import _score, load_policy, run_lockstep_scenario
+from masq_deploy.reference.scoring import _score, load_policy, model_note, run_lockstep_scenario
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -129,7 +129,8 @@ def _ranges_note(r: Randomization) -> str:
 
 def sweep_lockstep(policy_path: str | Path | Any, scenarios: Sequence[Scenario], *, trials: int, seed: int = 0,
                    randomization: Randomization | None = None, robot: RobotConfig | None = None,
-                   start_pose: str = "lying", progress: Callable[[str], None] | None = None) -> SweepReport:
+                   start_pose: str = "lying", progress: Callable[[str], None] | None = None,
+                   model: str | Path | None = None) -> SweepReport:
     """Each scenario ``trials`` times in lockstep, each trial on a robot drawn from ``randomization``.
 
     Args:
@@ -141,12 +142,14 @@ def sweep_lockstep(policy_path: str | Path | Any, scenarios: Sequence[Scenario],
         robot: Robot config; "go2" when None.
         start_pose: The fake robot's pose before STAND.
         progress: Called with "<scenario> #<k>" after each trial.
+        model: Another Go2 MJCF for the fake robot; the bundled one when None.
 
     Returns:
         The report.
 
     Raises:
         ValueError: ``trials`` below 1.
+        ConfigError: ``model`` cannot be loaded as a Go2.
     """
     if trials < 1:
         raise ValueError(f"trials must be at least 1, got {trials}")
@@ -159,11 +162,13 @@ def sweep_lockstep(policy_path: str | Path | Any, scenarios: Sequence[Scenario],
     for sc in scenarios:
         for k, draw in enumerate(draws):
             trace, _, wall = run_lockstep_scenario(policy, sc, robot=robot, start_pose=start_pose, draw=draw,
-                                                   seed=k)
+                                                   seed=k, model=model)
             out.append(_trial(sc, k, _score(robot, policy.contract, sc, trace, {}), trace, draw, wall))
             if progress is not None:
                 progress(f"{sc.name} #{k}")
     notes = [f"start pose: {start_pose}; {_ranges_note(rnd)}; a scenario's own latency replaces the drawn one"]
+    if model is not None:
+        notes.append(model_note(model))
     return SweepReport(mode="lockstep", policy=name, trials_per_scenario=trials, trials=out, notes=notes)
 
 

@@ -16,11 +16,15 @@ What it looks for, and the fallbacks:
   torques go through ``data.ctrl``. Otherwise every actuator on the 12 joints is switched off (gain and
   bias zeroed in the compiled model) and torques go through ``data.qfrc_applied``, so a model's
   position actuators can never add a second, hidden PD law on top of the motor law.
+- Ground: a plane or height field geom on the world body; else a plane ``masq_floor`` is added at z = 0
+  (a published robot file such as Menagerie's ``go2.xml`` leaves the floor to its scene file, and without
+  one the robot would fall forever), with a warning that names the file.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 from importlib import resources
 from pathlib import Path
 
@@ -35,6 +39,13 @@ BUNDLED_MODEL = Path(str(resources.files("masq_deploy") / "assets" / "go2.xml"))
 
 _OBJ = mujoco.mjtObj
 _SENS = mujoco.mjtSensor
+
+#: Name of the ground plane added to a model that has none.
+ADDED_FLOOR = "masq_floor"
+
+log = logging.getLogger(__name__)
+#: Files already warned about a missing floor: an evaluation loads the model once per scenario and trial.
+_FLOOR_WARNED: set[Path] = set()
 
 
 @dataclasses.dataclass(kw_only=True, frozen=True)
@@ -113,6 +124,20 @@ def _find_sensor(model: mujoco.MjModel, sensor_type: mujoco.mjtSensor, site: int
 _IMU_SENSORS = (("quat", _SENS.mjSENS_FRAMEQUAT), ("gyro", _SENS.mjSENS_GYRO), ("acc", _SENS.mjSENS_ACCELEROMETER))
 
 
+def _has_ground(model: mujoco.MjModel) -> bool:
+    """Whether a plane or height field geom hangs on the world body: the floor every scene file brings."""
+    ground = np.isin(model.geom_type, (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_HFIELD))
+    return bool(np.any(ground & (model.geom_bodyid == 0)))
+
+
+def _add_floor(spec: mujoco.MjSpec) -> None:
+    """Add the plane a scene file would: at z = 0, where :meth:`Go2Sim.reset` puts the feet."""
+    # contype and conaffinity both 1: the floor must collide with the bundled model's robot geoms (contype 0,
+    # conaffinity 1) and with Menagerie-style collision geoms (1, 1) alike. Friction stays MuJoCo's default.
+    spec.worldbody.add_geom(name=ADDED_FLOOR, type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0.0, 0.0, 0.05],
+                            pos=[0.0, 0.0, 0.0], contype=1, conaffinity=1, condim=3)
+
+
 def _joint_ids(model: mujoco.MjModel, path: Path, names: list[str]) -> np.ndarray:
     ids = [mujoco.mj_name2id(model, _OBJ.mjOBJ_JOINT, n) for n in names]
     missing = [n for n, i in zip(names, ids, strict=True) if i < 0]
@@ -188,8 +213,8 @@ def load_go2_model(robot: RobotConfig, path: str | Path | None = None) -> tuple[
         path: An MJCF file; None loads :data:`BUNDLED_MODEL`.
 
     Returns:
-        The compiled model (IMU site and sensors added where the file lacks them, non-motor actuators
-        on the legs switched off) and its :class:`ModelMap`.
+        The compiled model (IMU site and sensors added where the file lacks them, a ground plane
+        ``masq_floor`` where it has none, non-motor actuators on the legs switched off) and its :class:`ModelMap`.
 
     Raises:
         ConfigError: The file cannot be loaded, or a joint, the trunk or a foot cannot be found.
@@ -208,18 +233,29 @@ def load_go2_model(robot: RobotConfig, path: str | Path | None = None) -> tuple[
     free_joint, trunk = _find_trunk(model, path, int(model.jnt_bodyid[joint_ids[0]]))
 
     # Add what the IMU needs on the spec and compile once more, rather than computing readings by hand:
-    # MuJoCo's own sensors keep quaternion, gyro and accelerometer consistent with each other.
+    # MuJoCo's own sensors keep quaternion, gyro and accelerometer consistent with each other. A missing floor
+    # goes on the same spec, so the model is compiled once more at most.
     site = _find_imu_site(model, trunk)
     site_name = _name(model, _OBJ.mjOBJ_SITE, site) if site is not None else "masq_imu"
     missing = [kind for kind, t in _IMU_SENSORS if site is None or _find_sensor(model, t, site) is None]
-    if missing:
-        if site is None:
-            spec.body(_name(model, _OBJ.mjOBJ_BODY, trunk)).add_site(name=site_name, pos=[0.0, 0.0, 0.0])
-        for kind, sensor_type in _IMU_SENSORS:
-            if kind in missing:
-                spec.add_sensor(name=f"masq_imu_{kind}", type=sensor_type, objtype=_OBJ.mjOBJ_SITE, objname=site_name)
-        model = spec.compile()
+    if site is None:
+        spec.body(_name(model, _OBJ.mjOBJ_BODY, trunk)).add_site(name=site_name, pos=[0.0, 0.0, 0.0])
+    for kind, sensor_type in _IMU_SENSORS:
+        if kind in missing:
+            spec.add_sensor(name=f"masq_imu_{kind}", type=sensor_type, objtype=_OBJ.mjOBJ_SITE, objname=site_name)
+    no_ground = not _has_ground(model)
+    if no_ground:
+        _add_floor(spec)
+    if missing or no_ground:
+        try:
+            model = spec.compile()
+        except ValueError as exc:
+            raise ConfigError(f"{path}: cannot add the IMU sensors or the floor: {_one_line(exc)}") from exc
         site = mujoco.mj_name2id(model, _OBJ.mjOBJ_SITE, site_name)
+    if no_ground and path not in _FLOOR_WARNED:
+        _FLOOR_WARNED.add(path)
+        log.warning("%s: no ground plane (a plane or height field on the world body): added one at z = 0, "
+                    "as the model's scene file would", path)
     adr = {kind: _find_sensor(model, t, site) for kind, t in _IMU_SENSORS}
 
     feet = _find_feet(model, path, robot, joint_ids)
