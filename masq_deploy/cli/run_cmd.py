@@ -7,10 +7,8 @@ import contextlib
 import logging
 import math
 import os
-import random
 import sys
 import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -191,11 +189,11 @@ def run(args: argparse.Namespace) -> int:
 def dry_run(args: argparse.Namespace) -> int:
     """Start ``masq-deploy sim`` as a separate process, run against it, and stop it on every exit path."""
     from masq_deploy.drivers.mujoco_sim.latency import SentCommands
-    from masq_deploy.drivers.mujoco_sim.process import SimProcess
+    from masq_deploy.drivers.mujoco_sim.process import SimProcess, claim_domain
     from masq_deploy.errors import MasqDeployError
     from masq_deploy.runtime.session import preflight
 
-    domain = args.domain if args.domain is not None else random.Random(os.getpid() ^ time.time_ns()).randrange(100, 230)
+    domain, claim = (args.domain, None) if args.domain is not None else claim_domain()
     opts = _options(args, interface=args.iface, domain=domain, clock=args.clock)
     # A bad config, policy or profile ends here, before the fake robot starts.
     checked = preflight(opts)
@@ -229,6 +227,8 @@ def dry_run(args: argparse.Namespace) -> int:
         if latency is not None:
             print(f"command latency (LowState tick to motors, in ticks; 0 in lockstep): {latency.summary()}")
         logs.cleanup()
+        if claim is not None:
+            claim.close()
         if sim.failed and sim.stderr.strip():
             print(f"fake robot: {sim.stderr.strip().splitlines()[-1]}", file=sys.stderr)
         if result is not None and args.clock == "wall":

@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import os
-import random
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -88,13 +87,13 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
                   entry: float, realtime: bool, root: Path, tmp: Path, start_pose: str, clock: str,
                   model: Path | None) -> _Attempt:
     from masq_deploy.drivers.mujoco_sim.latency import SentCommands
-    from masq_deploy.drivers.mujoco_sim.process import SimProcess
+    from masq_deploy.drivers.mujoco_sim.process import SimProcess, claim_domain
     from masq_deploy.errors import MasqDeployError
     from masq_deploy.runtime.clock import realtime as realtime_priority
     from masq_deploy.runtime.session import RunOptions, run_session
 
     wall0 = time.perf_counter()
-    domain = random.Random(os.getpid() ^ time.time_ns()).randrange(100, 230)
+    domain, claim = claim_domain()
     profile = tmp / f"{sc.name}.toml"
     profile.write_text(_profile_toml(sc))
     faults = [f"--fault={entry + p.at_s:.3f}:push:{p.force[0]},{p.force[1]},{p.force[2]}:{p.duration_s}"
@@ -141,6 +140,7 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
             reader.close()
         stack.close()
         attempt.sim_summary = sim.stop()
+        claim.close()
     try:
         attempt.latency = sent.latency(command_log, 1.0 / robot.rates.command_hz)
     except MasqDeployError:

@@ -15,7 +15,9 @@ import pytest
 from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
 
 from masq_deploy.drivers.go2.codec import FrameError, LowCmdBuffer, LowStateBuffer
+from masq_deploy.drivers.go2.transport import DdsTransport
 from masq_deploy.drivers.mujoco_sim.latency import SentCommands
+from masq_deploy.drivers.mujoco_sim.process import DOMAINS, claim_domain
 from masq_deploy.drivers.mujoco_sim.simtime import (
     CLOCK_TOPIC,
     SimTimeTransport,
@@ -23,7 +25,7 @@ from masq_deploy.drivers.mujoco_sim.simtime import (
     encode_clock,
     state_tick,
 )
-from masq_deploy.errors import DriverTimeoutError
+from masq_deploy.errors import DriverError, DriverTimeoutError
 from masq_deploy.runtime.session import RunOptions, run_session
 
 
@@ -43,6 +45,19 @@ def test_the_tick_of_a_serialized_lowstate_is_read_in_place() -> None:
     buf.tick = 4_294_967_000
     assert state_tick(bytes(buf.encode())) == 4_294_967_000
     assert state_tick(b"\x00\x01\x00\x00") == -1
+
+
+def test_a_claimed_domain_is_no_other_runs_until_it_is_released(tmp_path) -> None:
+    held = [claim_domain(tmp_path) for _ in DOMAINS]
+    assert sorted(d for d, _ in held) == list(DOMAINS)
+    with pytest.raises(DriverError, match="pass --domain"):
+        claim_domain(tmp_path)
+    domain, lock = held.pop()
+    lock.close()
+    again, lock = claim_domain(tmp_path)
+    assert again == domain
+    for _, f in [*held, (again, lock)]:
+        f.close()
 
 
 def _walk(tmp_path, tag: str, *, sim_args: tuple[str, ...] = (), duration: float = 4.0):
@@ -103,6 +118,8 @@ def test_a_controller_that_stops_answering_still_sees_sim_time_pass(tmp_path) ->
         give_up = time.monotonic() + 10.0
         while not t.take_lowstate() and time.monotonic() < give_up:
             time.sleep(0.01)
+        # A LowCmd stamped with the time of day (a controller in real time, or another run's) answers nothing.
+        DdsTransport.write_lowcmd(t, frame)
         time.sleep(0.2)
         t.take_lowstate()
         assert clock.now() == 0.0

@@ -7,16 +7,52 @@ DDS participant, so the run path talks to it exactly as it talks to a robot.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
+import os
+import random
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
+from typing import IO
 
 from masq_deploy.errors import DriverError
 
 #: The fake robot's last line: this prefix, then its counters and stall record as JSON.
 SUMMARY_PREFIX = "masq-deploy sim: stopped "
+#: DDS domain ids a dry run, an evaluation or a test may claim for a fake robot on loopback.
+DOMAINS = range(100, 230)
+
+
+def claim_domain(directory: str | Path | None = None) -> tuple[int, IO[str]]:
+    """A DDS domain id that no other run on this host holds, and the open lock file that holds it.
+
+    Two fake robots on one domain would each take the other's controller for their own (a foreign LowCmd answers a
+    tick, a foreign LowState is a state): each run claims its domain with an exclusive lock on a file per id, held
+    until the returned file is closed or the process ends.
+
+    Args:
+        directory: Where the lock files live; a folder under the system's temporary directory when None.
+
+    Raises:
+        DriverError: Every id in :data:`DOMAINS` is held.
+    """
+    folder = Path(directory) if directory is not None else Path(tempfile.gettempdir()) / "masq-deploy-domains"
+    folder.mkdir(parents=True, exist_ok=True)
+    ids = list(DOMAINS)
+    random.Random(os.getpid() ^ time.time_ns()).shuffle(ids)
+    for domain in ids:
+        lock = open(folder / f"{domain}.lock", "w")  # held open for the whole run
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.close()
+            continue
+        return domain, lock
+    raise DriverError(f"every DDS domain id {DOMAINS.start}-{DOMAINS.stop - 1} is held by another run on this host "
+                      f"(locks in {folder}); pass --domain")
 
 
 class SimProcess:

@@ -479,8 +479,8 @@ class SimServer:
         self.stats["clock_sent"] += 1
 
     def _await_answer(self, t_ns: int, timeout_s: float) -> bool:
-        """Take LowCmd frames into the backlog until one answers the instant ``t_ns`` (its source timestamp is at
-        least that) or ``timeout_s`` of wall time has passed; returns whether one did."""
+        """Take LowCmd frames into the backlog until one answers the instant ``t_ns`` (its source timestamp is that
+        instant) or ``timeout_s`` of wall time has passed; returns whether one did."""
         from cyclonedds.util import duration
 
         from masq_deploy.drivers.go2.codec import take_raw_stamped
@@ -490,7 +490,9 @@ class SimServer:
         while True:
             frames = take_raw_stamped(self._cmd_reader, CMD_BACKLOG)
             backlog.extend(frames)
-            if any(stamp >= t_ns for _, stamp in frames):
+            # Exactly this instant: the controller stamps the instant it answers, and no clock but this one can
+            # produce it (a controller in real time stamps the time of day, which answers nothing).
+            if any(stamp == t_ns for _, stamp in frames):
                 return True
             left = give_up - time.monotonic()
             if left <= 0 or self._stop.is_set():
