@@ -45,6 +45,9 @@ STALLS_KEPT = 64
 #: Most LowCmd frames kept waiting for the ticks that catch up on a stall: a controller's 128 ms at 500 Hz, past
 #: the 100 ms after which :meth:`SimServer.run` skips the missed ticks instead.
 CMD_BACKLOG = 64
+#: Two times of the simulator (s) this close are the same instant: its time is a float sum of physics steps (2250
+#: ticks make 4.499999999999726 s), so a fault at 4.5 s must fire on the tick that reads that.
+TIME_SLACK_S = 1e-7
 #: The clocks the fake robot can run on: real time, or a simulated clock of its own (lockstep).
 CLOCKS = ("sim", "wall")
 #: In lockstep, how long (wall-clock s) a tick waits for a controller that has answered before: longer than any
@@ -369,21 +372,23 @@ class SimServer:
         frame = tx.encode()
         t = self.sim.time
         if self._state_stopped_until is not None:
-            if t < self._state_stopped_until:
+            if t < self._state_stopped_until - TIME_SLACK_S:
                 self.stats["lowstate_withheld"] += 1
                 return
             self._state_stopped_until = None
         faults = self.sim.faults
-        if faults.state_drop_rate and self._rng.random() < faults.state_drop_rate:
+        dropped = bool(faults.state_drop_rate) and self._rng.random() < faults.state_drop_rate
+        if dropped:
             self.stats["lowstate_dropped"] += 1
-            return
         if faults.latency_s > 0 or self._delayed:
-            self._delayed.append((now + faults.latency_s, bytes(frame), tx.tick))
-            while self._delayed and self._delayed[0][0] <= now:
+            if not dropped:
+                self._delayed.append((now + faults.latency_s, bytes(frame), tx.tick))
+            # The states that are due go out on this tick whether or not its own state was dropped.
+            while self._delayed and self._delayed[0][0] <= now + TIME_SLACK_S:
                 _, late, tick = self._delayed.popleft()
                 self._send_state(late, tick)
-            return
-        self._send_state(frame, tx.tick)
+        elif not dropped:
+            self._send_state(frame, tx.tick)
 
     def _send_state(self, frame: bytes | memoryview, tick: int) -> None:
         from masq_deploy.drivers.go2.codec import write_raw
@@ -409,7 +414,7 @@ class SimServer:
         write_raw(self._sport_writer, sp.encode())
 
     def _expire_faults(self) -> None:
-        t = self.sim.time
+        t = self.sim.time + TIME_SLACK_S
         if self._dead_until is not None and t >= self._dead_until:
             self.sim.faults.dead_motor = None
             self._dead_until = None
@@ -419,7 +424,7 @@ class SimServer:
 
     def step(self, now: float, k: int) -> None:
         """One 2 ms tick: commands in, physics, state out."""
-        while self.schedule and self.schedule[0].t <= self.sim.time:
+        while self.schedule and self.schedule[0].t <= self.sim.time + TIME_SLACK_S:
             f = self.schedule.pop(0)
             self.fired.append([f.kind, round(now, 4), round(self.sim.time, 4)])
             self._apply_fault(f)
