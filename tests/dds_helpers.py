@@ -1,85 +1,29 @@
-"""Helpers for tests that talk DDS on loopback: free domain ids and a fake robot in its own process."""
+"""Helpers for tests that talk DDS on loopback: free domain ids, a fake robot in its own process, and the Go2 driver
+on that fake robot's simulated clock."""
 
 from __future__ import annotations
 
-import dataclasses
-import os
-import random
-import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import TypeVar
 
-import pytest
-
-from masq_deploy.config import CONFIG_DIR, RobotConfig, load_robot_config
+from masq_deploy.config import CONFIG_DIR, load_robot_config
+from masq_deploy.drivers.go2.go2 import Go2Driver
 from masq_deploy.drivers.go2.transport import configure_cyclonedds
-from masq_deploy.drivers.mujoco_sim.process import SimProcess
+from masq_deploy.drivers.mujoco_sim.process import SimProcess, claim_domain
+from masq_deploy.drivers.mujoco_sim.simtime import SimClock, sim_time_driver
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 _GO2 = load_robot_config("go2")
-#: The state watchdog's limit (s) for real-time tests of anything but that watchdog's 20 ms. The test machines are
-#: shared virtual machines whose host takes the CPU away for 20-50 ms at times, and once for 101 ms in a CI run;
-#: that must not read as a lost robot in a test about walking, standing or recording.
+#: The state watchdog's limit (s) for the few real-time tests (``@pytest.mark.realtime``) whose subject is not that
+#: watchdog. Their host is a shared virtual machine whose hypervisor takes the CPU away for 5-20 ms at times (and
+#: for 101 ms once in a CI run): that must not read as a lost robot in a test about walking. Tests on the fake
+#: robot's simulated clock use the Go2's own 20 ms: there a host that stalls stops the clock for both sides.
 PATIENT_STATE_TIMEOUT_S = 0.25
-
-
-def go2_with_state_timeout(state_timeout_s: float) -> RobotConfig:
-    """The Go2 config with its state watchdog at ``state_timeout_s`` (s)."""
-    return dataclasses.replace(_GO2, safety=dataclasses.replace(_GO2.safety, state_timeout_s=state_timeout_s))
-
-
-#: The Go2 config with that watchdog.
-PATIENT = go2_with_state_timeout(PATIENT_STATE_TIMEOUT_S)
-
-T = TypeVar("T")
-
-
-def walked_blind(failed: bool, host_stall_ms: float) -> str | None:
-    """For :func:`on_a_quiet_host` around a walk over DDS with the :data:`PATIENT` watchdog: a failed walk through
-    a stall of the fake robot or the loop longer than the Go2's own state watchdog measured the host. On the robot
-    that stall would have damped the run; here the policy walked on for that long without a fresh state (falls
-    were seen beside four CPU hogs, after stalls of 60-70 ms)."""
-    limit_ms = _GO2.safety.state_timeout_s * 1e3
-    if failed and host_stall_ms > limit_ms:
-        return (f"the host held the fake robot or the loop up {host_stall_ms:.0f} ms, past the Go2's {limit_ms:.0f} "
-                "ms watchdog")
-    return None
-
-
-def lost_steps_allowed(steps: int) -> int:
-    """Most of ``steps`` policy steps over DDS whose targets may never reach the fake robot's motors in a test.
-
-    A step's targets go out ten times over 20 ms. The fake robot acts, even in the ticks it catches up on after a
-    stall of its own, on the frame that was newest at each tick's deadline, so only a host that holds up the loop,
-    or the delivery of its frames, for about that long loses one. The shared test hosts do: 24 of 327 steps (7 %)
-    in one CI run, whose command latency was a median 3 ticks against 1 on a quiet host; 7 of 342 here with eight
-    CPU hogs beside the run. A fault of the link (a codec, CRC or topic that does not match) loses them all.
-    """
-    return max(2, steps // 5)
-
-
-def on_a_quiet_host(attempt: Callable[[int], T], spoiled: Callable[[T], str | None], attempts: int = 3) -> T:
-    """Run a real-time ``attempt(i)`` until ``spoiled`` finds no sign that the host held it up; return that run.
-
-    ``spoiled`` looks at the run's own timing record (the fake robot's stalls and fault times, the loop's late
-    ticks) and says what the host did, or returns None. Only such a run is repeated, at most ``attempts``
-    times in all; a run that failed for another reason is returned to the test's assertions at once.
-    """
-    why = []
-    for i in range(attempts):
-        run = attempt(i)
-        reason = spoiled(run)
-        if reason is None:
-            return run
-        why.append(reason)
-    pytest.fail(f"the host held up all {attempts} attempts: " + "; ".join(why))
 
 
 def patient_config_file(directory: Path, state_timeout_s: float = PATIENT_STATE_TIMEOUT_S) -> Path:
     """The Go2's firmware config as a file in ``directory`` with its state watchdog at ``state_timeout_s``, for
-    ``--robot`` on the command line (the run path and the fake robot both read it)."""
+    ``--robot`` on the command line of a real-time dry run (the run path and the fake robot both read it)."""
     text = (CONFIG_DIR / "go2.toml").read_text()
     line = f"state_timeout_s = {_GO2.safety.state_timeout_s:g}\n"
     start = text.index("\n[safety]\n")
@@ -95,9 +39,35 @@ def loopback_dds() -> None:
     configure_cyclonedds("lo")
 
 
+#: The domain this test process holds now (see :func:`free_domain`).
+_claim: list = []
+
+
 def free_domain() -> int:
-    """A DDS domain id unlikely to be used by another test running at the same time."""
-    return random.Random(os.getpid() ^ time.time_ns()).randrange(100, 230)
+    """A DDS domain id that no other run on this host holds, claimed for this test (the one the previous test of
+    this process claimed is let go: tests run one at a time).
+
+    A fake robot on a domain that another one already serves would mix two clocks and two state streams: the host
+    is shared with other test sessions, dry runs and benchmarks, which claim theirs the same way.
+    """
+    while _claim:
+        _claim.pop().close()
+    domain, lock = claim_domain()
+    _claim.append(lock)
+    return domain
+
+
+def sim_time_go2(domain: int, *, release_sport_mode: bool = True) -> tuple[Go2Driver, SimClock]:
+    """The Go2 driver on loopback on a fake robot's simulated clock, and that clock (as ``run_session`` builds them
+    with ``RunOptions(clock="sim")``).
+
+    Every LowCmd the driver writes answers the clock's current instant, and the fake robot steps only on an answer:
+    a test that drives it by hand calls ``clock.sleep_until(clock.now())`` for the next instant (its LowState is
+    then here), reads, and writes once per tick.
+    """
+    drv, clock = sim_time_driver(_GO2, interface="lo", domain=domain)
+    drv.release_sport_mode = release_sport_mode
+    return drv, clock
 
 
 class FakeRobotProcess(SimProcess):
@@ -105,12 +75,15 @@ class FakeRobotProcess(SimProcess):
 
     Args:
         domain: DDS domain id.
-        duration: Seconds after which the fake robot exits on its own (a bound for every test).
-        extra: More command-line flags.
+        duration: Wall-clock seconds after which the fake robot exits on its own (a bound for every test).
+        clock: "sim" (the default): it owns a simulated clock and steps once the controller answers each tick
+            (lockstep), so nothing the host does shows; "wall": real time, for the ``realtime`` tests.
+        extra: More command-line flags (after ``--clock``, so a ``--clock`` among them wins).
     """
 
-    def __init__(self, domain: int, *, duration: float = 30.0, extra: list[str] | None = None) -> None:
-        super().__init__(domain, args=extra or [], duration=duration, cwd=REPO_ROOT)
+    def __init__(self, domain: int, *, duration: float = 30.0, clock: str = "sim",
+                 extra: list[str] | None = None) -> None:
+        super().__init__(domain, args=[f"--clock={clock}", *(extra or [])], duration=duration, cwd=REPO_ROOT)
         self.start()
 
     @property

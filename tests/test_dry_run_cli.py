@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
-from dds_helpers import lost_steps_allowed, on_a_quiet_host, patient_config_file
+from dds_helpers import patient_config_file
 
 REPO = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
@@ -40,40 +40,76 @@ def _sim_processes(parent: int) -> list[int]:
     return pids
 
 
-#: What the dry run prints when the host, holding up the fake robot or the loop, tripped the state watchdog.
-HOST_STALL_NOTE = "itself was held up"
+#: The command latency line of a dry run: the matched policy steps, their largest latency and how many never acted.
+LATENCY = re.compile(r"max (\d+) ticks over (\d+) policy steps(?:, (\d+) never applied)?$")
 
 
-def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_policy_path: Path) -> None:
-    # The Go2's config but for a 250 ms state watchdog: the subject is the run path, and a shared or virtual host
-    # holds the fake robot or the loop up past 20 ms at times (see `masq-deploy check --latency`).
-    args = _cli("dry-run", "--robot", str(patient_config_file(tmp_path)), "--policy", str(example_policy_path),
-                "--auto", "--duration", "8", "--runs", str(tmp_path))
-    # A host that held a side up past even that says so, and that run tells nothing about the run path: it is run
-    # again.
-    proc = on_a_quiet_host(
-        lambda i: subprocess.run(args, capture_output=True, text=True, timeout=90, cwd=REPO),
-        lambda p: next((line for line in p.stderr.splitlines() if HOST_STALL_NOTE in line), None)
-        if p.returncode == 1 else None,
-    )
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    out = proc.stdout
-    assert "timing summary:" in out and "period error" in out and "overruns" in out
-    assert "ended: finished (mode PASSIVE)" in out
-    # The fake robot's command log joined with what the loop sent: the policy steps' targets reached the motors
-    # (see `lost_steps_allowed` for the few a shared host loses).
-    latency = next(line for line in out.splitlines() if line.startswith("command latency (LowState tick to motors"))
-    counted = re.search(r"max (\d+) ticks over (\d+) policy steps(?:, (\d+) never applied)?$", latency)
-    assert counted and int(counted[2]) > 50, latency
-    assert int(counted[3] or 0) <= lost_steps_allowed(int(counted[2])), latency
-    run_dir = Path(next(line.split(": ", 1)[1] for line in out.splitlines() if line.startswith("run directory:")))
-    kinds = [
+def _latency(out: str) -> tuple[str, re.Match]:
+    line = next(line for line in out.splitlines() if line.startswith("command latency (LowState tick to motors"))
+    counted = LATENCY.search(line)
+    assert counted, line
+    return line, counted
+
+
+def _transitions(run_dir: Path) -> list[str]:
+    return [
         json.loads(line)["reason"].split(":")[0]
         for line in (run_dir / "events.jsonl").read_text().splitlines()
         if json.loads(line)["kind"] == "transition"
     ]
-    assert kinds == ["PASSIVE -> STAND", "STAND -> POLICY", "POLICY -> SIT", "SIT -> PASSIVE"]
-    assert json.loads((run_dir / "timing.json").read_text())["ticks"] > 4000
+
+
+def _run_dir(out: str) -> Path:
+    return Path(next(line.split(": ", 1)[1] for line in out.splitlines() if line.startswith("run directory:")))
+
+
+def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_policy_path: Path) -> None:
+    # On the fake robot's simulated clock (the default) with the Go2's own config and 20 ms state watchdog: however
+    # busy the host, the run is the same run.
+    args = _cli("dry-run", "--policy", str(example_policy_path), "--auto", "--duration", "8", "--runs", str(tmp_path))
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=180, cwd=REPO)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = proc.stdout
+    assert "timing summary:" in out and "period error" in out and "overruns 0 (0.0 %)" in out
+    assert "ended: finished (mode PASSIVE)" in out
+    # The 8 s run is 2 s of STAND and 6 s of walking, then 1 s at zero velocity before SIT: 7 s of POLICY at 50 Hz.
+    # Every one of those 350 policy steps' targets reached the fake robot's motors on the tick of the state it was
+    # computed from (its command log joined with what the loop sent).
+    line, counted = _latency(out)
+    assert line.endswith("median 0, p95 0, max 0 ticks over 350 policy steps"), line
+    run_dir = _run_dir(out)
+    assert _transitions(run_dir) == ["PASSIVE -> STAND", "STAND -> POLICY", "POLICY -> SIT", "SIT -> PASSIVE"]
+    # 11 s of simulated time (STAND 2 s, POLICY 7 s, SIT 2 s) in 2 ms ticks, and the two ticks that ask for STAND
+    # (it starts on the next) and that find SIT done; every tick started on its deadline and read a fresh state.
+    timing = json.loads((run_dir / "timing.json").read_text())
+    assert timing["ticks"] == 5502, timing
+    assert timing["period_error"]["max_us"] == 0.0, timing["period_error"]
+    assert timing["states"] == {"used": 5502, "late": 0, "unseen": 0, "imu_skipped": 0}, timing["states"]
+
+
+@pytest.mark.realtime
+def test_a_real_time_dry_run_stands_walks_sits_and_exits_zero(tmp_path: Path, example_policy_path: Path) -> None:
+    # Keeps the real-time path (--clock wall: both sides on this host's monotonic clock, as on the robot) honest.
+    # Needs a host that holds either process up no longer than a 250 ms state watchdog: a shared 2-vCPU VM, whose
+    # hypervisor takes the CPU away 5-20 ms at times, does. Checks that the run stands, walks and sits, and that the
+    # policy's targets reach the motors over DDS in real time.
+    args = _cli("dry-run", "--clock", "wall", "--robot", str(patient_config_file(tmp_path)), "--policy",
+                str(example_policy_path), "--auto", "--duration", "8", "--runs", str(tmp_path))
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=90, cwd=REPO)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = proc.stdout
+    assert "timing summary:" in out and "period error" in out and "overruns" in out
+    assert "ended: finished (mode PASSIVE)" in out
+    # 7 s of POLICY at 50 Hz is 350 steps, give or take the one whose tick a late start moves across either end. A
+    # step's targets go out ten times over 20 ms, so a host that holds the loop up 5-20 ms loses at most the one or
+    # two steps whose frames fall in its catch-up burst, each time: a tenth of them covers many such stalls in one
+    # 11 s run.
+    line, counted = _latency(out)
+    matched, lost = int(counted[2]), int(counted[3] or 0)
+    assert abs(matched + lost - 350) <= 2 and lost <= 35, line
+    assert _transitions(_run_dir(out)) == ["PASSIVE -> STAND", "STAND -> POLICY", "POLICY -> SIT", "SIT -> PASSIVE"]
+    # On absolute deadlines the loop catches up on such stalls instead of skipping ticks: 11 s is about 5500.
+    assert json.loads((_run_dir(out) / "timing.json").read_text())["ticks"] > 5400
 
 
 @pytest.mark.realtime
@@ -132,7 +168,9 @@ def test_on_sim_time_a_stalled_fake_robot_pauses_the_clock_and_the_dry_run_finis
     summary = json.loads(next(line for line in proc.stdout.splitlines() if "sim: stopped" in line).split("stopped ")[1])
     assert summary["fault_stall"] == 1
     assert "state_timeout" not in proc.stdout
-    assert "max 0 ticks" in next(line for line in proc.stdout.splitlines() if line.startswith("command latency"))
+    # 2 s of STAND, 8 s walking and 1 s stopping: 9 s of POLICY, 450 policy steps, every one on its own tick.
+    line, _ = _latency(proc.stdout)
+    assert line.endswith("median 0, p95 0, max 0 ticks over 450 policy steps"), line
 
 
 def _entered_policy(runs: Path) -> bool:
@@ -141,11 +179,10 @@ def _entered_policy(runs: Path) -> bool:
 
 
 def _interrupted_dry_run(runs: Path, policy: Path) -> tuple[subprocess.Popen, str, str]:
-    """A dry run with a 250 ms state watchdog, Ctrl-C'd once it walks; returns the process and its output."""
+    """A dry run (simulated time, the Go2's config), Ctrl-C'd once it walks; returns the process and its output."""
     runs.mkdir(parents=True, exist_ok=True)
     proc = subprocess.Popen(
-        _cli("dry-run", "--robot", str(patient_config_file(runs)), "--policy", str(policy), "--auto", "--runs",
-             str(runs)),
+        _cli("dry-run", "--policy", str(policy), "--auto", "--runs", str(runs)),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -173,15 +210,10 @@ def _interrupted_dry_run(runs: Path, policy: Path) -> tuple[subprocess.Popen, st
 
 
 def test_ctrl_c_sits_then_exits_and_the_fake_robot_goes_with_it(tmp_path: Path, example_policy_path: Path) -> None:
-    # The host can hold a side up past even that watchdog before the Ctrl-C (the dry run says which): run it again.
-    proc, out, err = on_a_quiet_host(
-        lambda i: _interrupted_dry_run(tmp_path / f"try{i}", example_policy_path),
-        lambda run: next((line for line in run[2].splitlines() if HOST_STALL_NOTE in line), None)
-        if run[0].returncode == 1 else None,
-    )
+    proc, out, err = _interrupted_dry_run(tmp_path, example_policy_path)
     assert proc.returncode == 130, out + err
     assert "ended: interrupted" in out
-    run_dir = Path(next(line.split(": ", 1)[1] for line in out.splitlines() if line.startswith("run directory:")))
+    run_dir = _run_dir(out)
     reasons = [json.loads(line)["reason"] for line in (run_dir / "events.jsonl").read_text().splitlines()]
     assert any("-> SIT: interrupted" in r for r in reasons), reasons
     time.sleep(0.5)

@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from dds_helpers import FakeRobotProcess, free_domain, loopback_dds, lost_steps_allowed, on_a_quiet_host
+from dds_helpers import FakeRobotProcess, free_domain, loopback_dds, sim_time_go2
 
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.base import JointCommand
@@ -106,81 +106,85 @@ def test_commands_sent_over_dds_are_found_in_the_fake_robots_log(tmp_path) -> No
     domain = free_domain()
     path = tmp_path / "commands.npz"
     crcs, steps, ticks = [], [], []
-    with FakeRobotProcess(domain, duration=20, extra=["--no-sport-mode", f"--command-log={path}"]) as robot:
-        drv = Go2Driver(ROBOT, interface="lo", domain=domain, release_sport_mode=False)
+    with FakeRobotProcess(domain, duration=120, extra=["--no-sport-mode", f"--command-log={path}"]) as robot:
+        drv, clock = sim_time_go2(domain, release_sport_mode=False)
         with drv:
             drv.activate()  # its first command (damping at the measured pose) is logged too
+            first = drv.last_crc
             q0 = drv.read().q.copy()
-            t0 = time.monotonic()
             for k in range(100):
                 # A new soft target every 10 ticks, repeated in between as the control loop repeats its targets.
                 cmd = JointCommand.damping(q0 + 1e-3 * (k + 1), ROBOT.gains.damping_kd)
-                ticks.append(drv.read().tick)
                 for j in range(10):
+                    clock.sleep_until(clock.now())
+                    st = drv.read()
+                    if j == 0:
+                        ticks.append(st.tick)
                     drv.write(cmd)
                     crcs.append(drv.last_crc)
                     steps.append(k)
-                    time.sleep(max(0.0, t0 + (10 * k + j + 1) * 0.002 - time.monotonic()))
-                    drv.read()
+            # The deactivation's damping answers the next instant; once the one after it is here, it has acted.
+            clock.sleep_until(clock.now())
+            drv.deactivate()
+            last = drv.last_crc
+            clock.sleep_until(clock.now())
         stats = robot.stop()
     log = load_command_log(path)
     assert stats["command_log_entries"] == len(log.crc) and not log.full
-    # Once per run of identical frames: a thousand writes of a hundred targets (and the driver's own damping
-    # commands on activate and deactivate) are about a hundred entries, and the simulator clock only moves on. All
-    # the targets but the few a shared host loses (`lost_steps_allowed`) are there.
-    lost = len(set(crcs) - set(log.crc.tolist()))
-    assert lost <= lost_steps_allowed(100), f"{lost} of 100 targets never acted"
-    assert 100 - lost <= len(log.crc) <= 103 and np.all(log.crc[1:] != log.crc[:-1])
-    assert np.all(np.diff(log.applied_ms) > 0)
+    # Once per run of identical frames: a thousand writes of a hundred targets, between the driver's own damping
+    # commands on activate and deactivate, are 102 entries, and every target is there.
+    assert log.crc.tolist() == [first, *dict.fromkeys(crcs), last]
+    # Each acted from the simulator tick its state described: the activation's at 0 (the clock starts there), the
+    # targets 20 ms apart from the first tick after it.
+    assert log.applied_ms.tolist() == [0, *range(2, 2002, 20), 2002]
     lat = command_latency(np.array(crcs), np.array(steps), np.array(ticks), log, 0.002)
-    assert len(lat.ticks) == 100 - lost and lat.unmatched == lost and np.all(lat.ticks >= 0), lat.summary()
-    assert np.all(lat.ticks == np.round(lat.ticks)), "the fake robot's clock moves in whole ticks"
+    assert lat.unmatched == 0 and lat.ticks.tolist() == [0.0] * 100, lat.summary()
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_the_ticks_that_catch_up_on_a_stall_act_on_the_frames_written_during_it(tmp_path) -> None:
     """A fake robot the host held up 60 ms runs the missed ticks back to back: each acts on the frame the
     controller had written by its deadline, so the frames written during the stall are not lost, and none acts
-    early."""
+    early.
+
+    In real time (the catch-up is the real-time server's: on simulated time a stall stops the clock). Needs a host
+    that holds neither process up more than about 20 ms at a time, as a shared 2-vCPU VM whose hypervisor takes
+    the CPU away 5-20 ms at times: the stall plus such a hold stays under the 100 ms past which the fake robot skips
+    the missed ticks instead, and the writer still writes through most of the stall.
+    """
     loopback_dds()
     stall_s = 0.06
-
-    def attempt(i: int):
-        path = tmp_path / f"commands{i}.npz"
-        sent = []  # (monotonic time written, CRC): a new target every 2 ms
-        with FakeRobotProcess(free_domain(), duration=20, extra=["--no-sport-mode", f"--command-log={path}",
-                                                                 "--fault", f"2.0:stall:{stall_s}"]) as robot:
-            with Go2Driver(ROBOT, interface="lo", domain=robot.domain, release_sport_mode=False) as drv:
-                drv.activate()
-                q0 = drv.read().q.copy()
-                due = time.monotonic()
-                # Until the fake robot's clock is well past the stall at 2 s (its tick is its simulator time, ms).
-                for k in range(5000):
-                    if drv.read().tick > 2300:
-                        break
-                    # Stamped before the write: a writer held up between the two can only seem to write early.
-                    t = time.monotonic()
-                    drv.write(JointCommand.damping(q0 + 1e-4 * (k + 1), ROBOT.gains.damping_kd))
-                    sent.append((t, drv.last_crc))
-                    # Paced like the control loop: 2 ms apart, and never in a burst after a late one.
-                    due = max(due, time.monotonic()) + 0.002
-                    time.sleep(max(0.0, due - time.monotonic()))
-            stats = robot.stop()
-        (kind, fired, sim_t), = stats["faults_fired"]
-        assert kind == "stall"
-        # Written while the fake robot slept, a tick's margin at each end.
-        during = [(t, crc) for t, crc in sent if fired + 0.003 < t < fired + stall_s - 0.003]
-        return during, fired, sim_t, stats, load_command_log(path)
-
-    def spoiled(run) -> str | None:
-        during, _, _, stats, _ = run
-        if stats["resyncs"]:
-            return "the host held the fake robot up past 100 ms: it skipped the missed ticks"
-        if len(during) < 10:
-            return f"the host held the writer up: it wrote {len(during)} frames during the stall"
-        return None
-
-    during, fired, sim_t, stats, log = on_a_quiet_host(attempt, spoiled)
+    path = tmp_path / "commands.npz"
+    sent = []  # (monotonic time written, CRC): a new target every 2 ms
+    with FakeRobotProcess(free_domain(), duration=20, clock="wall",
+                          extra=["--no-sport-mode", f"--command-log={path}", "--fault", f"2.0:stall:{stall_s}"]
+                          ) as robot:
+        with Go2Driver(ROBOT, interface="lo", domain=robot.domain, release_sport_mode=False) as drv:
+            drv.activate()
+            q0 = drv.read().q.copy()
+            due = time.monotonic()
+            # Until the fake robot's clock is well past the stall at 2 s (its tick is its simulator time, ms).
+            for k in range(5000):
+                if drv.read().tick > 2300:
+                    break
+                # Stamped before the write: a writer held up between the two can only seem to write early.
+                t = time.monotonic()
+                drv.write(JointCommand.damping(q0 + 1e-4 * (k + 1), ROBOT.gains.damping_kd))
+                sent.append((t, drv.last_crc))
+                # Paced like the control loop: 2 ms apart, and never in a burst after a late one.
+                due = max(due, time.monotonic()) + 0.002
+                time.sleep(max(0.0, due - time.monotonic()))
+        stats = robot.stop()
+    (kind, fired, sim_t), = stats["faults_fired"]
+    assert kind == "stall"
+    log = load_command_log(path)
+    # Caught up, not skipped: no tick was 100 ms late.
+    assert stats["resyncs"] == 0, stats
+    # Written while the fake robot slept, a tick's margin at each end: 27 frames at 2 ms, less the 10 of a 20 ms
+    # hold of the writer, and what its sleeps overshoot on a busy host.
+    during = [(t, crc) for t, crc in sent if fired + 0.003 < t < fired + stall_s - 0.003]
+    assert len(during) >= 10, f"the writer wrote {len(during)} frames during the stall"
     where = {crc: i for i, crc in enumerate(log.crc.tolist())}
     # Two written within one tick's 2 ms are that tick's newest and one superseded, as on a robot on time, so a
     # writer whose sleeps overshoot loses some; ticks that caught up in one burst once acted on none of them.

@@ -7,11 +7,12 @@ import time
 
 import numpy as np
 import pytest
-from dds_helpers import FakeRobotProcess, free_domain, loopback_dds, on_a_quiet_host
+from dds_helpers import FakeRobotProcess, free_domain, loopback_dds, sim_time_go2
 
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.go2.go2 import Go2Driver
-from masq_deploy.drivers.mujoco_sim.server import ScheduledFault, host_stall_behind, stall_behind
+from masq_deploy.drivers.mujoco_sim.server import ScheduledFault, SimServer, host_stall_behind, stall_behind
+from masq_deploy.drivers.mujoco_sim.simtime import SimClock
 from masq_deploy.errors import ConfigError
 from masq_deploy.safety.supervisor import Mode, SafetyEvent
 
@@ -39,16 +40,17 @@ def test_bad_fault_specs_are_one_line_errors(text: str, message: str) -> None:
         ScheduledFault.parse(text)
 
 
-def _receive_for(drv: Go2Driver, seconds: float) -> list[tuple[float, int]]:
-    """``(stamp, tick)`` of each new state the driver read, polled every 0.5 ms for ``seconds``."""
+def _answer_for(drv: Go2Driver, clock: SimClock, ticks: int) -> list[tuple[float, int, float]]:
+    """Drive the fake robot's simulated clock for ``ticks`` ticks, answering each with the driver's last command;
+    ``(clock time, tick, wall time)`` of each new state the driver read (its tick is the simulator's ms)."""
     seen, last = [], -1
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < seconds:
+    for _ in range(ticks):
+        clock.sleep_until(clock.now())
         st = drv.read()
         if st.seq != last:
-            seen.append((st.stamp, st.tick))
+            seen.append((clock.now(), st.tick, time.monotonic()))
             last = st.seq
-        time.sleep(0.0005)
+        drv.write(drv._sent)
     return seen
 
 
@@ -57,22 +59,33 @@ def test_drop_rate_and_latency_reach_the_driver() -> None:
     loopback_dds()
     domain = free_domain()
     with FakeRobotProcess(
-        domain, duration=20, extra=["--no-sport-mode", "--drop-rate", "0.5", "--latency", "0.05", "--seed", "3"]
+        domain, duration=120, extra=["--no-sport-mode", "--drop-rate", "0.5", "--latency", "0.05", "--seed", "3"]
     ) as robot:
-        with Go2Driver(ROBOT, interface="lo", domain=domain, release_sport_mode=False) as drv:
-            drv.read()
+        drv, clock = sim_time_go2(domain, release_sport_mode=False)
+        with drv:
+            drv.activate()
             valid0 = drv.stats["states_valid"]
-            seen = _receive_for(drv, 2.0)
+            seen = _answer_for(drv, clock, 1000)
             valid = drv.stats["states_valid"] - valid0
+            waited_in_vain = drv.transport.sim_stats["state_waits_timed_out"]
         stats = robot.stop()
-    # About half the states the fake robot made in that window reached the driver: every frame is counted
-    # (the reader keeps 64), so a poll the host delayed loses none. The robot makes one state per 2 ms tick.
-    ticks = np.array([t for _, t in seen])
+    ticks = np.array([t for _, t, _ in seen])
+    # Each state arrived 50 ms (25 ticks) of simulated time after the instant it describes, on the tick it was due.
+    age_ms = np.array([round(now * 1e3) for now, _, _ in seen]) - ticks
+    # Past the first instant: until the controller's first command the fake robot publishes that one again, past
+    # the faults (so no random draw depends on how long the start took), and the driver reads it undelayed.
+    later = ticks > 0
+    assert set(age_ms[later].tolist()) == {50}, (np.unique(age_ms, return_counts=True), ticks[age_ms != 50])
+    # Every state the fake robot published reached the driver (the clock names the newest, and the driver waited
+    # for none in vain), one per tick at most: the driver counted no state it did not read.
+    # The first instant, published again until the first command, may be counted once more or once less.
+    assert waited_in_vain == 0 and len(seen) - 1 <= valid <= len(seen) + 1, (valid, len(seen))
+    # About half the states of those 1000 ticks (less the 25 still in flight at the end) were dropped: the gaps
+    # between the ticks that arrived are whole ticks of 2 ms, some of them several.
     made = (ticks[-1] - ticks[0]) / 2 + 1
-    assert made > 500, made
+    assert 950 <= made <= 975, (ticks[0], ticks[-1])
     assert 0.35 < valid / made < 0.65, (valid, made)
-    assert 0.35 < stats["lowstate_dropped"] / (stats["lowstate_dropped"] + stats["lowstate_sent"]) < 0.65
-    # ticks advance 2 ms per state; with drops, gaps are multiples of 2 ms
+    assert 0.35 < stats["lowstate_dropped"] / stats["ticks"] < 0.65, stats
     assert np.all(np.diff(ticks) % 2 == 0) and np.diff(ticks).max() >= 4
 
 
@@ -82,72 +95,71 @@ def test_dead_motor_fault_stops_that_joint_responding() -> None:
 
     loopback_dds()
     domain = free_domain()
-    with FakeRobotProcess(domain, duration=20, extra=["--no-sport-mode", "--fault", "0:dead_motor:1"]):
-        with Go2Driver(ROBOT, interface="lo", domain=domain, release_sport_mode=False) as drv:
+    with FakeRobotProcess(domain, duration=120, extra=["--no-sport-mode", "--fault", "0:dead_motor:1"]):
+        drv, clock = sim_time_go2(domain, release_sport_mode=False)
+        with drv:
             drv.activate()
             q0 = drv.read().q.copy()
             target = q0.copy()
             target[[1, 4]] -= 0.5  # both front thighs asked to move by 0.5 rad
             cmd = JointCommand(q=target, kp=np.full(12, 40.0), kd=np.full(12, 1.0))
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < 1.0:
+            for _ in range(500):  # 1 s of simulated time
+                clock.sleep_until(clock.now())
+                drv.read()
                 drv.write(cmd)
-                time.sleep(0.002)
+            clock.sleep_until(clock.now())
             q1 = drv.read().q
     moved = q0 - q1
-    assert moved[4] > 0.15, f"a live motor follows its target: moved {moved[4]:.3f} rad of 0.5"
-    # The dead one is moved only by the body it is part of: 0.005-0.009 rad on a quiet host, 0.055 once beside four
-    # CPU hogs, where the live one moved 0.19 rad (it stops on the ground).
-    assert abs(moved[1]) < 0.5 * moved[4], f"the dead motor does not: moved {moved[1]:.3f} rad, the live {moved[4]:.3f}"
+    # On simulated time the run is the same on any host: the live thigh moves 0.32 rad of the 0.5 (it stops on the
+    # ground), the dead one only with the body it is part of, 0.004 rad.
+    assert moved[4] > 0.3, f"a live motor follows its target: moved {moved[4]:.3f} rad of 0.5"
+    assert abs(moved[1]) < 0.01, f"the dead motor does not: moved {moved[1]:.3f} rad, the live {moved[4]:.3f}"
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("stall_s", [0.04, 0.3], ids=["caught-up", "skipped"])
-def test_a_stall_of_the_fake_robot_is_measured_and_reported(stall_s: float) -> None:
-    """A fake robot the host does not run is a robot gone silent to the controller: its own record says so, for a
-    stall it catches up on and for one past 100 ms, whose ticks it skips."""
+def test_on_sim_time_a_stall_of_the_fake_robot_is_no_silence() -> None:
+    """A fake robot its host does not run for 300 ms stops its clock for that long: the driver on that clock sees
+    no gap at all, only the wall time that passed."""
     loopback_dds()
+    stall_s = 0.3
+    with FakeRobotProcess(free_domain(), duration=120, extra=["--no-sport-mode", "--fault", f"1.0:stall:{stall_s}"]
+                          ) as robot:
+        drv, clock = sim_time_go2(robot.domain, release_sport_mode=False)
+        with drv:
+            drv.activate()
+            seen = _answer_for(drv, clock, 1250)  # 2.5 s of simulated time
+        stats = robot.stop()
+    (kind, _, sim_t), = stats["faults_fired"]
+    assert kind == "stall" and stats["fault_stall"] == 1, stats
+    now_ms = np.array([round(now * 1e3) for now, _, _ in seen])
+    ticks = np.array([t for _, t, _ in seen])
+    # A fresh state on every tick, each of its own instant, 2 ms apart, through the stall as before and after it.
+    assert len(seen) == 1250 and np.array_equal(ticks, now_ms) and set(np.diff(ticks).tolist()) == {2}
+    # The stall is in wall time only: the tick that waited for it took at least its length (a busy host only adds).
+    wall = np.array([w for _, _, w in seen])
+    at = int(np.flatnonzero(ticks == round(sim_t * 1e3) + 2)[0])
+    assert wall[at] - wall[at - 1] >= stall_s, (wall[at] - wall[at - 1], sim_t)
+    # Lockstep keeps no stall record: what the host did is not the robot's doing.
+    assert stats["stalls"] == [] and stats["stall_max_ms"] == 0.0 and "held up" not in robot.stderr
 
-    def attempt(i: int):
-        with FakeRobotProcess(free_domain(), duration=20,
-                              extra=["--no-sport-mode", "--fault", f"1.0:stall:{stall_s}"]) as robot:
-            with Go2Driver(ROBOT, interface="lo", domain=robot.domain, release_sport_mode=False) as drv:
-                seen = _receive_for(drv, 2.5)
-            stats = robot.stop()
-        (kind, fired, sim_t), = stats["faults_fired"]
-        assert kind == "stall" and sim_t == pytest.approx(1.0, abs=0.003), stats["faults_fired"]
-        # The stall that began nearest the fault: the host can add others, longer ones too.
-        stall = min(stats["stalls"], key=lambda s: abs(s[0] - fired), default=None)
-        return np.array([st for st, _ in seen]), fired, stall, stats, robot.stderr
 
-    def spoiled(run) -> str | None:
-        _, fired, stall, _, _ = run
-        # It starts at the deadline of the tick after the frozen one, 2 ms after the frozen tick's deadline. That
-        # tick fired the fault when it started, late by what the host held it up: 5 ms or more, and that delay is a
-        # stall the fault's joins, from the frozen tick's deadline. Its start then measures the host.
-        if stall is not None and stall[0] - fired < -0.0021:
-            return f"the host held the fake robot up {(fired - stall[0]) * 1e3:.1f} ms before the fault fired"
-        return None
-
-    stamps, fired, stall, stats, stderr = on_a_quiet_host(attempt, spoiled)
-    assert stall is not None, stats
-    t_stall, ms = stall
-    assert -0.0021 < t_stall - fired <= 0.0021, (t_stall, fired)
-    assert stall_s * 1e3 - 2.0 < ms < stall_s * 1e3 + 20.0, stats["stalls"]
-    assert stats["stall_max_ms"] >= ms
-    # At least the injected one: the host can add a stall of its own past the watchdog.
-    assert stats["stalls_over_state_timeout"] >= 1, stats
-    assert (stats["resyncs"] >= 1) == (stall_s > 0.1), stats
-    # The driver's silence: the longest gap in the states it read that began near the fault (it reads states the
-    # host delivered late a little after the fault). Both clocks are this host's monotonic clock: it begins where
-    # the stall does, within the delivery delay of a busy host (13 ms seen here).
-    gaps = np.diff(stamps)
-    near = np.flatnonzero(np.abs(stamps[:-1] - fired) < 0.02)
-    assert len(near), "the driver read states around the fault"
-    i = int(near[np.argmax(gaps[near])])
-    assert stall_s - 0.005 < gaps[i] < stall_s + 0.06, f"the driver saw a {gaps[i] * 1e3:.1f} ms gap"
-    assert abs(t_stall - stamps[i]) < 0.02, (t_stall, stamps[i])
-    assert "held up" in stderr and "state watchdog" in stderr
+def test_the_real_time_stall_record_keeps_each_stall_at_its_largest_lag(caplog: pytest.LogCaptureFixture) -> None:
+    """In real time a tick that starts more than 5 ms late begins a stall; it lasts while the ticks catching up are
+    late, at its largest lag, and one past the state watchdog is counted and logged (the fake robot's stderr)."""
+    server = SimServer(ROBOT, domain=0)
+    limit = ROBOT.safety.state_timeout_s
+    stalled = False
+    # A 12 ms stall the ticks catch up on, a lag of 4 ms that is none, then a 40 ms one past the 20 ms watchdog.
+    for now, lag in [(10.0, 0.012), (10.002, 0.010), (10.004, 0.001), (20.0, 0.004), (30.0, 0.040), (30.002, 0.0)]:
+        stalled = server._track_stall(now, lag, stalled)
+    assert not stalled
+    assert [[round(t, 6), round(lag, 6)] for t, lag in server.stalls] == [[9.988, 0.012], [29.96, 0.04]]
+    assert server.stats["stalls"] == 2 and server.stats["stalls_over_state_timeout"] == 1 and 0.04 > limit
+    report = server.timing_report()
+    assert report["stall_max_ms"] == 40.0 and report["stalls"] == [[9.988, 12.0], [29.96, 40.0]]
+    assert [r.getMessage() for r in caplog.records] == [
+        "the fake robot was held up 40.0 ms (longer than the 20 ms state watchdog): the host did not run it on time"]
+    server.close()
 
 
 def test_stall_behind_finds_only_a_stall_that_covers_the_watchdog_window() -> None:

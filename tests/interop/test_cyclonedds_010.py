@@ -315,7 +315,8 @@ def test_sdk_style_010_controller_releases_sport_mode_and_stands_the_fake_robot(
     domain = free_domain()
     stand_s = 4.0
     heights: list[tuple[float, float]] = []
-    with FakeRobotProcess(domain, duration=25) as robot:
+    # In real time: the SDK-style peer paces itself on its own clock and knows nothing of a simulated one.
+    with FakeRobotProcess(domain, duration=25, clock="wall") as robot:
         dp = DomainParticipant(domain)
         reader = DataReader(dp, Topic(dp, "rt/sportmodestate", SportModeState_), qos=READER_QOS)
         sport = SportModeStateBuffer()

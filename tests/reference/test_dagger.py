@@ -9,8 +9,6 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from dds_helpers import PATIENT, lost_steps_allowed, on_a_quiet_host, walked_blind  # noqa: E402
-
 from masq_deploy.config import load_robot_config  # noqa: E402
 from masq_deploy.contract import MASQ_DEFAULT_OBS, load_policy_spec  # noqa: E402
 from masq_deploy.export.checkpoint import load_checkpoint  # noqa: E402
@@ -412,30 +410,25 @@ def test_shipped_default_policy_walks_over_dds_measured_from_the_fake_robots_gro
 
     walk = Scenario(name="trot_4s", gait="trot", command=(0.5, 0.0, 0.0), duration_s=4.0,
                     metrics=("forward_info",))
-    # The subject is the walk, not the 20 ms state watchdog: a host that takes the CPU away must not end it, and a
-    # walk it failed that way is run again.
-    report = on_a_quiet_host(
-        lambda i: evaluate_hil(DEFAULT_POLICY, [walk], robot=PATIENT, realtime=False),
-        lambda r: walked_blind(not r.passed or "trot_4s" not in r.traces or fell(r.traces["trot_4s"]),
-                               r.host_stall_ms["trot_4s"]),
-    )
-    assert all(r.passed for r in report.rows if r.metric == "session"), report.table()
+    # On the fake robot's simulated clock (evaluate_hil's default), with the Go2's own config and 20 ms watchdog.
+    report = evaluate_hil(DEFAULT_POLICY, [walk], realtime=False)
+    assert report.passed and all(r.metric != "session" for r in report.rows), report.table()
     trace = report.traces["trot_4s"]
-    # rt/sportmodestate arrives at 100 Hz over the whole walk, and the LowState foot forces show steps.
-    assert trace.time[-1] > 3.9 and 300 <= len(trace.time) <= 410, report.table()
+    # rt/sportmodestate at 100 Hz of simulated time, every sample of the 4 s walk, and the LowState foot forces show
+    # steps.
+    assert len(trace.time) == 400 and np.allclose(np.diff(trace.time), 0.01, atol=1e-6), report.table()
     assert trace.contact.any(axis=0).all() and not trace.contact.all(axis=0).any()
     assert next(r.value for r in report.rows if r.metric == "forward_info") >= 1.2, report.table()
     assert not fell(trace), report.table()
-    # The policy steps' targets were found in the fake robot's command log (4 s at 50 Hz), none applied before the
-    # state they came from, and all but the few a shared host loses (`lost_steps_allowed`); the table gives the
-    # latency per scenario and in all.
+    # Every policy step's targets (4 s of walking and 1 s of stopping at 50 Hz) were found in the fake robot's
+    # command log, each acting on the tick of the state it came from; the table gives the latency per scenario and
+    # in all.
     lat = report.latency["trot_4s"]
-    assert len(lat.ticks) >= 180 and lat.ticks.min() >= 0, lat.summary()
-    assert lat.unmatched <= lost_steps_allowed(len(lat.ticks)), lat.summary()
+    assert lat.unmatched == 0 and lat.ticks.tolist() == [0.0] * 250, lat.summary()
     row = next(r for r in report.rows if r.metric == "cmd_latency")
-    assert row.value == float(np.median(lat.ticks))
-    assert report.notes[1:] == [f"command latency over DDS (state tick to motors, 2 ms ticks; lockstep is 0): "
-                                f"{lat.summary()}"]
+    assert row.value == 0.0
+    assert report.notes[1:] == ["command latency over DDS (state tick to motors, 2 ms ticks; lockstep is 0): "
+                                "median 0, p95 0, max 0 ticks over 250 policy steps"]
     # The fake robot booted lying, and the session's STAND left the hips narrower than the default pose.
     assert report.notes[0].startswith("start pose: lying; at POLICY entry")
     assert (_narrowing(report.entry_offsets["trot_4s"]) > 0.04).all(), report.entry_offsets

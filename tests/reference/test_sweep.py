@@ -7,7 +7,6 @@ import re
 
 import numpy as np
 import pytest
-from dds_helpers import PATIENT, on_a_quiet_host, walked_blind
 
 from masq_deploy.cli import main
 from masq_deploy.config import load_robot_config
@@ -151,16 +150,18 @@ def test_the_cli_scores_the_expert_in_lockstep_only(capsys: pytest.CaptureFixtur
 @pytest.mark.slow
 def test_a_hil_sweep_runs_each_trial_on_a_fresh_fake_robot_over_dds() -> None:
     walk = Scenario(name="trot_2s", gait="trot", command=(0.4, 0.0, 0.0), duration_s=2.0, metrics=("max_tilt",))
-    # The subject is the repetition, not the 20 ms state watchdog: a busy host must not end a trial, and a sweep
-    # whose trial it failed that way is run again.
-    report = on_a_quiet_host(
-        lambda i: sweep_hil(DEFAULT_POLICY, [walk], trials=2, robot=PATIENT, realtime=False),
-        lambda r: next(filter(None, (walked_blind(not t.passed, t.host_stall_ms) for t in r.trials)), None),
-    )
+    # On the fake robot's simulated clock (the default), with the Go2's own config and 20 ms watchdog.
+    report = sweep_hil(DEFAULT_POLICY, [walk], trials=2, realtime=False)
     assert [t.index for t in report.trials] == [0, 1] and report.mode == "hil"
     assert all(t.passed and t.draw is None and t.fell_at_s is None for t in report.trials), report.table()
-    # Each trial scored its own walk: the latency row of each came from its own fake robot's command log.
-    assert all(any(r.metric == "cmd_latency" for r in t.rows) for t in report.trials)
+    # Each trial scored its own walk: the latency row of each came from its own fake robot's command log, every
+    # policy step on its own tick.
+    assert all(any(r.metric == "cmd_latency" and r.value == 0.0 for r in t.rows) for t in report.trials)
+    # Two fresh fake robots of one seed on simulated time are the same run, to the bit, whatever the host did
+    # meanwhile; and no host stall is on record.
+    first, second = report.trials
+    assert first.rows == second.rows and first.max_tilt == second.max_tilt, report.table()
+    assert first.host_stall_ms == second.host_stall_ms == 0.0
     assert "each trial a fresh fake robot over DDS" in report.table()
     with pytest.raises(ValueError, match="adds a latency in lockstep only"):
         sweep_hil(DEFAULT_POLICY, [Scenario(name="lag", delay_ticks=2)], trials=1)

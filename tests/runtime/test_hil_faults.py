@@ -1,119 +1,82 @@
 """Fault reactions in HIL: the real run path over CycloneDDS against ``masq-deploy sim`` in another process.
 
-Each test asserts the reaction and how fast it came. The fake robot's own clock starts when its process
-does, so scheduled faults fire a few seconds in, while the robot stands or walks.
+Both sides run on the fake robot's simulated clock (lockstep), which starts at the controller's first command
+(activation): a fault scheduled at 4.5 s fires 4.5 s of simulated time into the session, while the robot walks,
+however long the host took to start either process. Each test asserts the reaction and exactly how fast it came:
+on simulated time a host that holds either side up stops the clock for both.
 """
 
 from __future__ import annotations
 
 import json
-import re
-import time
 
 import pytest
-from dds_helpers import (
-    PATIENT,
-    FakeRobotProcess,
-    free_domain,
-    go2_with_state_timeout,
-    loopback_dds,
-    on_a_quiet_host,
-)
+from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
 
 from masq_deploy.cli import main
+from masq_deploy.config import load_robot_config
 from masq_deploy.runtime.onnx_policy import OnnxPolicy
 from masq_deploy.runtime.operator import OperatorInput
 from masq_deploy.runtime.session import RunOptions, run_session
 
 pytestmark = pytest.mark.slow
 
+ROBOT = load_robot_config("go2")
+#: The Go2's command period (s): one tick of the simulated clock.
+TICK_S = 1.0 / ROBOT.rates.command_hz
+
 
 def _events(run_dir) -> list[dict]:
     return [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
 
 
-
-def _hil(tmp_path, policy_path, *, sim_args=(), duration=8.0, robot_config=PATIENT, **kw):
+def _hil(tmp_path, policy_path, *, sim_args=(), duration=8.0, **kw):
+    """A session with the Go2's own config (its 20 ms state watchdog) against a fresh fake robot, on its clock."""
     loopback_dds()
     domain = free_domain()
-    with FakeRobotProcess(domain, duration=40, extra=list(sim_args)) as robot:
+    # The bound is wall time, which a simulated run on a busy host exceeds by any factor: generous.
+    with FakeRobotProcess(domain, duration=120, extra=list(sim_args)) as robot:
         opts = RunOptions(
             interface="lo",
             domain=domain,
             auto=True,
             duration=duration,
             run_root=tmp_path,
-            realtime=True,
+            realtime=False,
             keyboard=False,
             policy=policy_path,
+            clock="sim",
         )
-        result = run_session(opts, install_signals=False, robot=robot_config, **kw)
+        result = run_session(opts, install_signals=False, **kw)
         stats = robot.stop()
     return result, stats
 
 
 def _fired(stats: dict, kind: str) -> float | None:
-    """When the fake robot fired its first ``kind`` fault (monotonic s), from its summary."""
-    return next((t for k, t, _ in stats.get("faults_fired", []) if k == kind), None)
+    """The simulator time (s) at which the fake robot fired its first ``kind`` fault, from its summary: the loop's
+    clock on simulated time."""
+    return next((sim_t for k, _, sim_t in stats.get("faults_fired", []) if k == kind), None)
 
 
-def _silence_ms(reason: str) -> float:
-    """How long the loop had gone without a fresh state, from a state-watchdog trip's reason (ms)."""
-    return float(re.search(r"for ([0-9.]+) ms", reason).group(1))
-
-
-#: The state watchdog's limit in the HIL watchdog test (s): the mechanism over DDS, timed against its limit, with a
-#: limit the shared test host does not reach by itself (it held a side up 20-34 ms in each of three runs of one CI
-#: job). The Go2's own 20 ms is the supervisor's unit test, on a clock of the test's own.
-WATCHDOG_S = 0.06
-
-
-def test_state_stream_stop_damps_within_a_tick_of_the_watchdogs_limit(tmp_path, example_policy_path) -> None:
-    # The real watchdog on a shared machine, timed on the loop's own clock. A run whose watchdog the host tripped
-    # before the fault fired, or that it held up past what the bounds below allow for, measured the host: it is
-    # run again.
-    robot = go2_with_state_timeout(WATCHDOG_S)
-
-    def attempt(i: int):
-        return _hil(tmp_path / f"try{i}", example_policy_path, sim_args=["--fault", "4.5:stop_state"],
-                    robot_config=robot)
-
-    def read_after_s(result, stats) -> float:
-        """How long after the fault fired the loop read its last state (s), on the one monotonic clock: the
-        watchdog counts its silence from that read."""
-        return result.fault.t - _silence_ms(result.fault.reason) / 1e3 - _fired(stats, "stop_state")
-
-    def spoiled(run) -> str | None:
-        result, stats = run
-        trip, fired = result.fault, _fired(stats, "stop_state")
-        if trip is None or trip.kind != "state_timeout":
-            return None
-        if fired is None:
-            # The run ended on the trip, and the fake robot with it, before the fault was due.
-            return f"tripped before the fault was due ({trip.reason})"
-        if trip.t < fired:
-            return f"tripped {(fired - trip.t) * 1e3:.1f} ms before the fault fired ({trip.reason})"
-        if trip.tick_late_s > 0.01:
-            return f"the tripping tick started {trip.tick_late_s * 1e3:.1f} ms late"
-        # The last state went out one 2 ms tick or less before the fault, and is read within a millisecond of it on
-        # a quiet host; a shared one holds up its delivery, or the fake robot before the fault, by 3-5 ms at times.
-        late = read_after_s(result, stats)
-        if abs(late) > 0.01:
-            return f"the last state was read {late * 1e3:+.1f} ms from the fault"
-        return None
-
-    result, stats = on_a_quiet_host(attempt, spoiled, attempts=4)
+def test_state_stream_stop_damps_on_the_first_tick_past_the_watchdogs_limit(tmp_path, example_policy_path) -> None:
+    limit_s = ROBOT.safety.state_timeout_s
+    result, stats = _hil(tmp_path, example_policy_path, sim_args=["--fault", "4.5:stop_state"])
     assert result.final_mode == "DAMPING" and result.exit_code == 1
     assert result.fault is not None and result.fault.kind == "state_timeout", result.fault
+    # The fault fires as the tick at its instant begins, before that tick's state goes out: the last state the loop
+    # read is the one of the fault's instant. The supervisor trips when a state is older than the limit
+    # (state_age > 20 ms); ages are whole 2 ms ticks, and the one that reads exactly 20 ms is computed from two
+    # simulator times in float, 0.020000000000000462 s after 4.5 s: that tick is past the limit, and it trips.
+    fired = _fired(stats, "stop_state")
+    assert fired is not None, stats["faults_fired"]
+    assert fired == pytest.approx(4.5, abs=1e-9), stats["faults_fired"]
+    silence_s = round(limit_s / TICK_S) * TICK_S
+    assert result.fault.t - fired == pytest.approx(silence_s, abs=1e-6), (result.fault, fired)
+    assert result.fault.tick_late_s == pytest.approx(0.0, abs=1e-9), result.fault
     ev = next(e for e in _events(result.run_dir) if e["kind"] == "state_timeout")
-    # The first 2 ms tick past the limit trips: the silence is the limit, plus at most that tick's period and how
-    # late it started. The reason gives the silence to 0.1 ms (60.04 ms reads 60.0).
-    silence_ms = _silence_ms(ev["reason"])
-    assert silence_ms == _silence_ms(result.fault.reason)
-    late_ms = result.fault.tick_late_s * 1e3
-    assert WATCHDOG_S * 1e3 <= silence_ms <= WATCHDOG_S * 1e3 + 2.0 + late_ms + 0.1, (ev, late_ms)
-    # The silence is the fault's: the fake robot withheld states, and the run kept (above) read its last state
-    # within 10 ms of the fault. So from the fault to the damping took the limit, give or take that and a tick.
+    # The reason gives the silence to 0.1 ms, and no tick of a simulated clock starts late.
+    assert ev["reason"] == f"no fresh LowState for {silence_s * 1e3:.1f} ms (limit {limit_s * 1e3:.0f} ms)", ev
+    assert ev["reason"] == result.fault.reason
     assert stats["lowstate_withheld"] > 0
 
 
@@ -121,6 +84,8 @@ def test_push_past_the_tilt_limit_damps(tmp_path, example_policy_path) -> None:
     result, _ = _hil(tmp_path, example_policy_path, sim_args=["--fault", "4.5:push:0,200,0:0.6"])
     kinds = [e["kind"] for e in _events(result.run_dir)]
     assert "tilt" in kinds and result.final_mode == "DAMPING", _events(result.run_dir)
+    # The push, and nothing the host did, ended the run: the tilt latched DAMPING, not the state watchdog.
+    assert result.fault is not None and result.fault.kind == "tilt", result.fault
 
 
 def test_nan_action_damps_on_that_tick_over_dds(tmp_path, example_policy_path) -> None:
@@ -154,9 +119,11 @@ def test_nan_action_damps_on_that_tick_over_dds(tmp_path, example_policy_path) -
     result, stats = _hil(tmp_path, None, policy=probe, on_tick=on_tick)
     assert seen["mode"] == "DAMPING"
     ev = next(e for e in _events(result.run_dir) if e["kind"] == "policy_nan")
-    # The fault is stamped with its tick's start: after the tick before it ended, before its own tick ended
-    # (events.jsonl keeps microseconds).
-    assert seen["before"] - 1e-6 < ev["t"] <= seen["t"] + 1e-6, (seen, ev)
+    # The fault is stamped with its tick's instant, which is the loop's clock for the whole of a tick on simulated
+    # time: that of the tick that took the 20th step, one tick after the one before it (events.jsonl keeps
+    # microseconds).
+    assert ev["t"] == pytest.approx(seen["t"], abs=1e-6), (seen, ev)
+    assert seen["t"] - seen["before"] == pytest.approx(TICK_S, abs=1e-9), seen
     assert stats.get("lowcmd_bad_crc", 0) == 0
 
 
@@ -193,30 +160,39 @@ def test_target_beyond_joint_limit_is_clamped_and_counted_over_dds(tmp_path, exa
     assert result.counts.get("joint_limit", 0) > 0
 
 
-def test_operator_link_lost_zeroes_velocity_within_0_6_s_over_dds(tmp_path, example_policy_path) -> None:
+def test_operator_link_lost_zeroes_velocity_at_the_first_policy_step_past_the_timeout_over_dds(
+    tmp_path, example_policy_path
+) -> None:
     op = OperatorInput(streaming=True)
     log = {}
 
     def on_tick(loop) -> None:
-        now = loop.clock.now()
+        now, k = loop.clock.now(), loop.tick_count
         if loop.sup.mode.value != "POLICY":
             op.heartbeat(now)
             return
-        log.setdefault("t0", now)
-        if now - log["t0"] < 0.5:
+        log.setdefault("k0", k)
+        # The operator speaks for the first 250 ticks (0.5 s) of POLICY, then falls silent.
+        if k - log["k0"] < 250:
             op.set_velocity(0.3, 0.0, 0.0, now=now)
-            log["last"] = now
+            log["last"], log["k_last"] = now, k
         elif "zero" not in log and loop.commands.get("lin_vel_x") == 0.0:
-            log["zero"] = now
+            log["zero"], log["k_zero"] = now, k
 
     result, _ = _hil(tmp_path, example_policy_path, operator=op, on_tick=on_tick)
-    assert log["zero"] - log["last"] <= 0.6
-    assert result.counts.get("operator_lost", 0) >= 1
+    timeout_s = ROBOT.safety.operator_timeout_s
+    # The last message went out on tick k0 + 249. The link is lost on the first tick more than the 0.5 s timeout
+    # after it, 251 ticks later (k0 + 500; at exactly 0.5 s, k0 + 499, float rounding may already call it lost).
+    # The velocity command changes only at policy steps, every 10th tick from POLICY entry at k0: k0 + 500 is one,
+    # so the zero command comes exactly 251 ticks after the last message either way.
+    lost_after = int(timeout_s / TICK_S + 1e-9) + 1
+    assert log["k_zero"] - log["k_last"] == lost_after, log
+    assert log["zero"] - log["last"] == pytest.approx(lost_after * TICK_S, abs=1e-6), log
+    assert result.counts.get("operator_lost", 0) == 1, result.counts
 
 
 def test_joint_out_of_limits_at_startup_is_refused(tmp_path, example_policy_path, capsys) -> None:
     loopback_dds()
-    t0 = time.monotonic()
     code = main(
         [
             "dry-run",
@@ -231,7 +207,9 @@ def test_joint_out_of_limits_at_startup_is_refused(tmp_path, example_policy_path
             "--sim-arg=--encoder-offset=0:1.5",
         ]
     )
-    err = capsys.readouterr().err
+    out, err = capsys.readouterr()
     assert code == 1
     assert "startup check: joint FR_hip_joint reads" in err and "outside its limits" in err
-    assert time.monotonic() - t0 < 15
+    # Refused before the first command: the fake robot took no LowCmd, so its simulated clock never started.
+    summary = json.loads(next(line for line in out.splitlines() if "sim: stopped" in line).split("stopped ", 1)[1])
+    assert summary.get("ticks", 0) == 0 and summary.get("lowcmd_received", 0) == 0, summary

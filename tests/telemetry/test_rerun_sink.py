@@ -11,7 +11,7 @@ import textwrap
 
 import numpy as np
 import pytest
-from dds_helpers import PATIENT, FakeRobotProcess, free_domain, loopback_dds
+from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
 
 from masq_deploy.cli import main
 from masq_deploy.config import load_robot_config
@@ -340,14 +340,17 @@ def test_viewer_command_binds_loopback(tmp_path) -> None:
 
 @pytest.mark.slow
 def test_hil_dry_run_records_over_dds_with_ground_truth(tmp_path, example_policy_path) -> None:
+    # On the fake robot's simulated clock, as a dry run by default: the loop's clock and the ground truth's stamps are
+    # one clock, and the Go2's own config and 20 ms watchdog.
     loopback_dds()
     domain = free_domain()
     cap = Capture()
-    with FakeRobotProcess(domain, duration=40) as robot:
+    with FakeRobotProcess(domain, duration=120) as robot:
         opts = RunOptions(interface="lo", domain=domain, auto=True, duration=4.0, run_root=tmp_path, realtime=False,
-                          keyboard=False, policy=example_policy_path, command=(0.3, 0.0, 0.0))
-        result = run_session(opts, install_signals=False, robot=PATIENT,
-                             sinks=[rerun_sink_factory(ground_truth=GroundTruth(domain, "lo")), lambda *a: cap])
+                          keyboard=False, policy=example_policy_path, command=(0.3, 0.0, 0.0), clock="sim")
+        result = run_session(opts, install_signals=False,
+                             sinks=[rerun_sink_factory(ground_truth=GroundTruth(domain, "lo", same_clock=True)),
+                                    lambda *a: cap])
         robot.stop()
     assert result.exit_code == 0, result.reason
     delivered = json.loads((result.run_dir / "telemetry.json").read_text())["delivered"]
@@ -355,18 +358,21 @@ def test_hil_dry_run_records_over_dds_with_ground_truth(tmp_path, example_policy
     for leg in LEGS:
         assert len(rec.series(paths.foot_force(leg)).t) == delivered == len(cap.ticks)
         assert len(rec.series(paths.contact_expected(leg)).t) == delivered
-    # real time: the period error is real, in microseconds, and the loop's own (timing.json) however loaded the
-    # host is; the recorder measures it from the snapshots' times, the loop from its deadlines
+    # simulated time: every tick starts on its deadline, in the loop's own record (timing.json) and in the
+    # recorder's, which measures it from the snapshots' times (to within float rounding: a deadline is a sum of
+    # float periods)
     pe = rec.series(paths.TIMING_PERIOD_ERROR).values[:, 0]
     loop = result.timing["period_error"]
-    assert pe.max() > 0.0
-    for ours, theirs in ((np.median(pe), loop["p50_us"]), (pe.max(), loop["max_us"])):
-        assert abs(ours - theirs) <= 0.25 * theirs + 200.0, (ours, theirs, loop)
-    # ground truth at about 100 Hz over the whole run, on the same timeline
+    assert np.abs(pe).max() < 1e-3 and loop["max_us"] == 0.0, (np.abs(pe).max(), loop)
+    # ground truth at 100 Hz on the same clock, every sample of the run from its first tick: the fake robot publishes
+    # one every fifth tick, the first after the tick that the first command answered. (It keeps stepping, slowly,
+    # after the loop has gone, until it is stopped: the samples past the run's end depend on the host.)
     true_vel, true_pos = rec.series(paths.BODY_VELOCITY_TRUE), rec.series(paths.BODY_POSITION_TRUE)
     duration = rec.series(paths.foot_force("FL")).t[-1]
-    assert true_vel is not None and 60 * duration < len(true_vel.t) < 140 * duration
-    assert -0.5 < true_vel.t[0] and true_vel.t[-1] < duration + 0.5
+    assert true_vel is not None and np.allclose(np.diff(true_vel.t), 0.01, atol=1e-6), np.diff(true_vel.t)
+    in_run = true_vel.t[true_vel.t <= duration + 1e-6]
+    assert in_run[0] == pytest.approx(0.0, abs=1e-6) and len(in_run) == int(duration / 0.01 + 1e-6) + 1, (
+        true_vel.t[[0, -1]], duration)
     assert 0.15 < np.median(true_pos.values[:, 2]) < 0.45  # the trunk height while standing and walking
     transitions = [r.text.split(": ")[1] for r in rec.texts[paths.EVENTS] if r.text.startswith("transition")]
     assert [t.split(":")[0] for t in transitions] == [
