@@ -9,6 +9,7 @@ from pathlib import Path
 
 from masq_deploy.cli import command
 from masq_deploy.config import REST_POSES
+from masq_deploy.runtime.clock import CLOCKS
 
 
 def _add_train(p: argparse.ArgumentParser) -> None:
@@ -74,7 +75,7 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", action="append", default=None, metavar="NAME",
                    help="run only these scenarios (repeatable)")
     p.add_argument("--runs", type=Path, default=None, help="keep the HIL run directories here (default: discard)")
-    p.add_argument("--clock", choices=("sim", "wall"), default="sim",
+    p.add_argument("--clock", choices=CLOCKS, default="sim",
                    help="HIL: sim (default), the fake robot's simulated clock, in lockstep over DDS, so the host's "
                         "timing changes nothing; wall: real time, as on the robot")
     p.add_argument("--no-rt", action="store_true", help="HIL with --clock wall: do not ask for real-time priority")

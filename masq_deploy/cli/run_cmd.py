@@ -9,12 +9,14 @@ import math
 import os
 import sys
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from masq_deploy.cli import command
 from masq_deploy.cli.remote_cmd import add_robot_link_arguments, robot_link_from_args
+from masq_deploy.runtime.clock import CLOCKS
 
 
 def _velocity(text: str) -> tuple[float, float, float]:
@@ -85,7 +87,7 @@ def _add_dry(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iface", default="lo", help="interface for the fake robot link (default lo)")
     p.add_argument(
         "--clock",
-        choices=("sim", "wall"),
+        choices=CLOCKS,
         default="sim",
         help="sim (default): the fake robot owns the clock and the loop runs on it, in lockstep over the same DDS "
         "link, so no host stall reads as a robot fault; wall: both sides in real time, as on the robot (with "
@@ -135,13 +137,14 @@ def _session(args: argparse.Namespace, opts: Any, checked: Any, *, truth: bool =
 
     domain, interface = opts.domain, opts.interface
     on_sim_time = {}
+    link_clock = time.monotonic
     if opts.clock == "sim":
         from masq_deploy.drivers.mujoco_sim.simtime import sim_time_driver
 
         # Built here rather than in the session, so the zenoh link times its operators on the same clock.
         driver, clock = sim_time_driver(checked.robot, interface=interface, domain=domain)
-        on_sim_time = {"driver": driver, "clock": clock}
-    link = robot_link_from_args(args, **({"clock": on_sim_time["clock"].now} if on_sim_time else {}))
+        on_sim_time, link_clock = {"driver": driver, "clock": clock}, clock.now
+    link = robot_link_from_args(args, clock=link_clock)
     remote = {} if link is None else {"operator": link.operator, "sinks": [link.sink], "on_tick": link.on_tick}
     if on_tick is not None:
         remote["on_tick"] = _both(remote["on_tick"], on_tick) if "on_tick" in remote else on_tick

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from masq_deploy.cli import command
 from masq_deploy.config import REST_POSES
-from masq_deploy.drivers.mujoco_sim.server import ANSWER_TIMEOUT_S, CLOCKS
+from masq_deploy.runtime.clock import CLOCKS, LOCKSTEP_ANSWER_TIMEOUT_S
 
 
 def _add(p: argparse.ArgumentParser) -> None:
@@ -54,10 +54,10 @@ def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--answer-timeout",
         type=float,
-        default=ANSWER_TIMEOUT_S,
+        default=LOCKSTEP_ANSWER_TIMEOUT_S,
         metavar="S",
         help=f"with --clock sim: wall seconds a tick waits for a controller that has answered before (default "
-        f"{ANSWER_TIMEOUT_S:g}); a hung controller still sees time pass",
+        f"{LOCKSTEP_ANSWER_TIMEOUT_S:g}); a hung controller still sees time pass",
     )
     p.add_argument(
         "--trace",

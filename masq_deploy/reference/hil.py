@@ -23,6 +23,7 @@ from masq_deploy.config import REST_POSES, RobotConfig, load_robot_config
 from masq_deploy.reference.dagger import quiet_supervisor
 from masq_deploy.reference.evaluate import HIL_SCENARIOS, Row, Scenario, Trace
 from masq_deploy.reference.scoring import EvalReport, TraceRecorder, _score, entry_note
+from masq_deploy.runtime.clock import CLOCKS
 from masq_deploy.runtime.loop import ControlLoop
 
 
@@ -225,8 +226,8 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
     refuse_lockstep_latency(scenarios)
     if start_pose not in REST_POSES:
         raise ValueError(f"start pose must be one of {', '.join(REST_POSES)}, got {start_pose!r}")
-    if clock not in ("sim", "wall"):
-        raise ValueError(f"clock must be sim or wall, got {clock!r}")
+    if clock not in CLOCKS:
+        raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
     model = Path(model).resolve() if model is not None else None
     configure_cyclonedds("lo")
     robot = robot if robot is not None else load_robot_config(robot_name)

@@ -14,6 +14,14 @@ from typing import Protocol
 
 log = logging.getLogger(__name__)
 
+#: Whose clock a run against the fake robot is on: "sim", the fake robot's simulated clock (lockstep over DDS, see
+#: :mod:`~masq_deploy.drivers.mujoco_sim.simtime`), or "wall", real time (the robot's only one).
+CLOCKS = ("sim", "wall")
+#: In lockstep, how long (wall-clock s) the fake robot waits for the answer to a tick from a controller that has
+#: answered before: longer than any stall a busy host inflicts on a live controller, short enough that a hung one
+#: still sees time pass.
+LOCKSTEP_ANSWER_TIMEOUT_S = 0.25
+
 
 class Clock(Protocol):
     """Time for the control loop (s, monotonic)."""

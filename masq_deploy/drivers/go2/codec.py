@@ -40,7 +40,7 @@ from typing import Any, ClassVar
 
 import cyclonedds.idl.types as idl_types
 import numpy as np
-from cyclonedds._clayer import ddspy_take, ddspy_write
+from cyclonedds._clayer import ddspy_take, ddspy_write, ddspy_write_ts
 from cyclonedds.core import DDSException, InstanceState, SampleState, ViewState
 from cyclonedds.idl import IdlStruct
 
@@ -561,7 +561,7 @@ def encode_lowcmd(msg: LowCmd_) -> bytes:
 _ANY_STATE = SampleState.Any | ViewState.Any | InstanceState.Any
 
 
-def write_raw(writer: Any, frame: bytes | bytearray | memoryview) -> None:
+def write_raw(writer: Any, frame: bytes | bytearray | memoryview, timestamp_ns: int | None = None) -> None:
     """Publish an already serialized sample through a cyclonedds-python ``DataWriter``.
 
     ``DataWriter.write`` serializes its argument and hands the bytes to the C layer; this does only the
@@ -571,11 +571,12 @@ def write_raw(writer: Any, frame: bytes | bytearray | memoryview) -> None:
     Args:
         writer: A ``cyclonedds.pub.DataWriter``.
         frame: Serialized sample, e.g. ``LowCmdBuffer.encode()``.
+        timestamp_ns: The sample's DDS source timestamp (ns); the writer's clock of day when None.
 
     Raises:
         cyclonedds.core.DDSException: the C layer refused the write.
     """
-    ret = ddspy_write(writer._ref, frame)
+    ret = ddspy_write(writer._ref, frame) if timestamp_ns is None else ddspy_write_ts(writer._ref, frame, timestamp_ns)
     if ret < 0:
         raise DDSException(ret, f"while writing a raw sample on {writer!r}")
 

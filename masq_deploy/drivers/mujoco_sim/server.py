@@ -31,6 +31,7 @@ from masq_deploy.drivers.go2.codec import FrameFilter, LowCmdBuffer, LowStateBuf
 from masq_deploy.drivers.mujoco_sim.latency import CommandLog
 from masq_deploy.drivers.mujoco_sim.physics import Go2Sim, SimFaults
 from masq_deploy.errors import ConfigError
+from masq_deploy.runtime.clock import CLOCKS, LOCKSTEP_ANSWER_TIMEOUT_S
 
 log = logging.getLogger(__name__)
 
@@ -48,11 +49,6 @@ CMD_BACKLOG = 64
 #: Two times of the simulator (s) this close are the same instant: its time is a float sum of physics steps (2250
 #: ticks make 4.499999999999726 s), so a fault at 4.5 s must fire on the tick that reads that.
 TIME_SLACK_S = 1e-7
-#: The clocks the fake robot can run on: real time, or a simulated clock of its own (lockstep).
-CLOCKS = ("sim", "wall")
-#: In lockstep, how long (wall-clock s) a tick waits for a controller that has answered before: longer than any
-#: stall a busy host inflicts on a live controller, short enough that a hung one still sees time pass.
-ANSWER_TIMEOUT_S = 0.25
 #: In lockstep, before the first answer, how often (wall-clock s) the first LowState and clock sample go out again
 #: for a controller that is still starting (a DDS reader misses what was published before it matched).
 IDLE_REPUBLISH_S = 0.02
@@ -146,7 +142,7 @@ class SimServer:
         encoder_offset: dict[int, float] | None = None,
         command_log: bool = False,
         clock: str = "wall",
-        answer_timeout_s: float = ANSWER_TIMEOUT_S,
+        answer_timeout_s: float = LOCKSTEP_ANSWER_TIMEOUT_S,
         trace: bool = False,
     ) -> None:
         if clock not in CLOCKS:

@@ -148,13 +148,10 @@ class SimTimeTransport(DdsTransport):
 
     def write_lowcmd(self, frame: memoryview | bytes) -> None:
         """Publish one LowCmd with the simulator time it answers as its source timestamp."""
-        from cyclonedds._clayer import ddspy_write_ts
-        from cyclonedds.core import DDSException
+        from masq_deploy.drivers.go2.codec import write_raw
 
         t = max(self.time_ns, 0)
-        ret = ddspy_write_ts(self._cmd_writer._ref, frame, t)
-        if ret < 0:
-            raise DDSException(ret, f"while writing a raw sample on {self._cmd_writer!r}")
+        write_raw(self._cmd_writer, frame, timestamp_ns=t)
         self._answered_ns = t
 
     # ---- the clock --------------------------------------------------------------------------------
