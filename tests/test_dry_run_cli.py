@@ -63,22 +63,34 @@ def _run_dir(out: str) -> Path:
     return Path(next(line.split(": ", 1)[1] for line in out.splitlines() if line.startswith("run directory:")))
 
 
+def _sim_summary(out: str) -> dict:
+    """The fake robot's summary line, as the dry run printed it."""
+    return json.loads(next(line for line in out.splitlines() if "sim: stopped" in line).split("stopped ", 1)[1])
+
+
+def _walked(*flags: str, timeout: float) -> str:
+    """Run ``masq-deploy dry-run --auto`` with ``flags``; assert that it stood, walked, sat and exited 0 with a
+    timing summary, and return what it printed."""
+    proc = subprocess.run(_cli("dry-run", "--auto", *flags), capture_output=True, text=True, timeout=timeout, cwd=REPO)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = proc.stdout
+    assert "timing summary:" in out and "period error" in out and "overruns" in out
+    assert "ended: finished (mode PASSIVE)" in out
+    assert _transitions(_run_dir(out)) == ["PASSIVE -> STAND", "STAND -> POLICY", "POLICY -> SIT", "SIT -> PASSIVE"]
+    return out
+
+
 def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_policy_path: Path) -> None:
     # On the fake robot's simulated clock (the default) with the Go2's own config and 20 ms state watchdog: however
     # busy the host, the run is the same run.
-    args = _cli("dry-run", "--policy", str(example_policy_path), "--auto", "--duration", "8", "--runs", str(tmp_path))
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=180, cwd=REPO)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    out = proc.stdout
-    assert "timing summary:" in out and "period error" in out and "overruns 0 (0.0 %)" in out
-    assert "ended: finished (mode PASSIVE)" in out
+    out = _walked("--policy", str(example_policy_path), "--duration", "8", "--runs", str(tmp_path), timeout=180)
+    assert "overruns 0 (0.0 %)" in out
     # The 8 s run is 2 s of STAND and 6 s of walking, then 1 s at zero velocity before SIT: 7 s of POLICY at 50 Hz.
     # Every one of those 350 policy steps' targets reached the fake robot's motors on the tick of the state it was
     # computed from (its command log joined with what the loop sent).
     line, counted = _latency(out)
     assert line.endswith("median 0, p95 0, max 0 ticks over 350 policy steps"), line
     run_dir = _run_dir(out)
-    assert _transitions(run_dir) == ["PASSIVE -> STAND", "STAND -> POLICY", "POLICY -> SIT", "SIT -> PASSIVE"]
     # 11 s of simulated time (STAND 2 s, POLICY 7 s, SIT 2 s) in 2 ms ticks, and the two ticks that ask for STAND
     # (it starts on the next) and that find SIT done; every tick started on its deadline and read a fresh state.
     timing = json.loads((run_dir / "timing.json").read_text())
@@ -93,13 +105,8 @@ def test_a_real_time_dry_run_stands_walks_sits_and_exits_zero(tmp_path: Path, ex
     # Needs a host that holds either process up no longer than a 250 ms state watchdog: a shared 2-vCPU VM, whose
     # hypervisor takes the CPU away 5-20 ms at times, does. Checks that the run stands, walks and sits, and that the
     # policy's targets reach the motors over DDS in real time.
-    args = _cli("dry-run", "--clock", "wall", "--robot", str(patient_config_file(tmp_path)), "--policy",
-                str(example_policy_path), "--auto", "--duration", "8", "--runs", str(tmp_path))
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=90, cwd=REPO)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    out = proc.stdout
-    assert "timing summary:" in out and "period error" in out and "overruns" in out
-    assert "ended: finished (mode PASSIVE)" in out
+    out = _walked("--clock", "wall", "--robot", str(patient_config_file(tmp_path)), "--policy",
+                  str(example_policy_path), "--duration", "8", "--runs", str(tmp_path), timeout=90)
     # 7 s of POLICY at 50 Hz is 350 steps, give or take the one whose tick a late start moves across either end. A
     # step's targets go out ten times over 20 ms, so a host that holds the loop up 5-20 ms loses at most the one or
     # two steps whose frames fall in its catch-up burst, each time: a tenth of them covers many such stalls in one
@@ -107,7 +114,6 @@ def test_a_real_time_dry_run_stands_walks_sits_and_exits_zero(tmp_path: Path, ex
     line, counted = _latency(out)
     matched, lost = int(counted[2]), int(counted[3] or 0)
     assert abs(matched + lost - 350) <= 2 and lost <= 35, line
-    assert _transitions(_run_dir(out)) == ["PASSIVE -> STAND", "STAND -> POLICY", "POLICY -> SIT", "SIT -> PASSIVE"]
     # On absolute deadlines the loop catches up on such stalls instead of skipping ticks: 11 s is about 5500.
     assert json.loads((_run_dir(out) / "timing.json").read_text())["ticks"] > 5400
 
@@ -146,7 +152,7 @@ def test_a_stalled_fake_robot_trips_the_watchdog_and_the_dry_run_names_the_cause
     held_ms = float(note.split("held up ", 1)[1].split(" ms", 1)[0])
     assert 395.0 < held_ms < 450.0, note
     assert "check --latency" in note
-    summary = json.loads(next(line for line in proc.stdout.splitlines() if "sim: stopped" in line).split("stopped ")[1])
+    summary = _sim_summary(proc.stdout)
     assert summary["fault_stall"] == 1 and summary["stalls_over_state_timeout"] >= 1
 
 
@@ -155,21 +161,12 @@ def test_on_sim_time_a_stalled_fake_robot_pauses_the_clock_and_the_dry_run_finis
 ) -> None:
     # The same 400 ms freeze on the simulated clock (the default), against the Go2's own 20 ms watchdog: a host that
     # does not run the fake robot stops its time too, so the controller sees no silence at all.
-    proc = subprocess.run(
-        _cli("dry-run", "--policy", str(example_policy_path), "--auto", "--duration", "10", "--runs", str(tmp_path),
-             "--no-record", "--sim-arg=--fault=6:stall:0.4"),
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=REPO,
-    )
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "ended: finished (mode PASSIVE)" in proc.stdout
-    summary = json.loads(next(line for line in proc.stdout.splitlines() if "sim: stopped" in line).split("stopped ")[1])
-    assert summary["fault_stall"] == 1
-    assert "state_timeout" not in proc.stdout
+    out = _walked("--policy", str(example_policy_path), "--duration", "10", "--runs", str(tmp_path),
+                  "--no-record", "--sim-arg=--fault=6:stall:0.4", timeout=120)
+    assert _sim_summary(out)["fault_stall"] == 1
+    assert "state_timeout" not in out
     # 2 s of STAND, 8 s walking and 1 s stopping: 9 s of POLICY, 450 policy steps, every one on its own tick.
-    line, _ = _latency(proc.stdout)
+    line, _ = _latency(out)
     assert line.endswith("median 0, p95 0, max 0 ticks over 450 policy steps"), line
 
 
