@@ -160,3 +160,34 @@ def test_a_fake_robot_that_goes_away_ends_the_run_with_the_clock_named(tmp_path)
     assert CLOCK_TOPIC in summary["reason"]
     # The driver's damping frames went out (to nobody, here) after the fault.
     assert summary["driver"]["commands_sent"] > 1500
+
+
+@pytest.mark.slow
+def test_after_a_fault_on_sim_time_the_damping_frames_reach_the_fake_robots_motors(tmp_path) -> None:
+    # A push past the tilt limit while trotting: every frame the loop sends from the fault on is a damping command
+    # (no stiffness), each one is among the frames the fake robot's motors acted on, by its CRC, and so is the
+    # driver's own damping command on the way out, the last frame the motors saw.
+    damping: list[tuple[int, float]] = []
+    drivers = []
+
+    def after_the_fault(loop) -> None:
+        drivers[:] = [loop.driver]
+        if loop.sup.mode.value == "DAMPING":
+            # The command the driver last put on the wire (its CRC names the frame).
+            damping.append((loop.driver.last_crc, float(loop.driver._sent.kp.max())))
+
+    loopback_dds()
+    domain = free_domain()
+    commands = tmp_path / "commands.npz"
+    extra = ["--clock=sim", f"--command-log={commands}", "--fault=3.0:push:0,300,0:0.3"]
+    with FakeRobotProcess(domain, duration=120, extra=extra) as robot:
+        opts = RunOptions(interface="lo", domain=domain, auto=True, duration=6.0, command=(0.5, 0.0, 0.0),
+                          gait="trot", run_root=tmp_path, keyboard=False, use_remote=False, clock="sim")
+        result = run_session(opts, install_signals=False, on_tick=after_the_fault)
+        robot.stop()
+    assert result.final_mode == "DAMPING" and result.fault.kind == "tilt", result.fault
+    assert damping and all(kp == 0.0 for _, kp in damping)
+    applied = np.load(commands)["crc"].tolist()
+    assert {crc for crc, _ in damping} <= set(applied)
+    (driver,) = drivers
+    assert applied[-1] == driver.last_crc and driver.stats["commands_sent"] >= len(damping) + 3
