@@ -129,7 +129,7 @@ def test_a_controller_that_stops_answering_still_sees_sim_time_pass(tmp_path) ->
             assert clock.now() == pytest.approx(k * 0.002, abs=1e-9)
         # Silent now: each tick waits 20 ms of wall time for an answer, then goes ahead without it.
         time.sleep(0.5)
-        t.take_lowstate()
+        clock.sleep_until(clock.now())  # the next instant not answered yet: the newest there is by now
         moved = clock.now() - 0.010
         t.close()
         stats = robot.stop()

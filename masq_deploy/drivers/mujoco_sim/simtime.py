@@ -12,7 +12,8 @@ The handshake, tick by tick:
    leaves it unchanged; a delayed one counts when it goes out).
 2. The controller's :meth:`SimClock.sleep_until` returns once the clock has reached the deadline, this clock
    sample has not been answered yet, and the LowState it names has arrived. :meth:`SimClock.now` is that time,
-   and stays so until the next ``sleep_until``: a tick sees one instant.
+   and stays so until the next ``sleep_until``: a tick sees one instant, and the driver's reads see only the
+   states of instants up to it.
 3. The controller's LowCmd goes out with that time as its DDS source timestamp (sample metadata, not a field of
    the message): that is the answer. The fake robot applies the newest valid frame and steps one command tick.
 
@@ -42,6 +43,8 @@ from masq_deploy.errors import DriverTimeoutError
 CLOCK_TOPIC = "rt/masq_sim/clock"
 #: A clock that reaches a deadline to within this much has reached it (ns): deadlines are sums of float periods.
 DEADLINE_SLACK_NS = 1000
+#: A LowState's tick (ms) belongs to an instant up to this much (ns) after the clock's: both round one float time.
+STATE_SLACK_NS = 500_000
 #: The LowState ``tick`` field's byte offset in a serialized frame.
 _TICK_AT = LOWSTATE_CDR_DTYPE.fields["tick"][1]
 
@@ -111,8 +114,11 @@ class SimTimeTransport(DdsTransport):
         self.description += f", simulated time on {CLOCK_TOPIC}"
         self.clock_timeout_s, self.state_wait_s = clock_timeout_s, state_wait_s
         self.clock = SimClock(self)
-        #: Simulator time of the newest clock sample (ns); -1 before the first.
+        #: The instant the loop is on (ns): the newest clock sample's, as of the last :meth:`wait_until` (before the
+        #: first command, as of the last take); -1 before the first sample.
         self.time_ns = -1
+        #: Simulator time of the newest clock sample taken (ns).
+        self._latest_ns = -1
         #: The newest clock sample's ``state_tick``, and the newest LowState tick taken here.
         self._announced = -1
         self._seen = -1
@@ -141,9 +147,21 @@ class SimTimeTransport(DdsTransport):
 
     # ---- the Go2 transport's methods --------------------------------------------------------------
     def take_lowstate(self) -> list[bytes]:
-        """The LowStates taken while waiting for the clock, then any newer ones; never blocks."""
+        """The LowStates of instants up to the loop's (taken while waiting for the clock, then any newer ones);
+        never blocks.
+
+        A state of a later instant (the fake robot steps as soon as the loop has answered) waits for the loop to
+        reach it, so what a read sees never depends on how fast the two processes ran: a read between ticks, such
+        as the driver's on the way out, sees the same states as the tick before it.
+        """
         self._pump()
-        frames, self._pending = self._pending, []
+        # Tick (ms) and clock (ns) are roundings of one simulator time: half a tick of slack covers both.
+        now_ms = (self.time_ns + STATE_SLACK_NS) // 1_000_000
+        frames = [f for f in self._pending if state_tick(f) <= now_ms]
+        if len(frames) < len(self._pending):
+            self._pending = [f for f in self._pending if state_tick(f) > now_ms]
+        else:
+            self._pending = []
         return frames
 
     def write_lowcmd(self, frame: memoryview | bytes) -> None:
@@ -166,8 +184,11 @@ class SimTimeTransport(DdsTransport):
                 continue
             self.sim_stats["clock_samples"] += 1
             self._last_clock_wall = time.monotonic()
-            if t >= self.time_ns:
-                self.time_ns, self._announced = t, max(self._announced, announced)
+            if t >= self._latest_ns:
+                self._latest_ns, self._announced = t, max(self._announced, announced)
+        if self._answered_ns < 0:
+            # Before the first command the clock stands at its first instant: reads during start-up see it.
+            self.time_ns = self._latest_ns
         frames = take_raw(self._state_reader, 32)
         if frames:
             self._pending.extend(frames)
@@ -186,7 +207,8 @@ class SimTimeTransport(DdsTransport):
         while True:
             self._pump()
             wall = time.monotonic()
-            if self.time_ns >= target and self.time_ns > self._answered_ns:
+            if self._latest_ns >= target and self._latest_ns > self._answered_ns:
+                self.time_ns = self._latest_ns
                 if self._seen >= self._announced:
                     return
                 if reached_at is None:
