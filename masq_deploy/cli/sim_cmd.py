@@ -88,6 +88,8 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="sim: %(message)s")
     robot = load_robot_config(args.robot)
+    if not args.answer_timeout > 0:
+        raise ConfigError(f"--answer-timeout {args.answer_timeout!r}: expected a number of seconds > 0")
     for flag, value in (("--command-log", args.command_log), ("--trace", args.trace)):
         if value is not None and not Path(value).resolve().parent.is_dir():
             raise ConfigError(f"{flag} {value}: directory {Path(value).resolve().parent} does not exist")

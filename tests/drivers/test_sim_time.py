@@ -8,6 +8,8 @@ up stops the clock for both.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -191,3 +193,17 @@ def test_after_a_fault_on_sim_time_the_damping_frames_reach_the_fake_robots_moto
     assert {crc for crc, _ in damping} <= set(applied)
     (driver,) = drivers
     assert applied[-1] == driver.last_crc and driver.stats["commands_sent"] >= len(damping) + 3
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--clock", "sim", "--answer-timeout", "0"], "--answer-timeout 0.0: expected a number of seconds > 0"),
+        (["--trace", "/no/such/dir/trace.npz"], "--trace /no/such/dir/trace.npz: directory /no/such/dir does not"),
+    ],
+)
+def test_a_bad_lockstep_flag_of_the_fake_robot_is_one_line(flags, message) -> None:
+    proc = subprocess.run([sys.executable, "-m", "masq_deploy.cli", "sim", *flags], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode != 0
+    assert proc.stderr.strip().count("\n") == 0 and message in proc.stderr, proc.stderr
