@@ -18,9 +18,9 @@ log = logging.getLogger(__name__)
 #: :mod:`~masq_deploy.drivers.mujoco_sim.simtime`), or "wall", real time (the robot's only one).
 CLOCKS = ("sim", "wall")
 #: In lockstep, how long (wall-clock s) the fake robot waits for the answer to a tick from a controller that has
-#: answered before: longer than any stall a busy host inflicts on a live controller, short enough that a hung one
-#: still sees time pass.
-LOCKSTEP_ANSWER_TIMEOUT_S = 0.25
+#: answered before: longer than any stall a busy host inflicts on a live controller (beside a CPU hog per core, a
+#: quarter second was once not enough), short enough that a hung one still sees time pass.
+LOCKSTEP_ANSWER_TIMEOUT_S = 1.0
 
 
 class Clock(Protocol):

@@ -219,7 +219,9 @@ def run_session(
         checks.check_state(
             driver.read(), robot, crc_errors=stats.get("crc_errors", 0), states_valid=stats.get("states_valid", 1)
         )
-        driver.activate()
+        # Everything the loop needs is built before activation, so its first tick follows activation's command at
+        # once: on the robot the passive command holds no longer than it must, and on simulated time the fake robot
+        # is not left waiting (past its answer timeout) while the host builds the loop.
         est = estimator or StateEstimator(robot, dt=1.0 / robot.rates.command_hz, config=robot.estimator_config())
         loop = ControlLoop(
             driver,
@@ -238,6 +240,8 @@ def run_session(
             if opts.auto
             else None
         )
+        quiet_gc()
+        driver.activate()
         if opts.keyboard and not opts.auto:
             from masq_deploy.runtime.keyboard import HELP, KeyboardThread
 
@@ -279,7 +283,6 @@ def run_session(
                     op.estop("sit did not finish in time")
             return False
 
-        quiet_gc()
         t0 = [loop.clock.now()]
         loop.run(until=until)
         if stop_requests["n"]:

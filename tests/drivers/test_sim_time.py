@@ -88,6 +88,9 @@ def test_two_sim_time_runs_with_one_seed_are_the_same_run_over_dds(tmp_path) -> 
     assert res_a.exit_code == res_b.exit_code == 0, (res_a.reason, res_b.reason)
     assert res_a.timing["ticks"] == res_b.timing["ticks"]
     ticks = res_a.timing["ticks"]
+    # Lockstep held all the way: no tick the controller was there for went ahead without its answer.
+    for stats in (stats_a, stats_b):
+        assert all(ms >= 2 * ticks for ms in stats["answer_timeouts_ms"]), stats["answer_timeouts_ms"]
     # After the controller has gone, the fake robot steps on each answer timeout until it is stopped: how many such
     # ticks there are depends on the wall clock, so the comparison ends where the controller's ticks end.
     assert len(tr_a["t"]) >= ticks and len(tr_b["t"]) >= ticks

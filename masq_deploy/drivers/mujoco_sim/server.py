@@ -195,6 +195,9 @@ class SimServer:
         #: Each scheduled fault as it fired: ``[kind, monotonic time (s), simulator time (s)]``, so a test or an
         #: evaluator can put the controller's reaction on the same clock as the fault.
         self.fired: list[list] = []
+        #: In lockstep, the simulator times (ms) of the first ticks that went ahead without the controller's answer:
+        #: after it has gone, or where the host held it up past the answer timeout (then the run was not lockstep).
+        self.answer_timeouts_ms: list[int] = []
         #: With ``command_log``: the LowCmds that reached the motors, from which a controller that kept what it
         #: sent gets its command latency (:mod:`~masq_deploy.drivers.mujoco_sim.latency`). None when off.
         self.command_log: CommandLog | None = CommandLog() if command_log else None
@@ -467,6 +470,8 @@ class SimServer:
                 answered_once = True
             elif not self._await_answer(t_ns, self.answer_timeout_s):
                 self.stats["answer_timeouts"] += 1
+                if len(self.answer_timeouts_ms) < STALLS_KEPT:
+                    self.answer_timeouts_ms.append(self.sim_ms)
             self.step(self.sim.time, k)
             k += 1
             self._send_clock()
@@ -572,6 +577,7 @@ class SimServer:
             "stall_max_ms": round(self.stall_max_s * 1e3, 2),
             "stalls": [[round(t, 4), round(lag * 1e3, 2)] for t, lag in self.stalls],
             "faults_fired": list(self.fired),
+            "answer_timeouts_ms": list(self.answer_timeouts_ms),
         }
 
     def stop(self) -> None:

@@ -109,7 +109,7 @@ class SimTimeTransport(DdsTransport):
         **kwargs: :class:`~masq_deploy.drivers.go2.transport.DdsTransport`'s arguments.
     """
 
-    def __init__(self, *, clock_timeout_s: float = 2.0, state_wait_s: float = 0.5, **kwargs: object) -> None:
+    def __init__(self, *, clock_timeout_s: float = 2.0, state_wait_s: float = 2.0, **kwargs: object) -> None:
         super().__init__(**kwargs)
         self.description += f", simulated time on {CLOCK_TOPIC}"
         self.clock_timeout_s, self.state_wait_s = clock_timeout_s, state_wait_s
