@@ -20,6 +20,10 @@ from masq_deploy.errors import DriverError
 
 NUM_JOINTS = 12
 
+#: The position target of a command that holds no position: with kp = 0 the motor ignores it (Unitree's
+#: ``PosStopF``). Damping and passive commands carry it, so they never depend on a measured value.
+NO_POSITION = 2.146e9
+
 
 class LifecycleState(enum.Enum):
     """Where a driver is in its lifecycle."""
@@ -126,15 +130,17 @@ class JointCommand:
     tau: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS))
 
     @classmethod
-    def damping(cls, q: np.ndarray, kd: float) -> JointCommand:
-        """Zero stiffness, damping ``kd``: the robot folds down slowly."""
-        cmd = cls(q=np.array(q, dtype=np.float64))
-        cmd.kd[:] = kd
-        return cmd
+    def damping(cls, kd: float, q: np.ndarray | None = None) -> JointCommand:
+        """Zero stiffness, damping ``kd`` towards zero velocity: the robot folds down slowly.
 
-    def set_damping(self, q: np.ndarray, kd: float) -> JointCommand:
-        """Turn this command into a damping command in place."""
-        self.q[:] = q
+        The position target is :data:`NO_POSITION` unless ``q`` is given (it has no effect with kp = 0; a test
+        may use it to tell frames apart). Nothing measured goes in, so a NaN state still damps.
+        """
+        return cls().set_damping(kd, q)
+
+    def set_damping(self, kd: float, q: np.ndarray | None = None) -> JointCommand:
+        """Turn this command into a damping command in place (see :meth:`damping`)."""
+        self.q[:] = NO_POSITION if q is None else q
         self.dq[:] = 0.0
         self.kp[:] = 0.0
         self.kd[:] = kd
@@ -145,6 +151,10 @@ class JointCommand:
         """Copy every array of ``other`` into this command (no allocation)."""
         for f in dataclasses.fields(self):
             getattr(self, f.name)[:] = getattr(other, f.name)
+
+    def holds_position(self) -> np.ndarray:
+        """(12,) bool: the joints whose position target means anything (kp > 0)."""
+        return self.kp > 0.0
 
     def is_finite(self) -> bool:
         """True when no field holds NaN or Inf."""

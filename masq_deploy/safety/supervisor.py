@@ -279,9 +279,9 @@ class Supervisor:
         cmd = self._cmd
         g = self.robot.gains
         if self.mode is Mode.PASSIVE:
-            return cmd.set_damping(q, g.passive_kd)
+            return cmd.set_damping(g.passive_kd)
         if self.mode is Mode.DAMPING:
-            return cmd.set_damping(q, g.damping_kd)
+            return cmd.set_damping(g.damping_kd)
         if self.mode is Mode.POLICY:
             cmd.q[:] = q_policy
             cmd.kp[:], cmd.kd[:] = self.policy_kp, self.policy_kd
@@ -292,7 +292,7 @@ class Supervisor:
             cmd.kp[:], cmd.kd[:] = self.stand_kp, self.stand_kd
             if self.mode is Mode.SIT and a >= 1.0:
                 self._enter(Mode.PASSIVE, "sit finished", q)
-                return cmd.set_damping(q, g.passive_kd)
+                return cmd.set_damping(g.passive_kd)
         cmd.dq[:] = 0.0
         cmd.tau[:] = 0.0
         if self.limits.clamp_position(cmd.q).any():

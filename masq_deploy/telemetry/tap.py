@@ -121,6 +121,7 @@ class TelemetryTap:
         s.t, s.tick, s.mode = rec["t"], rec["tick"], rec["mode"]
         s.q[:], s.dq[:], s.tau_est[:] = st.q, st.dq, st.tau_est
         s.q_des[:], s.kp[:], s.kd[:] = cmd.q, cmd.kp, cmd.kd
+        s.q_des[cmd.kp <= 0.0] = np.nan  # no stiffness: the target means nothing (a damping command's NO_POSITION)
         np.subtract(cmd.q, st.q, out=s.tau_pred)
         s.tau_pred *= cmd.kp
         s.tau_pred -= cmd.kd * st.dq

@@ -114,7 +114,7 @@ def test_commands_sent_over_dds_are_found_in_the_fake_robots_log(tmp_path) -> No
             q0 = drv.read().q.copy()
             for k in range(100):
                 # A new soft target every 10 ticks, repeated in between as the control loop repeats its targets.
-                cmd = JointCommand.damping(q0 + 1e-3 * (k + 1), ROBOT.gains.damping_kd)
+                cmd = JointCommand.damping(ROBOT.gains.damping_kd, q0 + 1e-3 * (k + 1))
                 for j in range(10):
                     clock.sleep_until(clock.now())
                     st = drv.read()
@@ -170,7 +170,7 @@ def test_the_ticks_that_catch_up_on_a_stall_act_on_the_frames_written_during_it(
                     break
                 # Stamped before the write: a writer held up between the two can only seem to write early.
                 t = time.monotonic()
-                drv.write(JointCommand.damping(q0 + 1e-4 * (k + 1), ROBOT.gains.damping_kd))
+                drv.write(JointCommand.damping(ROBOT.gains.damping_kd, q0 + 1e-4 * (k + 1)))
                 sent.append((t, drv.last_crc))
                 # Paced like the control loop: 2 ms apart, and never in a burst after a late one.
                 due = max(due, time.monotonic()) + 0.002

@@ -44,6 +44,7 @@ from cyclonedds._clayer import ddspy_take, ddspy_write, ddspy_write_ts
 from cyclonedds.core import DDSException, InstanceState, SampleState, ViewState
 from cyclonedds.idl import IdlStruct
 
+from masq_deploy.drivers.base import NO_POSITION
 from masq_deploy.drivers.go2.crc import WordCrc
 from masq_deploy.drivers.go2.msgs import LowCmd_, LowState_, SportModeState_
 from masq_deploy.errors import MasqDeployError
@@ -53,7 +54,7 @@ ENCAPSULATION_SIZE = 4
 _CDR_LE = 0x01  # second header byte of plain little-endian CDR; the first is 0x00
 _XCDR2_LE = 0x07  # second header byte of little-endian XCDR2 for final types
 
-POS_STOP_F = 2.146e9
+POS_STOP_F = NO_POSITION
 """Position target that tells a motor to ignore its position loop (Unitree's ``PosStopF``)."""
 VEL_STOP_F = 16000.0
 """Velocity target that tells a motor to ignore its velocity loop (Unitree's ``VelStopF``)."""

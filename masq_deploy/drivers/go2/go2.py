@@ -112,11 +112,11 @@ class Go2Driver(Driver):
             self.released_modes = self.transport.release_sport_mode(timeout_s=10.0)
         self._poll()
         # The first command holds nothing: zero stiffness at the measured pose.
-        self._write(JointCommand.damping(self._state.q, self.robot.gains.passive_kd))
+        self._write(JointCommand.damping(self.robot.gains.passive_kd))
 
     def _on_deactivate(self) -> None:
         self._poll()
-        damp = JointCommand.damping(self._state.q, self.robot.gains.damping_kd)
+        damp = JointCommand.damping(self.robot.gains.damping_kd)
         for _ in range(3):
             self._write(damp)
 

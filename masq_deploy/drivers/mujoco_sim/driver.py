@@ -46,10 +46,10 @@ class SimDriver(Driver):
         self._refresh()
 
     def _on_activate(self) -> None:
-        self._write(JointCommand.damping(self._state.q, self.robot.gains.passive_kd))
+        self._write(JointCommand.damping(self.robot.gains.passive_kd))
 
     def _on_deactivate(self) -> None:
-        self._write(JointCommand.damping(self._state.q, self.robot.gains.damping_kd))
+        self._write(JointCommand.damping(self.robot.gains.damping_kd))
 
     def _on_shutdown(self) -> None:
         pass
