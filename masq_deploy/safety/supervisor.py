@@ -9,13 +9,14 @@ Modes::
        +-- (SIT finished)                         any --fault/e-stop/damping--> DAMPING (latched)
        +---------------------- reset (operator) ------------------------------------+
 
-Every tick, whatever the mode: a non-finite or stale state latches DAMPING. In STAND, POLICY and SIT,
+Every tick, whatever the mode: a non-finite or stale state (joints, gyro, accelerometer, or a quaternion whose
+norm is not 1) latches DAMPING. In STAND, POLICY and SIT,
 tilt past the limit or a joint faster than its limit latches DAMPING, and targets are clamped to the
 joint limits, rate-limited and torque-limited. Every transition and every event carries a timestamp
 and a reason, is counted, and goes to the ``on_event`` callback (the log and telemetry).
 
 Operator requests and e-stops may come from any thread; they are queued and applied at the start of the
-next tick, so an e-stop reaches the motors on the next tick.
+next tick, so an e-stop reaches the motors on the next tick. An e-stop drops every request queued with it.
 """
 
 from __future__ import annotations
@@ -83,6 +84,22 @@ def _smooth(alpha: float) -> float:
     """A cosine ramp from 0 to 1 with zero slope at both ends."""
     a = min(max(alpha, 0.0), 1.0)
     return 0.5 - 0.5 * math.cos(math.pi * a)
+
+
+#: How far the IMU quaternion's norm may stray from 1 before the orientation is not believed (an all-zero
+#: quaternion, which reads as level to a careless conversion, has norm 0).
+QUAT_NORM_TOLERANCE = 0.1
+
+
+def _bad_state(state: RobotState) -> str | None:
+    """Why a state sample cannot be acted on, or None: NaN/Inf anywhere the loop reads, or a broken quaternion."""
+    for name in ("q", "dq", "quat", "gyro", "acc"):
+        if not np.isfinite(getattr(state, name)).all():
+            return f"{name} holds NaN or Inf"
+    norm = float(np.linalg.norm(state.quat))
+    if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+        return f"IMU quaternion norm {norm:.3f} (expected 1 +- {QUAT_NORM_TOLERANCE})"
+    return None
 
 
 class Supervisor:
@@ -205,11 +222,22 @@ class Supervisor:
         """
         self._now = now
         q = state.q
-        while self._requests:
-            action, reason = self._requests.popleft()
-            if action == "estop":
+        if not self._requests:
+            return
+        pending = list(self._requests)
+        self._requests.clear()
+        estops = [reason for action, reason in pending if action == "estop"]
+        if estops:
+            # An e-stop is authoritative: every request queued with it, before or after, is dropped.
+            for reason in estops:
                 self.fault("estop", reason, q)
-            elif self.mode in _ALLOWED[action]:
+            dropped = len(pending) - len(estops)
+            if dropped:
+                self.counts["dropped_by_estop"] += dropped
+                self._event("refused", f"{dropped} request(s) queued with the e-stop dropped")
+            return
+        for action, reason in pending:
+            if self.mode in _ALLOWED[action]:
                 if action == "policy" and not self.interpolation_done():
                     self._event("refused", f"policy requested before STAND reached the default pose ({reason})")
                 else:
@@ -247,8 +275,8 @@ class Supervisor:
         q, dq = state.q, state.dq
 
         if self.mode is not Mode.DAMPING:
-            if not (np.isfinite(q).all() and np.isfinite(dq).all() and np.isfinite(state.quat).all()):
-                self.fault("bad_state", "state holds NaN or Inf", np.nan_to_num(q))
+            if (bad := _bad_state(state)) is not None:
+                self.fault("bad_state", bad, q)
             elif state_age > self.safety.state_timeout_s:
                 late = f"; this tick started {tick_late_s * 1e3:.1f} ms late" if tick_late_s > 0.001 else ""
                 self.fault(

@@ -237,3 +237,51 @@ def test_roll_pitch_of_known_quaternions() -> None:
 def test_unknown_request_is_rejected() -> None:
     with pytest.raises(ValueError, match="unknown supervisor request 'jump'"):
         Supervisor(ROBOT).request("jump")
+
+
+# ---- fail-safe: damping from any state, an authoritative e-stop, IMU faults ---------------------------
+def test_a_nan_joint_position_damps_with_a_command_that_can_be_sent() -> None:
+    rig = Rig()
+    rig.stand()
+    rig.state.q[4] = np.nan
+    cmd = rig.tick()
+    assert rig.sup.mode is Mode.DAMPING and rig.sup.latched.kind == "bad_state"
+    assert "q holds NaN" in rig.sup.latched.reason
+    # Nothing measured is in it: the driver sends it, the motors hold no position and damp.
+    assert cmd.is_finite() and not cmd.kp.any() and not cmd.dq.any() and np.allclose(cmd.kd, ROBOT.gains.damping_kd)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "why"),
+    [
+        ("gyro", (np.nan, 0.0, 0.0), "gyro holds NaN"),
+        ("acc", (0.0, np.inf, 9.8), "acc holds NaN or Inf"),
+        ("quat", (0.0, 0.0, 0.0, 0.0), "quaternion norm 0.000"),
+        ("quat", (2.0, 0.0, 0.0, 0.0), "quaternion norm 2.000"),
+    ],
+)
+def test_a_broken_imu_reading_is_a_bad_state(field, value, why) -> None:
+    rig = Rig()
+    rig.stand()
+    getattr(rig.state, field)[:] = value
+    rig.tick()
+    assert rig.sup.mode is Mode.DAMPING and rig.sup.latched.kind == "bad_state" and why in rig.sup.latched.reason
+
+
+def test_an_estop_drops_every_request_queued_with_it() -> None:
+    rig = Rig()
+    rig.stand()
+    rig.sup.request("sit")
+    rig.sup.estop("test")
+    rig.tick()
+    assert rig.sup.mode is Mode.DAMPING
+    # reset, stand, e-stop within one tick: the e-stop wins and nothing queued with it survives.
+    for action in ("reset", "stand"):
+        rig.sup.request(action)
+    rig.sup.estop("again")
+    rig.tick(5)
+    assert rig.sup.mode is Mode.DAMPING and rig.sup.counts["dropped_by_estop"] == 3
+    # A reset on its own, later, is still honoured.
+    rig.sup.request("reset")
+    rig.tick()
+    assert rig.sup.mode is Mode.PASSIVE
