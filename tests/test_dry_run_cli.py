@@ -175,8 +175,10 @@ def _entered_policy(runs: Path) -> bool:
     return any("STAND -> POLICY" in events.read_text() for events in runs.glob("*/events.jsonl"))
 
 
-def _interrupted_dry_run(runs: Path, policy: Path) -> tuple[subprocess.Popen, str, str]:
-    """A dry run (simulated time, the Go2's config), Ctrl-C'd once it walks; returns the process and its output."""
+def _interrupted_dry_run(
+    runs: Path, policy: Path, signum: int = signal.SIGINT
+) -> tuple[subprocess.Popen, str, str]:
+    """A dry run (simulated time, the Go2's config) sent ``signum`` once it walks; returns the process and output."""
     runs.mkdir(parents=True, exist_ok=True)
     proc = subprocess.Popen(
         _cli("dry-run", "--policy", str(policy), "--auto", "--runs", str(runs)),
@@ -198,7 +200,7 @@ def _interrupted_dry_run(runs: Path, policy: Path) -> tuple[subprocess.Popen, st
         while proc.poll() is None and not _entered_policy(runs) and time.monotonic() < deadline:
             time.sleep(0.1)
         time.sleep(1.0)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signum)
         out, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
@@ -206,13 +208,25 @@ def _interrupted_dry_run(runs: Path, policy: Path) -> tuple[subprocess.Popen, st
     return proc, out, err
 
 
-def test_ctrl_c_sits_then_exits_and_the_fake_robot_goes_with_it(tmp_path: Path, example_policy_path: Path) -> None:
-    proc, out, err = _interrupted_dry_run(tmp_path, example_policy_path)
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGHUP, signal.SIGQUIT, signal.SIGTERM])
+def test_a_stop_signal_halts_sits_then_exits_and_the_fake_robot_goes_with_it(
+    tmp_path: Path, example_policy_path: Path, signum: int
+) -> None:
+    # SIGHUP is an ssh session that dropped; SIGQUIT, Ctrl-\. Each once killed the controller at full stiffness.
+    name = signal.Signals(signum).name
+    proc, out, err = _interrupted_dry_run(tmp_path, example_policy_path, signum)
     assert proc.returncode == 130, out + err
     assert "ended: interrupted" in out
     run_dir = _run_dir(out)
-    reasons = [json.loads(line)["reason"] for line in (run_dir / "events.jsonl").read_text().splitlines()]
-    assert any("-> SIT: interrupted" in r for r in reasons), reasons
+    events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
+    stopping = [e for e in events if e["kind"] == "stopping"]
+    to_sit = [e for e in events if e["reason"].startswith("POLICY -> SIT")]
+    assert len(stopping) == 1 and name in stopping[0]["reason"], events
+    # The walk halts at zero velocity for a second of the loop's clock before it sits, then the run ends passive.
+    assert len(to_sit) == 1 and to_sit[0]["t"] - stopping[0]["t"] == pytest.approx(1.0, abs=0.005)
+    assert events[-1]["reason"].startswith("SIT -> PASSIVE"), events[-1]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["final_mode"] == "PASSIVE" and summary["driver"]["commands_sent"] > 0
     time.sleep(0.5)
     assert not _sim_processes(proc.pid), "the fake robot outlived the run"
 

@@ -220,6 +220,14 @@ class Driver(abc.ABC):
         """Send a command; returns what was actually sent (after the driver's own clipping)."""
         return self._write(cmd)
 
+    def fault(self) -> str | None:
+        """Why the link can no longer be trusted (another commander, a frozen stream...), or None.
+
+        The control loop asks every tick, right after :meth:`read`, and latches DAMPING on an answer; it must be
+        cheap when nothing is wrong. The base link has no such faults.
+        """
+        return None
+
     # ---- hooks ------------------------------------------------------------------------------------
     @abc.abstractmethod
     def _on_configure(self) -> None: ...

@@ -43,6 +43,7 @@ class ControlLoop:
         telemetry: Called with a dict per tick; must not block (a bounded queue's put_nowait).
         use_remote: Decode the Go2's wireless remote from LowState into operator input.
         on_tick: Called after each tick with the loop (for the autopilot and tests).
+        halt_s: After :meth:`soft_stop` in POLICY, how long the policy walks at zero velocity before SIT (s).
     """
 
     def __init__(
@@ -58,6 +59,7 @@ class ControlLoop:
         telemetry: Callable[[dict], None] | None = None,
         use_remote: bool = False,
         on_tick: Callable[[ControlLoop], None] | None = None,
+        halt_s: float = 1.0,
     ) -> None:
         self.driver, self.robot, self.sup, self.estimator = driver, robot, supervisor, estimator
         self.policy = policy
@@ -97,6 +99,12 @@ class ControlLoop:
         self._last_seq = -1
         self._policy_ok = True
         self._beyond: set[str] = set()
+        self.halt_s = halt_s
+        #: Why :meth:`soft_stop` was called (None: not stopping), and when the halt at zero velocity began.
+        self.stop_reason: str | None = None
+        self._halt_t0: float | None = None
+        self._sit_asked = False
+        self._prev_start: float | None = None
 
     # ---- policy -----------------------------------------------------------------------------------
     def _enter_policy(self, tick: int) -> None:
@@ -120,7 +128,8 @@ class ControlLoop:
             except ValueError as exc:
                 log.warning("%s", exc)
                 self.operator.set_gait(self.gait.gait)
-        vx, vy, wz = (0.0, 0.0, 0.0) if self.operator_lost else (snap.vx, snap.vy, snap.wz)
+        halted = self.operator_lost or self.stop_reason is not None
+        vx, vy, wz = (0.0, 0.0, 0.0) if halted else (snap.vx, snap.vy, snap.wz)
         beyond = self.commands.beyond_range(vx, vy, wz)
         if beyond.keys() != self._beyond:
             # Once each time the operator's command leaves the policy's ranges (the heading hold's own
@@ -165,6 +174,7 @@ class ControlLoop:
         k = self.tick_count
 
         self.state = st = self.driver.read()
+        link_fault = self.driver.fault()
         t1 = wall()
         tm.section("read", t1 - w0)
 
@@ -181,7 +191,21 @@ class ControlLoop:
         for action, reason in self.operator.pop_requests():
             self.sup.request(action, reason)
         self.sup.apply_requests(start, st)
+        if link_fault is not None:
+            self.sup.fault("driver_fault", link_fault, st.q)
+        # The state's age is measured after a fresh read, so a tick that hung (a flood, a slow graph, a blocked
+        # call) would pass for a fresh one: the gap since the previous tick began is judged too.
+        if self._prev_start is not None and start - self._prev_start > self.robot.safety.state_timeout_s:
+            self.sup.fault(
+                "loop_stall",
+                f"{(start - self._prev_start) * 1e3:.1f} ms since the previous tick began "
+                f"(limit {self.robot.safety.state_timeout_s * 1e3:.0f} ms)",
+                st.q,
+            )
+        self._prev_start = start
         self._check_operator(start)
+        if self.stop_reason is not None:
+            self._advance_stop(start)
 
         self.stepped = False
         if self.policy is not None:
@@ -219,6 +243,35 @@ class ControlLoop:
         if tm.end(deadline, start, clk.now(), compute=end - w0):
             self.sup.note("overrun", f"tick {k} took {(end - w0) * 1e3:.2f} ms", throttle=True)
         self.tick_count += 1
+
+    # ---- stopping -------------------------------------------------------------------------------
+    def soft_stop(self, reason: str) -> None:
+        """Stop the way a person would: out of POLICY the velocity command goes to zero and the policy walks
+        to a halt for ``halt_s``, then SIT; from STAND straight to SIT. Faults still latch DAMPING at once.
+
+        Call from the control thread (``until``, ``on_tick``) or a signal handler of its thread; repeated calls
+        keep the first reason.
+        """
+        if self.stop_reason is None:
+            self.stop_reason = reason
+
+    @property
+    def stopping(self) -> bool:
+        """True once :meth:`soft_stop` was called."""
+        return self.stop_reason is not None
+
+    def _advance_stop(self, now: float) -> None:
+        mode = self.sup.mode
+        if self._sit_asked or mode in (Mode.SIT, Mode.PASSIVE, Mode.DAMPING):
+            return
+        if mode is Mode.POLICY:
+            if self._halt_t0 is None:
+                self._halt_t0 = now
+                self.sup.note("stopping", f"{self.stop_reason}: velocity command zero for {self.halt_s:g} s, then SIT")
+            if now - self._halt_t0 < self.halt_s:
+                return
+        self.sup.request("sit", self.stop_reason)
+        self._sit_asked = True
 
     def _check_operator(self, now: float) -> None:
         if not self.operator.streaming:

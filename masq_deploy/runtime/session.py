@@ -34,6 +34,30 @@ log = logging.getLogger(__name__)
 DEFAULT_POLICY = Path(__file__).resolve().parent.parent / "assets" / "policies" / "default.onnx"
 
 
+#: Signals that stop a run the way Ctrl-C does (sit, then exit; the second one damps). SIGHUP is an ssh session
+#: that dropped or a terminal that closed; SIGQUIT is Ctrl-\. Left to their defaults, each kills the process
+#: with the motors holding the last stiff command.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
+
+
+class _Cleanup:
+    """Runs cleanup steps so that none can skip the next: each failure is logged with the step's name."""
+
+    def __init__(self) -> None:
+        self.failed: list[str] = []
+
+    def step(self, what: str, fn: Any, *args: Any) -> None:
+        self.value(what, fn, None, *args)
+
+    def value(self, what: str, fn: Any, default: Any, *args: Any) -> Any:
+        try:
+            return fn(*args)
+        except Exception as exc:  # noqa: BLE001 - every step must run; the failure is reported, not lost
+            self.failed.append(what)
+            log.error("cleanup: could not %s: %s: %s", what, type(exc).__name__, exc)
+            return default
+
+
 @dataclasses.dataclass(kw_only=True)
 class RunOptions:
     """What a run was asked to do (the CLI's flags)."""
@@ -151,7 +175,8 @@ def run_session(
         sinks: Telemetry sink factories, each called as ``factory(run_dir, robot, contract)`` and returning a
             :class:`~masq_deploy.telemetry.tap.Sink`; they run on the telemetry thread behind a
             :class:`~masq_deploy.telemetry.tap.TelemetryTap`.
-        install_signals: Handle SIGINT/SIGTERM (sit, then exit; twice: damping). Only from the main thread.
+        install_signals: Handle SIGINT, SIGTERM, SIGHUP and SIGQUIT (halt, sit, then exit; a second one: damping).
+            Only from the main thread.
         on_tick: Called with the loop after every tick (tests inject faults here).
         policy: A loaded policy, instead of loading ``opts.policy``.
         checked: The inputs :func:`preflight` already loaded (then ``robot`` and ``policy`` are not used).
@@ -198,6 +223,7 @@ def run_session(
     loop: ControlLoop | None = None
     keyboard = None
     stop_requests = {"n": 0}
+    previous_handlers: dict[signal.Signals, Any] = {}
     stack = contextlib.ExitStack()
     try:
         if sinks:
@@ -252,34 +278,33 @@ def run_session(
         if install_signals and threading.current_thread() is threading.main_thread():
 
             def _interrupt(signum: int, frame: object) -> None:
+                # Runs on the control thread between two of its bytecodes: it only sets flags and queues.
                 stop_requests["n"] += 1
-                if stop_requests["n"] == 1 and sup.mode in (Mode.STAND, Mode.POLICY, Mode.SIT):
-                    op.request("sit", "interrupted: sitting down")
+                name = signal.Signals(signum).name
+                if stop_requests["n"] == 1:
+                    loop.soft_stop(f"{name}: stopping, then sitting down")
                 else:
-                    op.estop("interrupted twice: damping")
+                    op.estop(f"{name} again: damping")
                     loop.stop()
 
-            signal.signal(signal.SIGINT, _interrupt)
-            signal.signal(signal.SIGTERM, _interrupt)
+            for sig in STOP_SIGNALS:
+                previous_handlers[sig] = signal.signal(sig, _interrupt)
         t_sit: list[float] = []
 
         def until() -> bool:
             now = loop.clock.now()
-            if pilot is not None:
+            if pilot is not None and not loop.stopping:
                 pilot.step(now)
                 if pilot.done:
                     return True
             if opts.duration is not None and pilot is None and now - t0[0] >= opts.duration:
-                if sup.mode in (Mode.STAND, Mode.POLICY):
-                    op.request("sit", "duration reached")
-                elif sup.mode in (Mode.PASSIVE, Mode.DAMPING):
-                    return True
-            if stop_requests["n"]:
+                loop.soft_stop("duration reached: stopping, then sitting down")
+            if loop.stopping:
                 if not t_sit:
                     t_sit.append(now)
                 if sup.mode in (Mode.PASSIVE, Mode.DAMPING):
                     return True
-                if now - t_sit[0] > opts.sit_timeout_s:
+                if now - t_sit[0] > loop.halt_s + opts.sit_timeout_s:
                     op.estop("sit did not finish in time")
             return False
 
@@ -294,34 +319,37 @@ def run_session(
         reason, code = f"error: {exc.__class__.__name__}: {exc}", 1
         raise
     finally:
+        # Each step runs whatever the one before it did: the motors are damped first, and a failing step (a
+        # keyboard thread that will not stop, a full disk) is logged and skips nothing after it.
+        cleanup = _Cleanup()
         if keyboard is not None:
-            keyboard.stop()
-        driver.shutdown()
-        stack.close()
-        timing = loop.timing.summary() if loop is not None else {}
+            cleanup.step("stop the keyboard", keyboard.stop)
+        cleanup.step("damp and close the robot link", driver.shutdown)
+        cleanup.step("leave real-time priority", stack.close)
+        if cleanup.failed:
+            # The motors may not have received the damping command: a run that cannot say they did has failed.
+            reason, code = f"{reason}; cleanup failed: {', '.join(cleanup.failed)}", 1
+        timing: dict = {}
         if loop is not None:
+            timing = cleanup.value("summarise timing", loop.timing.summary, {})
             e = loop.estimator
             timing["states"] = {"used": e.updates, "late": e.late, "unseen": e.unseen, "imu_skipped": e.skipped}
-        rundir.write_json("timing.json", timing)
+        cleanup.step("write timing.json", rundir.write_json, "timing.json", timing)
         counts = dict(sup.counts)
-        driver_stats = dict(getattr(driver, "stats", {}))
-        rundir.write_json(
-            "summary.json",
-            {
-                "reason": reason,
-                "exit_code": code,
-                "final_mode": sup.mode.value,
-                "events": counts,
-                "driver": driver_stats,
-            },
-        )
-        rundir.close()
+        summary = {
+            "reason": reason,
+            "exit_code": code,
+            "final_mode": sup.mode.value,
+            "events": counts,
+            "driver": dict(getattr(driver, "stats", {})),
+        }
+        cleanup.step("write summary.json", rundir.write_json, "summary.json", summary)
+        cleanup.step("close the run directory", rundir.close)
         if telemetry is not None:
-            tel = telemetry.close({**timing, "events": dict(sup.counts)}).get("telemetry", {})
-            rundir.write_json("telemetry.json", tel)
-        if install_signals and threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGINT, signal.default_int_handler)
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            tel = cleanup.value("close telemetry", telemetry.close, {}, {**timing, "events": dict(sup.counts)})
+            cleanup.step("write telemetry.json", rundir.write_json, "telemetry.json", tel.get("telemetry", {}))
+        for sig, handler in previous_handlers.items():
+            cleanup.step(f"restore the {sig.name} handler", signal.signal, sig, handler)
     log.info("run %s: %s", rundir.path, json.dumps(counts))
     return RunResult(
         exit_code=code,
