@@ -18,14 +18,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import re
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from results import commit, machine
 
 REPO = Path(__file__).resolve().parent.parent
 COMMAND = ["dry-run", "--auto", "--duration", "8"]
@@ -63,26 +63,6 @@ def one_run(clock: str, runs_dir: Path) -> dict:
 def start_hogs(n: int) -> list[subprocess.Popen]:
     """``n`` busy-looping processes, one per core for the issue's load."""
     return [subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(n)]
-
-
-def machine() -> str:
-    """This machine in one line: CPU model, cores, memory, OS."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                   if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB, {platform.system()} {platform.release()}"
-
-
-def commit() -> str:
-    """The checkout's commit (with '+dirty' when the tree has changes)."""
-    sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO).stdout
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
-                           cwd=REPO).stdout
-    return sha.strip() + ("+dirty" if dirty.strip() else "")
 
 
 def summarize(rows: list[dict], clock: str) -> dict:
