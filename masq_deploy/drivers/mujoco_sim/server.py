@@ -68,6 +68,10 @@ class ScheduledFault:
     - ``noise``: sensor noise std (see SimFaults).
     - ``stall``: the whole fake robot (physics and publishing) stops for ``duration`` s, then catches up: what
       a host that does not run the process on time does to it.
+    - ``freeze_tick``: every LowState goes on carrying the ``tick`` of the fault's instant (valid CRC, fresh
+      joints), for ``duration`` s or for good: a robot whose clock froze.
+    - ``rewind_tick``: the ``tick`` reads this many seconds less from the fault's instant on (it jumps back once,
+      then advances again), for ``duration`` s or for good: a recorded stream replayed, or a second robot's.
     """
 
     t: float
@@ -75,7 +79,8 @@ class ScheduledFault:
     args: tuple[float, ...] = ()
     duration: float = 0.0
 
-    KINDS = {"stop_state": 0, "push": 3, "dead_motor": 1, "drop": 1, "latency": 1, "noise": 1, "stall": 0}
+    KINDS = {"stop_state": 0, "push": 3, "dead_motor": 1, "drop": 1, "latency": 1, "noise": 1, "stall": 0,
+             "freeze_tick": 0, "rewind_tick": 1}
 
     @classmethod
     def parse(cls, text: str) -> ScheduledFault:
@@ -168,6 +173,12 @@ class SimServer:
         self._state_stopped_until: float | None = None
         self._dead_until: float | None = None
         self._drop_until: float | None = None
+        #: The tick every LowState carries while ``freeze_tick`` lasts, and until when; the ms ``rewind_tick``
+        #: takes off the tick, and until when.
+        self._tick_frozen: int | None = None
+        self._tick_frozen_until: float | None = None
+        self._tick_back_ms = 0
+        self._tick_back_until: float | None = None
         self._delayed: collections.deque[tuple[float, bytes, int]] = collections.deque()
         #: ``tick`` of the newest LowState published (ms); -1 before the first. The simulated clock carries it.
         self.state_tick_sent = -1
@@ -304,6 +315,12 @@ class SimServer:
             self.sim.faults.sensor_noise_std = f.args[0]
         elif f.kind == "stall":
             time.sleep(f.duration)
+        elif f.kind == "freeze_tick":
+            self._tick_frozen = max(self.sim_ms - self._tick_back_ms, 0)
+            self._tick_frozen_until = float("inf") if f.duration <= 0 else self.sim.time + f.duration
+        elif f.kind == "rewind_tick":
+            self._tick_back_ms = round(f.args[0] * 1000.0)
+            self._tick_back_until = float("inf") if f.duration <= 0 else self.sim.time + f.duration
 
     # ---- one tick ---------------------------------------------------------------------------------
     def _take_commands(self) -> None:
@@ -367,7 +384,8 @@ class SimServer:
         np.clip(np.rint(s.foot_force), -32768, 32767, out=s.foot_force)
         tx.foot_force[:] = s.foot_force
         tx.foot_force_est[:] = s.foot_force
-        tx.tick = s.tick_ms & 0xFFFFFFFF
+        tick = max(s.tick_ms - self._tick_back_ms, 0) if self._tick_frozen is None else self._tick_frozen
+        tx.tick = tick & 0xFFFFFFFF
         frame = tx.encode()
         t = self.sim.time
         if self._state_stopped_until is not None:
@@ -420,6 +438,10 @@ class SimServer:
         if self._drop_until is not None and t >= self._drop_until:
             self.sim.faults.state_drop_rate = 0.0
             self._drop_until = None
+        if self._tick_frozen_until is not None and t >= self._tick_frozen_until:
+            self._tick_frozen = self._tick_frozen_until = None
+        if self._tick_back_until is not None and t >= self._tick_back_until:
+            self._tick_back_ms, self._tick_back_until = 0, None
 
     def step(self, now: float, k: int) -> None:
         """One 2 ms tick: commands in, physics, state out."""

@@ -172,6 +172,20 @@ class SimTimeTransport(DdsTransport):
         write_raw(self._cmd_writer, frame, timestamp_ns=t)
         self._answered_ns = t
 
+    #: Time is the fake robot's: nothing passes while the controller is silent, so the driver keeps no watchdog.
+    wall_clock = False
+
+    def next_instant(self) -> None:
+        """Wait for the first instant after the one the last LowCmd answered (for writes outside the loop, such as
+        the driver's damping on the way out). A fake robot that is gone is not waited for: the write goes out
+        regardless."""
+        if self.sim_stats["next_instant_timed_out"]:
+            return
+        try:
+            self.wait_until(max(self._answered_ns, self.time_ns, 0) * 1e-9 + 1e-9 + DEADLINE_SLACK_NS * 1e-9)
+        except DriverTimeoutError:
+            self.sim_stats["next_instant_timed_out"] += 1
+
     # ---- the clock --------------------------------------------------------------------------------
     def _pump(self) -> None:
         from masq_deploy.drivers.go2.codec import take_raw
