@@ -72,6 +72,9 @@ class ScheduledFault:
       joints), for ``duration`` s or for good: a robot whose clock froze.
     - ``rewind_tick``: the ``tick`` reads this many seconds less from the fault's instant on (it jumps back once,
       then advances again), for ``duration`` s or for good: a recorded stream replayed, or a second robot's.
+    - ``nan_joint``: this motor's position reads NaN in every LowState (valid CRC), as a failed encoder would.
+    - ``nan_imu``: the gyroscope and accelerometer read NaN.
+    - ``zero_quat``: the IMU quaternion reads (0, 0, 0, 0).
     """
 
     t: float
@@ -80,7 +83,7 @@ class ScheduledFault:
     duration: float = 0.0
 
     KINDS = {"stop_state": 0, "push": 3, "dead_motor": 1, "drop": 1, "latency": 1, "noise": 1, "stall": 0,
-             "freeze_tick": 0, "rewind_tick": 1}
+             "freeze_tick": 0, "rewind_tick": 1, "nan_joint": 1, "nan_imu": 0, "zero_quat": 0}
 
     @classmethod
     def parse(cls, text: str) -> ScheduledFault:
@@ -104,6 +107,8 @@ class ScheduledFault:
             raise ConfigError(f"--fault {text!r}: {kind} takes {n} number(s) then an optional duration") from None
         if len(args) != n:
             raise ConfigError(f"--fault {text!r}: {kind} takes {n} number(s), got {len(args)}")
+        if kind in ("dead_motor", "nan_joint") and args[0] not in range(NUM_JOINTS):
+            raise ConfigError(f"--fault {text!r}: {kind} takes a motor index 0..{NUM_JOINTS - 1}, got {args[0]:g}")
         return cls(t=t, kind=kind, args=args, duration=duration)
 
 
@@ -180,6 +185,9 @@ class SimServer:
         self._tick_back_ms = 0
         self._tick_back_until: float | None = None
         self._delayed: collections.deque[tuple[float, bytes, int]] = collections.deque()
+        #: Sensor faults in force (nan_joint, nan_imu, zero_quat) and the simulator time each lasts until.
+        self._sensor_faults: dict[str, float] = {}
+        self._nan_joint = 0
         #: ``tick`` of the newest LowState published (ms); -1 before the first. The simulated clock carries it.
         self.state_tick_sent = -1
         #: LowCmd frames taken from DDS and not yet fed to the motors, oldest first (see :meth:`_take_commands`).
@@ -318,6 +326,10 @@ class SimServer:
         elif f.kind == "freeze_tick":
             self._tick_frozen = max(self.sim_ms - self._tick_back_ms, 0)
             self._tick_frozen_until = float("inf") if f.duration <= 0 else self.sim.time + f.duration
+        elif f.kind in ("nan_joint", "nan_imu", "zero_quat"):
+            if f.kind == "nan_joint":
+                self._nan_joint = int(f.args[0])
+            self._sensor_faults[f.kind] = float("inf") if f.duration <= 0 else self.sim.time + f.duration
         elif f.kind == "rewind_tick":
             self._tick_back_ms = round(f.args[0] * 1000.0)
             self._tick_back_until = float("inf") if f.duration <= 0 else self.sim.time + f.duration
@@ -384,6 +396,8 @@ class SimServer:
         np.clip(np.rint(s.foot_force), -32768, 32767, out=s.foot_force)
         tx.foot_force[:] = s.foot_force
         tx.foot_force_est[:] = s.foot_force
+        if self._sensor_faults:
+            self._corrupt_sensors(tx)
         tick = max(s.tick_ms - self._tick_back_ms, 0) if self._tick_frozen is None else self._tick_frozen
         tx.tick = tick & 0xFFFFFFFF
         frame = tx.encode()
@@ -406,6 +420,19 @@ class SimServer:
                 self._send_state(late, tick)
         elif not dropped:
             self._send_state(frame, tx.tick)
+
+    def _corrupt_sensors(self, tx: LowStateBuffer) -> None:
+        t = self.sim.time
+        for kind, until in list(self._sensor_faults.items()):
+            if t >= until - TIME_SLACK_S:
+                del self._sensor_faults[kind]
+            elif kind == "nan_joint":
+                tx.q[self._nan_joint] = np.nan
+            elif kind == "nan_imu":
+                tx.gyroscope[:] = np.nan
+                tx.accelerometer[:] = np.nan
+            else:
+                tx.quaternion[:] = 0.0
 
     def _send_state(self, frame: bytes | memoryview, tick: int) -> None:
         from masq_deploy.drivers.go2.codec import write_raw
