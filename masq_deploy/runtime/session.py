@@ -22,6 +22,7 @@ from masq_deploy.drivers.base import Driver
 from masq_deploy.errors import PolicyLoadError, SafetyError
 from masq_deploy.runtime.autopilot import AutoPilot, load_profile
 from masq_deploy.runtime.clock import Clock, quiet_gc, realtime
+from masq_deploy.runtime.logqueue import nonblocking_logging
 from masq_deploy.runtime.loop import ControlLoop
 from masq_deploy.runtime.operator import OperatorInput
 from masq_deploy.runtime.rundir import RunDir
@@ -225,6 +226,10 @@ def run_session(
     stop_requests = {"n": 0}
     previous_handlers: dict[signal.Signals, Any] = {}
     stack = contextlib.ExitStack()
+    # Logs leave the control thread through bounded queues from here to the run's last line. Entered before the
+    # real-time block, so the writer threads do not inherit the control thread's priority.
+    logs = contextlib.ExitStack()
+    log_io = logs.enter_context(nonblocking_logging(rundir.path))
     try:
         if sinks:
             # Built inside the try, so a sink that fails to start still closes the run directory; and before
@@ -343,14 +348,16 @@ def run_session(
             "events": counts,
             "driver": dict(getattr(driver, "stats", {})),
         }
+        events_io = cleanup.value("close the run directory", rundir.close, {})
+        summary["io"] = {"log": log_io.as_dict(), "events": events_io}
         cleanup.step("write summary.json", rundir.write_json, "summary.json", summary)
-        cleanup.step("close the run directory", rundir.close)
         if telemetry is not None:
             tel = cleanup.value("close telemetry", telemetry.close, {}, {**timing, "events": dict(sup.counts)})
             cleanup.step("write telemetry.json", rundir.write_json, "telemetry.json", tel.get("telemetry", {}))
         for sig, handler in previous_handlers.items():
             cleanup.step(f"restore the {sig.name} handler", signal.signal, sig, handler)
-    log.info("run %s: %s", rundir.path, json.dumps(counts))
+        log.info("run %s: %s", rundir.path, json.dumps(counts))
+        cleanup.step("flush the log queues", logs.close)
     return RunResult(
         exit_code=code,
         reason=reason,

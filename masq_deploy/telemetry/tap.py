@@ -97,6 +97,10 @@ class TelemetryTap:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._leg_map = leg_policy_to_sdk
+        #: Events handed over, handled by the sinks, and dropped because too many were pending.
+        self.events_offered = 0
+        self.events_handled = 0
+        self.events_dropped = 0
         #: Ticks offered, ticks handed to the sinks, ticks dropped because the ring was full.
         self.offered = 0
         self.delivered = 0
@@ -141,7 +145,12 @@ class TelemetryTap:
         self._wake.set()
 
     def event(self, ev: Any) -> None:
-        """Hand over one supervisor event."""
+        """Hand over one supervisor event; beyond :data:`EVENTS_PENDING_MAX` not yet handled, dropped and counted."""
+        # Two counters, each written by one thread only, so no lock: offered here, handled on the telemetry thread.
+        if self.events_offered - self.events_handled >= EVENTS_PENDING_MAX:
+            self.events_dropped += 1
+            return
+        self.events_offered += 1
         self._ready.append(("event", ev))
         self._wake.set()
 
@@ -154,6 +163,7 @@ class TelemetryTap:
                 item = self._ready.popleft()
                 if isinstance(item, tuple):
                     self._call("event", item[1])
+                    self.events_handled += 1
                     continue
                 self._call("handle", item)
                 self.delivered += 1
@@ -179,13 +189,17 @@ class TelemetryTap:
             log.warning("telemetry thread did not finish within %.0f s", timeout_s)
         full = dict(summary)
         full["telemetry"] = {"offered": self.offered, "delivered": self.delivered, "dropped": self.dropped,
-                             "sink_errors": self.sink_errors}
+                             "sink_errors": self.sink_errors, "events_dropped": self.events_dropped}
         for sink in self.sinks:
             try:
                 sink.close(full)
             except Exception:
                 log.exception("closing telemetry sink %s failed", sink)
         return full
+
+
+#: Supervisor events waiting for the sinks beyond which new ones are dropped (a flood of refusals cannot grow it).
+EVENTS_PENDING_MAX = 1000
 
 
 def wait_until(predicate, timeout_s: float, period_s: float = 0.01) -> bool:
