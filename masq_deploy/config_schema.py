@@ -4,7 +4,10 @@ Each dataclass field may carry metadata:
 
 - ``length``: the exact length a list must have.
 - ``choices``: the allowed values of a string.
-- ``min`` / ``max``: bounds for a number (or for every element of a list of numbers).
+- ``min`` / ``max``: inclusive bounds for a number (or for every element of a list of numbers).
+- ``above`` / ``below``: exclusive bounds, likewise.
+
+A bound on a list may itself be a list: element ``i`` is then held to bound ``i`` (per-joint limits).
 
 Unknown keys, missing keys, wrong types and wrong lengths all raise :class:`ConfigError` with one line:
 ``<file>: <dotted.key>: expected <what>, got <what>``.
@@ -97,10 +100,7 @@ def _convert(ctx: _Ctx, key: str, tp: Any, value: Any, meta: typing.Mapping[str,
         length = meta.get("length")
         if isinstance(length, int) and len(value) != length:
             ctx.fail(key, f"a list of {length} values", value)
-        items = [
-            _convert(ctx, f"{key}[{i}]", item_tp, v, {k: m for k, m in meta.items() if k != "length"})
-            for i, v in enumerate(value)
-        ]
+        items = [_convert(ctx, f"{key}[{i}]", item_tp, v, _item_meta(meta, i)) for i, v in enumerate(value)]
         return tuple(items) if origin is tuple else items
     if origin is dict:
         key_tp, val_tp = get_args(tp)
@@ -129,12 +129,32 @@ def _convert(ctx: _Ctx, key: str, tp: Any, value: Any, meta: typing.Mapping[str,
     elif tp is Any:
         return value
     if isinstance(value, (int, float)) and not isinstance(value, bool):
-        lo, hi = meta.get("min"), meta.get("max")
-        if lo is not None and value < lo:
-            ctx.fail(key, f"a value >= {lo}", value)
-        if hi is not None and value > hi:
-            ctx.fail(key, f"a value <= {hi}", value)
+        for name, holds, words in _BOUND_TESTS:
+            bound = meta.get(name)
+            if bound is not None and not holds(value, bound):
+                ctx.fail(key, f"a value {words} {bound}", value)
     return value
+
+
+#: The bound metadata keys, each with the test a value must pass and the words of the message when it fails.
+_BOUND_TESTS: tuple[tuple[str, typing.Callable[[float, float], bool], str], ...] = (
+    ("min", lambda v, b: v >= b, ">="),
+    ("above", lambda v, b: v > b, ">"),
+    ("max", lambda v, b: v <= b, "<="),
+    ("below", lambda v, b: v < b, "<"),
+)
+
+
+def _item_meta(meta: typing.Mapping[str, Any], i: int) -> dict[str, Any]:
+    """The metadata that applies to element ``i`` of a list: no length, and bound ``i`` of a per-element bound."""
+    out: dict[str, Any] = {}
+    for k, m in meta.items():
+        if k == "length":
+            continue
+        if k in ("min", "max", "above", "below") and isinstance(m, (list, tuple)):
+            m = m[i] if i < len(m) else None
+        out[k] = m
+    return out
 
 
 def _build(ctx: _Ctx, cls: type[T], data: dict[str, Any], prefix: str = "") -> T:

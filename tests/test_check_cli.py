@@ -77,9 +77,37 @@ def test_check_latency_measures_every_cpu_and_gives_a_verdict(
     assert code in (0, 1)
 
 
-def test_check_latency_refuses_a_non_positive_length(example_policy_path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["check", "--policy", str(example_policy_path), "--latency", "0"]) == 1
-    assert "--latency 0: expected a number of seconds > 0" in capsys.readouterr().err
+@pytest.mark.parametrize("seconds", ["0", "-1", "nan", "inf", "ten"])
+def test_check_latency_refuses_a_non_positive_length(example_policy_path, seconds: str,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["check", "--policy", str(example_policy_path), "--latency", seconds])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"argument --latency: expected a number of seconds > 0, got '{seconds}'" in err
+
+
+def test_check_says_the_packaged_config_is_unchanged(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["check"]) == 0
+    out = capsys.readouterr().out
+    assert "robot config: the packaged go2.toml, unchanged" in out and "departs" not in out
+
+
+def test_check_prints_every_value_that_departs_from_the_packaged_config(tmp_path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    from masq_deploy.config import CONFIG_DIR
+
+    text = (CONFIG_DIR / "go2.toml").read_text()
+    text = text.replace("tilt_limit = 0.8", "tilt_limit = 0.6").replace("damping_kd = 3.0", "damping_kd = 4.0")
+    text = text.replace('interface = "eth0"', 'interface = "enp3s0"')
+    cfg = tmp_path / "go2_site.toml"
+    cfg.write_text(text)
+    assert main(["check", "--robot", str(cfg)]) == 0
+    out = capsys.readouterr().out
+    assert "robot config departs from the packaged go2.toml in 3 value(s):" in out
+    assert "    gains.damping_kd = 4.0 (packaged 3.0)" in out
+    assert '    dds.interface = "enp3s0" (packaged "eth0")' in out
+    assert "    safety.tilt_limit = 0.6 (packaged 0.8)" in out
 
 
 def _cpu(cpu: int, max_ms: float, over1: int = 0, steal: float | None = None) -> latency.CpuLatency:

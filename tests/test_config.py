@@ -90,7 +90,7 @@ def test_cli_bad_config_is_one_line_without_traceback(tmp_path: Path, capsys: py
     path = _variant(tmp_path, r"^kp = 20.0", "kp = -1.0")
     assert main(["config", "show", "--robot", str(path)]) == 1
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "gains.kp: expected a value >= 0.0" in err and "Traceback" not in err
+    assert err.count("\n") == 0 and "gains.kp: expected a value > 0.0, got float -1.0" in err and "Traceback" not in err
 
 
 def test_cli_unknown_flag_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:

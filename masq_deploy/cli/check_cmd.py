@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from masq_deploy.cli import command
+from masq_deploy.cli import argtypes, command
 
 #: Where each observation term comes from on the robot: every term must have a deployable source.
 SOURCES = {
@@ -27,7 +27,7 @@ def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default="go2", help="robot config name or .toml path")
     p.add_argument(
         "--latency",
-        type=float,
+        type=argtypes.seconds,
         nargs="?",
         const=10.0,
         default=None,
@@ -53,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
     check_contract(c, robot)
     jm = JointMap.build(robot, c)
     print(f"policy {policy.path} ({c.policy.name}, {c.policy.kind}) fits robot {robot.robot.name}")
+    print_departures(robot)
     print(
         f"  rates: policy every {c.policy.ticks_per_step(robot.rates.command_hz)} command ticks "
         f"({1 / c.policy.dt:.0f} Hz of {robot.rates.command_hz} Hz)"
@@ -88,12 +89,22 @@ def run(args: argparse.Namespace) -> int:
     return _latency(args.latency, robot)
 
 
+def print_departures(robot: object) -> None:
+    """Print each value of the robot config that departs from the packaged go2.toml (or that there is none)."""
+    from masq_deploy.config import PACKAGED_CONFIG, departures
+
+    found = departures(robot)
+    if not found:
+        print(f"  robot config: the packaged {PACKAGED_CONFIG.name}, unchanged")
+        return
+    print(f"  robot config departs from the packaged {PACKAGED_CONFIG.name} in {len(found)} value(s):")
+    for line in found:
+        print(f"    {line}")
+
+
 def _latency(seconds: float, robot: object) -> int:
-    from masq_deploy.errors import ConfigError
     from masq_deploy.runtime import latency
 
-    if seconds <= 0:
-        raise ConfigError(f"--latency {seconds:g}: expected a number of seconds > 0")
     period = 1.0 / robot.rates.command_hz
     print(f"host wake-up latency: a SCHED_FIFO process per CPU sleeping 1 ms, {seconds:g} s")
     results = latency.measure(seconds)

@@ -6,7 +6,7 @@ import argparse
 import json
 
 from masq_deploy.cli import command
-from masq_deploy.config import load_robot_config
+from masq_deploy.config import PACKAGED_CONFIG, departures, load_robot_config
 
 
 def _add(p: argparse.ArgumentParser) -> None:
@@ -17,7 +17,7 @@ def _add(p: argparse.ArgumentParser) -> None:
 
 @command("config", help="show the resolved robot configuration", add_arguments=_add)
 def run(args: argparse.Namespace) -> int:
-    """Print the validated config, SDK joint order, with the joint map spelled out."""
+    """Print the validated config, SDK joint order, with the joint map and the departures from the packaged one."""
     cfg = load_robot_config(args.robot)
     data = cfg.to_dict()
     if args.json:
@@ -32,4 +32,8 @@ def run(args: argparse.Namespace) -> int:
     names = cfg.robot.joint_names
     for i, (pname, sdk) in enumerate(zip(cfg.joint_map.policy_joint_names, cfg.joint_map.policy_to_sdk, strict=True)):
         print(f"#   policy[{i:2d}] {pname:16s} -> motor[{sdk:2d}] {names[sdk]}")
+    found = departures(cfg)
+    print(f"# departures from the packaged {PACKAGED_CONFIG.name}: {len(found) or 'none'}")
+    for line in found:
+        print(f"#   {line}")
     return 0

@@ -10,7 +10,7 @@ import argparse
 import json
 from pathlib import Path
 
-from masq_deploy.cli import command
+from masq_deploy.cli import argtypes, command
 from masq_deploy.contract import PolicyContract
 
 
@@ -19,9 +19,11 @@ def _add_export(p: argparse.ArgumentParser) -> None:
                    help="actor checkpoint: MAPPO actor.pt, HARL actor_agent0.pt, rsl_rl model_*.pt, or their folder")
     p.add_argument("--spec", type=Path, required=True, help="policy spec (TOML) of the training run")
     p.add_argument("-o", "--out", type=Path, required=True, help="ONNX file to write")
-    p.add_argument("--steps", type=int, default=200, help="length of the torch/onnxruntime parity rollout")
-    p.add_argument("--tol", type=float, default=1e-5, help="largest acceptable parity error (max abs)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the parity observations")
+    p.add_argument("--steps", type=argtypes.whole_number(1), default=200,
+                   help="length of the torch/onnxruntime parity rollout")
+    p.add_argument("--tol", type=argtypes.number(above=0.0), default=1e-5,
+                   help="largest acceptable parity error (max abs, > 0)")
+    p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the parity observations")
 
 
 @command("export", help="export a training checkpoint to a verified ONNX policy", add_arguments=_add_export)

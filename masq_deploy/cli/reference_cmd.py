@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
 from pathlib import Path
 
-from masq_deploy.cli import command
+from masq_deploy.cli import argtypes, command
 from masq_deploy.config import REST_POSES
 from masq_deploy.runtime.clock import CLOCKS
 
@@ -15,36 +14,24 @@ from masq_deploy.runtime.clock import CLOCKS
 def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("runs/reference"),
                    help="where actor.pt, spec.toml, policy.onnx and the logs go (default runs/reference)")
-    p.add_argument("--minutes", type=float, default=50.0,
+    p.add_argument("--minutes", type=_minutes, default=50.0,
                    help="wall-time budget on a 2-core machine; sets the policy steps collected per iteration "
                         "(default 50)")
-    p.add_argument("--seed", type=int, default=0, help="seed of everything random (default 0)")
-    p.add_argument("--workers", type=int, default=None,
+    p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of everything random (default 0)")
+    p.add_argument("--workers", type=_workers, default=None,
                    help="collection processes (default 2; 0 collects in this process); results do not depend on it")
-    p.add_argument("--hidden", type=int, default=None, help="MLP width and GRU size H (default 128)")
+    p.add_argument("--hidden", type=_hidden, default=None, help="MLP width and GRU size H (default 128)")
     p.add_argument("--shards", type=_shards, default=None, dest="grad_shards", metavar="N",
                    help="gradient shards per batch, side by side on the cores (default 1; 2 trains about 1.3 times "
                         "faster on two cores, and gives other weights)")
     p.add_argument("--no-eval", action="store_true", help="skip the scenario table on the exported policy")
 
 
-def _whole_number(lo: int, hi: int) -> Callable[[str], int]:
-    """An argparse type: a whole number from ``lo`` to ``hi``, else a usage error that says so."""
-
-    def parse(text: str) -> int:
-        try:
-            n = int(text)
-        except ValueError:
-            n = lo - 1
-        if not lo <= n <= hi:
-            raise argparse.ArgumentTypeError(f"expected a whole number from {lo} to {hi}, got {text!r}")
-        return n
-
-    return parse
-
-
-_shards = _whole_number(1, 8)
-_trials = _whole_number(1, 1000)
+_shards = argtypes.whole_number(1, 8)
+_trials = argtypes.whole_number(1, 1000)
+_minutes = argtypes.number(above=0.0, unit="minutes")
+_workers = argtypes.whole_number(0, 64)
+_hidden = argtypes.whole_number(1, 4096)
 
 
 @command("train-reference", help="distil the gait controller into a MASQ actor (DAgger) and export it",
@@ -92,7 +79,7 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
                    help="run each scenario N times and print how many passed: in lockstep each trial on a robot "
                         "drawn from the training's randomization (noise, latency, friction, payload), over DDS "
                         "(--hil) a fresh fake robot each time")
-    p.add_argument("--seed", type=int, default=None,
+    p.add_argument("--seed", type=argtypes.seed, default=None,
                    help="--trials in lockstep: seed of the robots drawn (default 0)")
     p.add_argument("--expert", action="store_true",
                    help="score the gait controller the reference policy is distilled from, in the policy's place "

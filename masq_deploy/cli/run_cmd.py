@@ -14,7 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from masq_deploy.cli import command
+from masq_deploy.cli import argtypes, command
 from masq_deploy.cli.remote_cmd import add_robot_link_arguments, robot_link_from_args
 from masq_deploy.runtime.clock import CLOCKS
 
@@ -32,7 +32,7 @@ def _velocity(text: str) -> tuple[float, float, float]:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default="go2", help="robot config name or .toml path")
     p.add_argument("--policy", type=Path, default=None, help="exported policy (.onnx); default: the bundled one")
-    p.add_argument("--domain", type=int, default=None, help="DDS domain id")
+    p.add_argument("--domain", type=argtypes.dds_domain, default=None, help="DDS domain id (0 to 232)")
     p.add_argument("--auto", action="store_true", help="stand up and enter POLICY without operator input")
     p.add_argument("--gait", default=None, help="gait to walk with: trot, pace, bound, pronk (the policy's table)")
     p.add_argument(
@@ -43,7 +43,10 @@ def _common(p: argparse.ArgumentParser) -> None:
         help="constant velocity command (m/s, m/s, rad/s)",
     )
     p.add_argument(
-        "--duration", type=float, default=None, help="run this long (s), then stop walking for 1 s, SIT and exit 0"
+        "--duration",
+        type=argtypes.seconds,
+        default=None,
+        help="run this long (s, > 0), then stop walking for 1 s, SIT and exit 0",
     )
     p.add_argument(
         "--no-heading-hold",
@@ -63,7 +66,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--runs", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
     p.add_argument("--no-rt", action="store_true", help="do not ask for real-time priority")
-    p.add_argument("--cpu", type=int, default=None, help="pin the control thread to this CPU")
+    p.add_argument("--cpu", type=argtypes.cpu, default=None, help="pin the control thread to this CPU")
     p.add_argument("-v", "--verbose", action="store_true", help="log every event")
     p.add_argument(
         "--view",

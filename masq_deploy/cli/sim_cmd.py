@@ -9,15 +9,23 @@ import signal
 import sys
 from pathlib import Path
 
-from masq_deploy.cli import command
+from masq_deploy.cli import argtypes, command
 from masq_deploy.config import REST_POSES
 from masq_deploy.runtime.clock import CLOCKS, LOCKSTEP_ANSWER_TIMEOUT_S
+
+_drop_rate = argtypes.number(at_least=0.0, below=1.0)
+_latency = argtypes.number(at_least=0.0, unit="seconds")
 
 
 def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default="go2", help="robot config name or .toml path")
     p.add_argument("--iface", default="lo", help="network interface for DDS (default lo)")
-    p.add_argument("--domain", type=int, default=1, help="DDS domain id (default 1, as Unitree's simulators)")
+    p.add_argument(
+        "--domain",
+        type=argtypes.dds_domain,
+        default=1,
+        help="DDS domain id, 0 to 232 (default 1, as Unitree's simulators)",
+    )
     p.add_argument("--model", default=None, help="another Go2 MJCF (joints are mapped by name)")
     p.add_argument("--pose", choices=REST_POSES, default="lying", help="start pose")
     p.add_argument(
@@ -25,7 +33,7 @@ def _add(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="start with sport mode already released (by default it owns the motors, as after boot)",
     )
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--duration", type=argtypes.seconds, default=None, help="stop after this many seconds (> 0)")
     p.add_argument(
         "--fault",
         action="append",
@@ -33,10 +41,12 @@ def _add(p: argparse.ArgumentParser) -> None:
         metavar="T:KIND[:ARGS][:DUR]",
         help="schedule a fault, e.g. 3.0:push:0,60,0:0.2, 5:stop_state, 2:dead_motor:2, 4:stall:0.03 (repeatable)",
     )
-    p.add_argument("--noise", type=float, default=0.0, help="sensor noise std (see SimFaults)")
-    p.add_argument("--drop-rate", type=float, default=0.0, help="fraction of LowState messages dropped")
-    p.add_argument("--latency", type=float, default=0.0, help="added LowState latency (s)")
-    p.add_argument("--seed", type=int, default=0, help="seed for noise and drops")
+    p.add_argument("--noise", type=argtypes.non_negative, default=0.0, help="sensor noise std, >= 0 (see SimFaults)")
+    p.add_argument(
+        "--drop-rate", type=_drop_rate, default=0.0, help="fraction of LowState messages dropped, in [0, 1)"
+    )
+    p.add_argument("--latency", type=_latency, default=0.0, help="added LowState latency (s, >= 0)")
+    p.add_argument("--seed", type=argtypes.seed, default=0, help="seed for noise and drops")
     p.add_argument(
         "--encoder-offset",
         action="append",
@@ -67,7 +77,7 @@ def _add(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
     p.add_argument("--quiet", action="store_true", help="print only the ready line and the summary")
-    p.add_argument("--parent-pid", type=int, default=None, help="exit when this process is gone")
+    p.add_argument("--parent-pid", type=argtypes.pid, default=None, help="exit when this process is gone")
     p.add_argument("--no-rt", action="store_true", help="do not ask for real-time priority")
     p.add_argument(
         "--command-log",

@@ -12,7 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from masq_deploy.cli import command
+from masq_deploy.cli import argtypes, command
 from masq_deploy.errors import ConfigError
 
 
@@ -20,8 +20,9 @@ def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("target", nargs="?", type=Path, metavar="RUN_DIR|RECORDING",
                    help="a run directory (its telemetry.rrd) or an .rrd file")
     p.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 instead of the native one")
-    p.add_argument("--web-port", type=int, default=9090, help="web viewer port (default 9090)")
-    p.add_argument("--grpc-port", type=int, default=9876, help="the viewer's gRPC port on 127.0.0.1 (default 9876)")
+    p.add_argument("--web-port", type=argtypes.port, default=9090, help="web viewer port (default 9090)")
+    p.add_argument("--grpc-port", type=argtypes.port, default=9876,
+                   help="the viewer's gRPC port on 127.0.0.1 (default 9876)")
     p.add_argument("--remote", default=None, metavar="ENDPOINT",
                    help="view a robot's live telemetry over zenoh, e.g. tcp/192.168.123.18:7447")
     try:  # the flags the zenoh link reads along with --remote

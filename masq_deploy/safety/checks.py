@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-from masq_deploy.config import RobotConfig
-from masq_deploy.contract import PolicyContract
+from masq_deploy.config import BOUNDS, RobotConfig
+from masq_deploy.contract import LEG_JOINTS, PolicyContract
 from masq_deploy.drivers.base import RobotState
 from masq_deploy.errors import SafetyError
 
@@ -16,8 +14,18 @@ from masq_deploy.errors import SafetyError
 STARTUP_JOINT_TOLERANCE = 0.05
 
 
+#: Commands whose range :func:`check_contract` holds to a bound of :data:`masq_deploy.config.BOUNDS`.
+BOUNDED_COMMANDS = ("lin_vel_x", "lin_vel_y", "ang_vel_yaw")
+#: Posture commands (rad) that must stay inside the robot's tilt limit: a commanded lean past it trips DAMPING.
+TILT_COMMANDS = ("body_pitch", "body_roll")
+
+
 def check_contract(contract: PolicyContract, robot: RobotConfig) -> None:
-    """The policy's contract fits this robot: joints, rates, gains, gaits."""
+    """The policy's contract fits this robot: joints, rates, gains, action scale, command ranges, gaits.
+
+    Gains, action scale and velocity command ranges are held to :data:`masq_deploy.config.BOUNDS`, the bounds the
+    robot config's own values are held to; body_pitch and body_roll commands to the config's tilt limit.
+    """
     names = set(robot.robot.joint_names)
     missing = [n for n in contract.policy_joint_names() if n not in names]
     if missing:
@@ -31,8 +39,38 @@ def check_contract(contract: PolicyContract, robot: RobotConfig) -> None:
         )
     for key in ("kp", "kd"):
         gains = contract.action.leg_gain(key)
-        if not all(math.isfinite(g) and g >= 0 for g in gains):
-            raise SafetyError(f"startup check: policy {key} {gains} must be finite and >= 0")
+        bound = BOUNDS[f"gains.{key}"]
+        for joint, g in zip(LEG_JOINTS, gains, strict=True):
+            if not bound.admits(g):
+                raise SafetyError(
+                    f"startup check: policy action.{key} {gains}: {joint} {g:g} is outside {bound.describe()} "
+                    f"(the bound on gains.{key})"
+                )
+    bound = BOUNDS["action.scale"]
+    if not bound.admits(contract.action.scale):
+        raise SafetyError(
+            f"startup check: policy action.scale {contract.action.scale:g} is outside {bound.describe()} "
+            "(the bound on action.scale)"
+        )
+    cs = contract.commands
+    for name in BOUNDED_COMMANDS:
+        if name in cs.names:
+            i, bound = cs.names.index(name), BOUNDS[f"commands.{name}"]
+            if not (bound.admits(cs.min[i]) and bound.admits(cs.max[i])):
+                raise SafetyError(
+                    f"startup check: policy commands {name} range {cs.min[i]:g}..{cs.max[i]:g} is outside "
+                    f"{bound.describe()} (the bound on commands.{name})"
+                )
+    tilt = robot.safety.tilt_limit
+    for name in TILT_COMMANDS:
+        if name in cs.names:
+            i = cs.names.index(name)
+            if not max(abs(cs.min[i]), abs(cs.max[i])) < tilt:
+                raise SafetyError(
+                    f"startup check: policy commands {name} range {cs.min[i]:g}..{cs.max[i]:g} rad reaches "
+                    f"safety.tilt_limit {tilt:g} rad (a commanded lean would trip the tilt check): expected inside "
+                    f"(-{tilt:g}, {tilt:g})"
+                )
     for leg, pose in contract.action.default_pos.items():
         for j, q in zip(("hip", "thigh", "calf"), pose, strict=True):
             i = robot.robot.joint_names.index(f"{leg}_{j}_joint")
