@@ -17,8 +17,9 @@ _GO2 = load_robot_config("go2")
 #: The state watchdog's limit (s) for the few real-time tests (``@pytest.mark.realtime``) whose subject is not that
 #: watchdog. Their host is a shared virtual machine whose hypervisor takes the CPU away for 5-20 ms at times (and
 #: for 101 ms once in a CI run): that must not read as a lost robot in a test about walking. Tests on the fake
-#: robot's simulated clock use the Go2's own 20 ms: there a host that stalls stops the clock for both sides.
-PATIENT_STATE_TIMEOUT_S = 0.25
+#: robot's simulated clock use the Go2's own 20 ms: there a host that stalls stops the clock for both sides. It is
+#: the loader's upper bound for the value: a config cannot let the state age longer.
+PATIENT_STATE_TIMEOUT_S = 0.1
 
 
 def patient_config_file(directory: Path, state_timeout_s: float = PATIENT_STATE_TIMEOUT_S) -> Path:

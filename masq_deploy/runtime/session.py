@@ -17,7 +17,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from masq_deploy.config import RobotConfig, load_robot_config
+from masq_deploy.config import PACKAGED_CONFIG, RobotConfig, departures, load_robot_config
 from masq_deploy.drivers.base import Driver
 from masq_deploy.errors import PolicyLoadError, SafetyError
 from masq_deploy.runtime.autopilot import AutoPilot, load_profile
@@ -190,8 +190,15 @@ def run_session(
     checked = checked or preflight(opts, robot=robot, policy=policy)
     robot, policy, profile = checked.robot, checked.policy, checked.profile
 
+    departed = departures(robot)
+    if departed:
+        # Every value that is not the packaged one, where the person starting the run sees it.
+        print(f"robot config departs from the packaged {PACKAGED_CONFIG.name} in {len(departed)} value(s):", flush=True)
+        for line in departed:
+            print(f"  {line}", flush=True)
     rundir = RunDir(opts.run_root)
     rundir.write_json("config.json", robot.to_dict())
+    rundir.write_json("departures.json", departed)
     rundir.write_json("contract.json", policy.contract.to_dict())
     rundir.write_json("options.json", dataclasses.asdict(opts))
     telemetry = None
