@@ -117,3 +117,10 @@ def test_the_shared_types_refuse_what_they_should() -> None:
         with pytest.raises(argparse.ArgumentTypeError):
             parse(text)
     assert argtypes.seconds("1e-3") == 1e-3 and argtypes.dds_domain(" 7 ") == 7
+
+
+def test_the_sim_help_names_every_fault_the_fake_robot_knows() -> None:
+    from masq_deploy.cli.sim_cmd import FAULT_KINDS
+    from masq_deploy.drivers.mujoco_sim.server import ScheduledFault
+
+    assert FAULT_KINDS.split(", ") == list(ScheduledFault.KINDS)

@@ -13,6 +13,12 @@ from masq_deploy.cli import argtypes, command
 from masq_deploy.config import REST_POSES
 from masq_deploy.runtime.clock import CLOCKS, LOCKSTEP_ANSWER_TIMEOUT_S
 
+#: The fault kinds of ``--fault`` (the fake robot's ScheduledFault.KINDS; a test keeps the two the same), named here
+#: so that the help does not import the simulator.
+FAULT_KINDS = (
+    "stop_state, push, dead_motor, drop, latency, noise, stall, freeze_tick, rewind_tick, nan_joint, nan_imu, zero_quat"
+)
+
 _drop_rate = argtypes.number(at_least=0.0, below=1.0)
 _latency = argtypes.number(at_least=0.0, unit="seconds")
 
@@ -39,7 +45,8 @@ def _add(p: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="T:KIND[:ARGS][:DUR]",
-        help="schedule a fault, e.g. 3.0:push:0,60,0:0.2, 5:stop_state, 2:dead_motor:2, 4:stall:0.03 (repeatable)",
+        help="schedule a fault (repeatable). KIND: " + FAULT_KINDS + "; e.g. 3.0:push:0,60,0:0.2, 5:stop_state, "
+        "2:dead_motor:2, 4:stall:0.03, 3:nan_joint:4, 2:freeze_tick, 2:rewind_tick:0.5",
     )
     p.add_argument("--noise", type=argtypes.non_negative, default=0.0, help="sensor noise std, >= 0 (see SimFaults)")
     p.add_argument(
