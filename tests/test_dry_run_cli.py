@@ -176,9 +176,10 @@ def _entered_policy(runs: Path) -> bool:
 
 
 def _interrupted_dry_run(
-    runs: Path, policy: Path, signum: int = signal.SIGINT
+    runs: Path, policy: Path, signum: int = signal.SIGINT, then: int | None = None
 ) -> tuple[subprocess.Popen, str, str]:
-    """A dry run (simulated time, the Go2's config) sent ``signum`` once it walks; returns the process and output."""
+    """A dry run (simulated time, the Go2's config) sent ``signum`` once it walks, and ``then`` 0.3 s later when
+    given; returns the process and its output."""
     runs.mkdir(parents=True, exist_ok=True)
     proc = subprocess.Popen(
         _cli("dry-run", "--policy", str(policy), "--auto", "--runs", str(runs)),
@@ -201,6 +202,9 @@ def _interrupted_dry_run(
             time.sleep(0.1)
         time.sleep(1.0)
         proc.send_signal(signum)
+        if then is not None:
+            time.sleep(0.3)
+            proc.send_signal(then)
         out, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
@@ -229,6 +233,16 @@ def test_a_stop_signal_halts_sits_then_exits_and_the_fake_robot_goes_with_it(
     assert summary["final_mode"] == "PASSIVE" and summary["driver"]["commands_sent"] > 0
     time.sleep(0.5)
     assert not _sim_processes(proc.pid), "the fake robot outlived the run"
+
+
+def test_a_second_stop_signal_damps_at_once(tmp_path: Path, example_policy_path: Path) -> None:
+    proc, out, err = _interrupted_dry_run(tmp_path, example_policy_path, signal.SIGTERM, then=signal.SIGHUP)
+    run_dir = _run_dir(out)
+    events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert proc.returncode == 1 and summary["final_mode"] == "DAMPING", out + err
+    assert any(e["kind"] == "estop" and "SIGHUP again" in e["reason"] for e in events), events
+    assert not any(e["reason"].startswith("POLICY -> SIT") for e in events), events
 
 
 def test_killed_dry_run_takes_the_fake_robot_down(tmp_path: Path, example_policy_path: Path) -> None:
