@@ -77,10 +77,10 @@ def test_driver_releases_sport_mode_stands_the_robot_and_holds_it() -> None:
     hold = h[h[:, 0] >= 3.0]
     assert hold[:, 1].min() >= 0.25 and hold[-1, 0] >= 4.98, "did not hold the stand for 2 s"
     # The commands reached the robot intact, one per tick: the activation's and 2500 of the stand, each the answer
-    # that let the fake robot step; it applied each. The driver's three damping frames on deactivation come after.
+    # that let the fake robot step; it applied each. The driver's three damping frames on deactivation come after,
+    # each answering an instant of its own: applied too.
     assert sent == 2501
-    assert sent <= stats["lowcmd_valid"] <= sent + 3, (sent, stats)
-    assert sent <= stats["lowcmd_applied"] <= sent + 1, (sent, stats)
+    assert stats["lowcmd_valid"] == stats["lowcmd_applied"] == sent + 3, (sent, stats)
     assert stats.get("lowcmd_bad_crc", 0) == 0 and stats.get("lowcmd_bad_frame", 0) == 0, stats
 
 

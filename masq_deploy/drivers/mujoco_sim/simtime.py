@@ -182,7 +182,7 @@ class SimTimeTransport(DdsTransport):
         if self.sim_stats["next_instant_timed_out"]:
             return
         try:
-            self.wait_until(max(self._answered_ns, self.time_ns, 0) * 1e-9 + 1e-9 + DEADLINE_SLACK_NS * 1e-9)
+            self.wait_until((max(self._answered_ns, 0) + 1 + DEADLINE_SLACK_NS) * 1e-9)
         except DriverTimeoutError:
             self.sim_stats["next_instant_timed_out"] += 1
 
