@@ -43,7 +43,7 @@ def handle_key(op: OperatorInput, key: str, now: float) -> bool:
     if key == " ":
         op.estop("keyboard space (e-stop)")
     elif key in actions:
-        op.request(actions[key], f"keyboard {key}")
+        op.request(actions[key], f"keyboard {key}", now=now)
     elif key in gaits:
         op.set_gait(gaits[key])
     elif key in nudges:

@@ -188,7 +188,7 @@ class ControlLoop:
 
         for reason in self.operator.pop_estops():
             self.sup.estop(reason)
-        for action, reason in self.operator.pop_requests():
+        for action, reason in self.operator.pop_requests(start):
             self.sup.request(action, reason)
         self.sup.apply_requests(start, st)
         if link_fault is not None:

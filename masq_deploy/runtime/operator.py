@@ -4,26 +4,54 @@ Sources (keyboard, the Go2's wireless remote, a command profile, the zenoh link)
 :class:`OperatorInput`; the control loop reads it every tick. Streaming sources call ``heartbeat`` on
 every message: when a streaming operator falls silent for longer than the timeout, the loop drops the
 velocity command to zero.
+
+The control loop's side never waits: it takes no lock, and what it does per tick is bounded. Writers
+replace whole values (one reference assignment each, atomic under the GIL) and append to bounded deques
+(``append`` and ``popleft`` are atomic too), so a writer stalled mid-call cannot hold the loop up.
+Requests are bounded, coalesced and expire; an e-stop is never lost and cancels every request queued
+before it.
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
+import itertools
 import logging
 import math
 import struct
-import threading
+from collections.abc import Callable
 
 log = logging.getLogger(__name__)
 
 #: Requests an operator may make; they go to the supervisor (or, for gait, to the gait clock).
 ACTIONS = ("stand", "policy", "sit", "damping", "reset")
 
+#: Why a request never reached the supervisor, or why an e-stop reason was not kept (counted, not logged each).
+DROPS = (
+    "coalesced",  # the same action as the newest pending request: that one stands for both
+    "overflow",  # the request queue was full: its oldest request made room
+    "expired",  # older than the request time-to-live when the loop came to it
+    "estopped",  # queued before an e-stop, which cancels it
+    "estop_reasons",  # an e-stop's reason text, beyond the e-stop queue's room (the e-stop itself stands)
+)
 
-@dataclasses.dataclass
+#: Drops worth a warning (the first of each; the others are what an e-stop or a repeated key is meant to do).
+_WARN = ("overflow", "expired", "estop_reasons")
+
+#: Requests kept waiting at most (a full queue lets its oldest go).
+MAX_PENDING = 8
+#: Requests handed to the loop per tick at most; the rest wait for the next tick.
+MAX_PER_TICK = 4
+#: E-stop reasons kept between two ticks (one e-stop is enough; the rest are counted).
+MAX_ESTOPS = 16
+#: A request older than this when the loop comes to it is dropped (s): a stalled loop does not act on old wishes.
+REQUEST_TTL_S = 0.5
+
+
+@dataclasses.dataclass(frozen=True)
 class OperatorSnapshot:
-    """What the operator wants right now."""
+    """What the operator wants right now (a value: it never changes after it is made)."""
 
     vx: float = 0.0
     vy: float = 0.0
@@ -33,83 +61,170 @@ class OperatorSnapshot:
 
 
 class OperatorInput:
-    """Thread-safe operator state.
+    """Operator state written from any thread and read by the control loop without a lock.
+
+    Velocity, gait and the last time heard are three separate values, each replaced whole by a writer,
+    so writers of different ones never undo each other; two writers of the same one race as last writer
+    wins (a keyboard nudge racing a remote twist may lose one of them).
 
     Args:
         streaming: True when the commands come from a live stream that must keep talking (keyboard,
             remote, zenoh); False for a constant command or a profile, which never times out.
+        clock: The control loop's clock (s): stamps requests made without a time and judges their age
+            when :meth:`pop_requests` is given none. Without it such requests never expire.
+        request_ttl_s: Age (s) past which a queued request is dropped.
+        max_pending: Requests kept waiting at most.
+        max_per_tick: Requests one :meth:`pop_requests` returns at most.
     """
 
-    def __init__(self, *, streaming: bool = False) -> None:
+    def __init__(
+        self,
+        *,
+        streaming: bool = False,
+        clock: Callable[[], float] | None = None,
+        request_ttl_s: float = REQUEST_TTL_S,
+        max_pending: int = MAX_PENDING,
+        max_per_tick: int = MAX_PER_TICK,
+    ) -> None:
         self.streaming = streaming
-        # Protects the snapshot fields: writers are input threads, the reader is the control thread.
-        self._lock = threading.Lock()
-        self._snap = OperatorSnapshot()
+        self.clock = clock
+        self.request_ttl_s = request_ttl_s
+        self.max_per_tick = max_per_tick
+        self._vel: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._gait: str | None = None
+        self._heard: float | None = None
         self._nonfinite = False  # the last velocity given was not finite (warned once per run of them)
-        self._requests: collections.deque[tuple[str, str]] = collections.deque()
-        self._estops: collections.deque[str] = collections.deque()
+        # Every request and e-stop takes the next number: "queued before the e-stop" is a comparison of two.
+        self._order = itertools.count(1)
+        # [order, action, reason, stamp]: a list, so a coalesced request can refresh the stamp of the pending one.
+        self._requests: collections.deque[list] = collections.deque(maxlen=max_pending)
+        self._estops: collections.deque[tuple[int, str]] = collections.deque(maxlen=MAX_ESTOPS)
+        self._estop_last = 0  # order of the latest e-stop given (writers)
+        self._estop_seen = 0  # order of the latest e-stop the loop took (reader)
+        #: E-stops given since the start (an int: it cannot overflow).
+        self.estops = 0
+        #: Requests dropped (or e-stop reasons not kept) per reason of :data:`DROPS`. The keys are fixed, so a
+        #: copy is never taken while another thread adds one.
+        self.dropped: dict[str, int] = dict.fromkeys(DROPS, 0)
 
+    # ---- writers (any thread) ---------------------------------------------------------------------
     def set_velocity(self, vx: float, vy: float, wz: float, now: float | None = None) -> None:
         """Body velocity command (m/s, m/s, rad/s). One that is not finite (NaN, inf) commands zero."""
         v = (float(vx), float(vy), float(wz))
         bad = not all(math.isfinite(x) for x in v)
-        with self._lock:
-            # A clip would pass NaN through (min and max keep it) and turn inf into full speed.
-            self._snap.vx, self._snap.vy, self._snap.wz = (0.0, 0.0, 0.0) if bad else v
-            first = bad and not self._nonfinite
-            self._nonfinite = bad
-            if now is not None:
-                self._snap.last_heard = now
+        # A clip would pass NaN through (min and max keep it) and turn inf into full speed.
+        self._vel = (0.0, 0.0, 0.0) if bad else v
+        first = bad and not self._nonfinite
+        self._nonfinite = bad
+        if now is not None:
+            self._heard = now
         if first:
             log.warning("operator velocity (%s, %s, %s) is not finite: commanding zero", *v)
 
     def nudge(self, dvx: float = 0.0, dvy: float = 0.0, dwz: float = 0.0, now: float | None = None) -> None:
         """Change the velocity command by a step (keyboard arrows)."""
-        with self._lock:
-            self._snap.vx += dvx
-            self._snap.vy += dvy
-            self._snap.wz += dwz
-            if now is not None:
-                self._snap.last_heard = now
+        vx, vy, wz = self._vel
+        self._vel = (vx + dvx, vy + dvy, wz + dwz)
+        if now is not None:
+            self._heard = now
 
     def set_gait(self, name: str) -> None:
         """Switch gait at the next policy step."""
-        with self._lock:
-            self._snap.gait = name
+        self._gait = name
 
     def heartbeat(self, now: float) -> None:
         """The operator is still there."""
-        with self._lock:
-            self._snap.last_heard = now
+        self._heard = now
 
-    def request(self, action: str, reason: str = "operator") -> None:
-        """Ask for a supervisor transition: stand, policy, sit, damping or reset."""
+    def request(self, action: str, reason: str = "operator", now: float | None = None) -> None:
+        """Ask for a supervisor transition: stand, policy, sit, damping or reset.
+
+        Args:
+            action: One of :data:`ACTIONS`.
+            reason: Why, for the supervisor's event.
+            now: When it was asked, on the control loop's clock (s); the input's clock when None.
+
+        A request equal to the newest pending one (and not cancelled by an e-stop since) is not queued
+        again: it refreshes that one's time. A full queue drops its oldest request.
+        """
         if action not in ACTIONS:
             raise ValueError(f"unknown operator action {action!r}; known: {', '.join(ACTIONS)}")
-        self._requests.append((action, reason))
+        stamp = now if now is not None else (self.clock() if self.clock is not None else None)
+        q = self._requests
+        try:
+            last = q[-1]
+        except IndexError:
+            last = None
+        if last is not None and last[1] == action and last[0] > self._estop_last:
+            last[3] = stamp
+            self._drop("coalesced")
+            return
+        if len(q) >= (q.maxlen or 0):
+            self._drop("overflow")
+        q.append([next(self._order), action, reason, stamp])
 
     def estop(self, reason: str = "operator e-stop") -> None:
-        """Emergency stop: DAMPING on the next tick."""
-        self._estops.append(reason)
+        """Emergency stop: DAMPING on the next tick; every request queued before it is cancelled."""
+        n = next(self._order)
+        if len(self._estops) >= (self._estops.maxlen or 0):
+            self._drop("estop_reasons")  # the oldest reason goes; the queue is never empty, so the e-stop stands
+        self._estops.append((n, reason))
+        self._estop_last = max(self._estop_last, n)
+        self.estops += 1
 
+    def _drop(self, reason: str) -> None:
+        self.dropped[reason] += 1
+        if self.dropped[reason] == 1 and reason in _WARN:
+            log.warning("operator input: a request was dropped (%s); further ones are only counted", reason)
+
+    # ---- the control loop -------------------------------------------------------------------------
     def snapshot(self) -> OperatorSnapshot:
-        """A copy of the current wishes."""
-        with self._lock:
-            return dataclasses.replace(self._snap)
-
-    def pop_requests(self) -> list[tuple[str, str]]:
-        """Requests since the last call, oldest first."""
-        out = []
-        while self._requests:
-            out.append(self._requests.popleft())
-        return out
+        """The current wishes, as a value."""
+        vx, vy, wz = self._vel
+        return OperatorSnapshot(vx, vy, wz, self._gait, self._heard)
 
     def pop_estops(self) -> list[str]:
-        """E-stops since the last call."""
+        """The reasons of the e-stops given since the last call (at most :data:`MAX_ESTOPS`)."""
         out = []
-        while self._estops:
-            out.append(self._estops.popleft())
+        while True:
+            try:
+                n, reason = self._estops.popleft()
+            except IndexError:
+                break
+            self._estop_seen = max(self._estop_seen, n)
+            out.append(reason)
         return out
+
+    def pop_requests(self, now: float | None = None) -> list[tuple[str, str]]:
+        """Requests to act on now, oldest first: at most ``max_per_tick``, none older than the TTL, none queued
+        before an e-stop (even one :meth:`pop_estops` has not returned yet).
+
+        Args:
+            now: The loop's time (s); the input's clock when None; without either, requests do not expire.
+
+        Returns:
+            ``(action, reason)`` pairs.
+        """
+        if now is None and self.clock is not None:
+            now = self.clock()
+        mark = max(self._estop_seen, self._estop_last)
+        out: list[tuple[str, str]] = []
+        while len(out) < self.max_per_tick:
+            try:
+                order, action, reason, stamp = self._requests.popleft()
+            except IndexError:
+                break
+            if order < mark:
+                self._drop("estopped")
+            elif now is not None and stamp is not None and now - stamp > self.request_ttl_s:
+                self._drop("expired")
+            else:
+                out.append((action, reason))
+        return out
+
+    def stats(self) -> dict:
+        """E-stops given, requests waiting, and what was dropped per reason."""
+        return {"estops": self.estops, "pending": len(self._requests), "dropped": dict(self.dropped)}
 
 
 # ---- the Go2 wireless remote (40 bytes in LowState.wireless_remote) -----------------------------
@@ -176,26 +291,36 @@ class RemoteMapper:
         self.deadband = deadband
         self._prev: frozenset[str] = frozenset()
         self._zero = bytes(40)
+        self._active = False  # a frame of a remote in use came since the last all-zero one
 
     def update(self, raw: bytes | bytearray | memoryview, now: float) -> None:
-        """Feed one LowState's remote bytes."""
+        """Feed one LowState's remote bytes.
+
+        All 40 bytes zero is the frame of a remote switched off (or never paired): when the remote was in use,
+        the velocity drops to zero at once and its held keys are let go; such frames are no heartbeat.
+        """
         b = bytes(raw)
         if b == self._zero:
-            return  # no remote paired
+            if self._active:
+                self._active = False
+                self._prev = frozenset()
+                self.op.set_velocity(0.0, 0.0, 0.0)
+            return
+        self._active = True
         rs = decode_remote(b)
         pressed = rs.keys - self._prev
         self._prev = rs.keys
         if "select" in pressed:
             if "L2" in rs.keys:
-                self.op.request("reset", "remote L2+select")
+                self.op.request("reset", "remote L2+select", now=now)
             else:
                 self.op.estop("remote select (e-stop)")
         if "A" in pressed and "L2" in rs.keys:
-            self.op.request("stand", "remote L2+A")
+            self.op.request("stand", "remote L2+A", now=now)
         if "B" in pressed and "L2" in rs.keys:
-            self.op.request("sit", "remote L2+B")
+            self.op.request("sit", "remote L2+B", now=now)
         if "start" in pressed:
-            self.op.request("policy", "remote start")
+            self.op.request("policy", "remote start", now=now)
         for key, gait in (("up", "trot"), ("right", "bound"), ("down", "pace"), ("left", "pronk")):
             if key in pressed:
                 self.op.set_gait(gait)

@@ -1,4 +1,5 @@
-"""Operator inputs: the Go2 remote's bytes, key edges, the keyboard map, command profiles."""
+"""Operator inputs: the Go2 remote's bytes, key edges, the keyboard map, command profiles, and the request queue's
+bounds, coalescing, expiry and e-stop authority."""
 
 from __future__ import annotations
 
@@ -10,7 +11,15 @@ import pytest
 from masq_deploy.errors import ConfigError
 from masq_deploy.runtime.autopilot import load_profile
 from masq_deploy.runtime.keyboard import handle_key
-from masq_deploy.runtime.operator import OperatorInput, RemoteMapper, decode_remote, encode_remote
+from masq_deploy.runtime.operator import (
+    MAX_ESTOPS,
+    MAX_PENDING,
+    MAX_PER_TICK,
+    OperatorInput,
+    RemoteMapper,
+    decode_remote,
+    encode_remote,
+)
 
 
 def test_remote_layout_matches_the_robot() -> None:
@@ -70,19 +79,118 @@ def test_a_velocity_that_is_not_finite_commands_zero_with_one_warning(caplog: py
 
 def test_no_remote_paired_means_no_input() -> None:
     op = OperatorInput()
+    op.set_velocity(0.2, 0.0, 0.0)  # another source's command: an unpaired remote leaves it alone
     RemoteMapper(op).update(bytes(40), now=1.0)
-    assert op.snapshot().last_heard is None and not op.pop_requests()
+    assert op.snapshot().last_heard is None and not op.pop_requests() and op.snapshot().vx == 0.2
+
+
+def test_remote_switched_off_means_zero_velocity_not_the_last_one() -> None:
+    op = OperatorInput(streaming=True)
+    remote = RemoteMapper(op)
+    remote.update(encode_remote({"R1"}, ly=0.8, rx=-0.5), now=1.0)
+    assert op.snapshot().vx == pytest.approx(0.8)
+    remote.update(bytes(40), now=1.1)  # the remote's frame once it is switched off
+    snap = op.snapshot()
+    assert (snap.vx, snap.vy, snap.wz) == (0.0, 0.0, 0.0)
+    assert snap.last_heard == 1.0  # an off remote is no heartbeat: a streaming input times out
+    remote.update(encode_remote({"R1", "start"}), now=1.2)  # back on: keys held before do not count as held
+    assert op.pop_requests() == [("policy", "remote start")]
 
 
 def test_keyboard_keys() -> None:
     op = OperatorInput()
-    for key in ["1", "2", "w", "w", "d", "q", "b", " "]:
+    for key in ["1", "2", "w", "w", "d", "q", "b"]:
         handle_key(op, key, now=1.0)
-    assert [a for a, _ in op.pop_requests()] == ["stand", "policy"]
+    assert [a for a, _ in op.pop_requests(now=1.0)] == ["stand", "policy"]
+    handle_key(op, " ", now=1.0)
     assert op.pop_estops() == ["keyboard space (e-stop)"]
     snap = op.snapshot()
     assert (round(snap.vx, 3), round(snap.vy, 3), round(snap.wz, 3), snap.gait) == (0.2, -0.05, 0.1, "bound")
     assert not handle_key(op, "z", now=1.0)
+
+
+# ---- the request queue --------------------------------------------------------------------------------
+def test_an_estop_cancels_every_request_queued_before_it() -> None:
+    op = OperatorInput()
+    for key in "r1":
+        handle_key(op, key, now=5.0)
+    handle_key(op, " ", now=5.0)
+    # What the loop does each tick: e-stops, then requests. Only the e-stop survives.
+    assert op.pop_estops() == ["keyboard space (e-stop)"]
+    assert op.pop_requests(now=5.0) == []
+    assert op.dropped["estopped"] == 2
+    # Even when the requests are taken before the e-stop is.
+    op.request("stand", "k", now=6.0)
+    op.estop("e")
+    assert op.pop_requests(now=6.0) == [] and op.pop_estops() == ["e"]
+    # A request after the e-stop (a local reset) is the operator's next wish: it stands.
+    op.estop("e2")
+    op.request("reset", "keyboard r", now=7.0)
+    assert op.pop_estops() == ["e2"] and op.pop_requests(now=7.0) == [("reset", "keyboard r")]
+    # A repeat after an e-stop is not folded into the cancelled one.
+    op.request("stand", "a", now=8.0)
+    op.estop("e3")
+    op.request("stand", "b", now=8.0)
+    assert op.pop_estops() == ["e3"] and op.pop_requests(now=8.0) == [("stand", "b")]
+
+
+def test_requests_are_bounded_coalesced_and_capped_per_tick() -> None:
+    op = OperatorInput()
+    for _ in range(30_000):
+        op.request("policy", "remote policy", now=1.0)
+    assert op.stats()["pending"] == 1 and op.dropped["coalesced"] == 29_999
+    assert op.pop_requests(now=1.0) == [("policy", "remote policy")]
+    for i in range(3 * MAX_PENDING):
+        op.request(("stand", "sit")[i % 2], f"r{i}", now=2.0)
+    assert op.stats()["pending"] == MAX_PENDING and op.dropped["overflow"] == 2 * MAX_PENDING
+    first = op.pop_requests(now=2.0)
+    assert len(first) == MAX_PER_TICK and first[0] == ("stand", f"r{2 * MAX_PENDING}")  # the newest were kept
+    assert len(op.pop_requests(now=2.0)) == MAX_PENDING - MAX_PER_TICK
+    assert op.pop_requests(now=2.0) == []
+
+
+def test_a_request_older_than_its_ttl_is_dropped_and_counted() -> None:
+    op = OperatorInput(request_ttl_s=0.5)
+    op.request("stand", "old", now=10.0)
+    op.request("sit", "fresh", now=10.4)
+    assert op.pop_requests(now=10.6) == [("sit", "fresh")]
+    assert op.dropped["expired"] == 1
+    # A repeat refreshes the pending one's time.
+    op.request("stand", "a", now=11.0)
+    op.request("stand", "b", now=11.4)
+    assert op.pop_requests(now=11.8) == [("stand", "a")]
+
+
+def test_the_inputs_clock_stamps_and_judges_requests_made_without_a_time() -> None:
+    t = [100.0]
+    op = OperatorInput(clock=lambda: t[0])
+    op.request("stand", "auto")  # stamped 100.0 by the clock
+    t[0] = 101.0
+    assert op.pop_requests() == [] and op.dropped["expired"] == 1  # judged at 101.0 by the clock
+    plain = OperatorInput()  # no clock, no time: such a request never expires
+    plain.request("stand", "auto")
+    assert plain.pop_requests(now=1e9) == [("stand", "auto")]
+
+
+def test_an_estop_is_never_lost_however_many_come() -> None:
+    op = OperatorInput()
+    for i in range(1000):
+        op.estop(f"e{i}")
+    reasons = op.pop_estops()
+    assert len(reasons) == MAX_ESTOPS and reasons[-1] == "e999"
+    assert op.estops == 1000 and op.dropped["estop_reasons"] == 1000 - MAX_ESTOPS
+    assert op.pop_estops() == []
+
+
+def test_a_snapshot_is_a_value() -> None:
+    op = OperatorInput()
+    op.set_velocity(0.1, 0.0, 0.0, now=1.0)
+    snap = op.snapshot()
+    op.set_velocity(0.5, 0.0, 0.0, now=2.0)
+    op.set_gait("pace")
+    assert (snap.vx, snap.last_heard, snap.gait) == (0.1, 1.0, None)
+    with pytest.raises(AttributeError):
+        snap.vx = 3.0
 
 
 def test_command_profile_loads_and_rejects_bad_files(tmp_path: Path) -> None:
