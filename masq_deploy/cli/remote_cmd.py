@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from masq_deploy.cli import command
+from masq_deploy.remote.config import add_tls_arguments, tls_from_args
 
 #: Seconds to wait for the robot's liveliness token before saying it is not there.
 _ROBOT_WAIT_S = 5.0
@@ -37,6 +38,7 @@ def _add_link_common(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="file of user:password lines for zenoh authentication (needed off loopback)",
     )
+    add_tls_arguments(p)
 
 
 def add_robot_link_arguments(p: argparse.ArgumentParser) -> None:
@@ -62,16 +64,31 @@ def add_robot_link_arguments(p: argparse.ArgumentParser) -> None:
         help="take motion commands only while an operator's liveliness token is alive; "
         "sit down from POLICY when the last operator leaves",
     )
+    g.add_argument(
+        "--allow-remote-reset",
+        action="store_true",
+        help="take a reset of a latched fault from the zenoh link too (default: only from the robot's keyboard "
+        "or wireless remote)",
+    )
+    g.add_argument(
+        "--zenoh-grants",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="TOML [grants] table of user = [robot ids]: zenoh access control lets each user (credentials user or "
+        "certificate common name) watch and command only those robots",
+    )
     _add_link_common(g)
 
 
 def robot_link_from_args(args: argparse.Namespace, clock: Callable[[], float] = time.monotonic) -> Any:
     """The :class:`~masq_deploy.remote.robot.RobotLink` the flags ask for (not open yet), or None.
 
-    ``clock`` is the control loop's: the operator's heartbeats are timed on it.
+    ``clock`` is the control loop's: the operator's heartbeats and requests are timed on it.
 
     Raises:
-        ConfigError: A malformed endpoint, or one off loopback without credentials.
+        ConfigError: A malformed endpoint, one off loopback without authentication, a TLS file or the grants
+            file missing or wrong.
     """
     if not (args.zenoh_listen or args.zenoh_connect or args.require_operator):
         return None
@@ -79,10 +96,24 @@ def robot_link_from_args(args: argparse.Namespace, clock: Callable[[], float] = 
     from masq_deploy.remote.robot import RobotLink
     from masq_deploy.runtime.operator import OperatorInput
 
-    cfg = LinkConfig.for_robot(listen=args.zenoh_listen, connect=args.zenoh_connect, credentials=args.zenoh_credentials)
-    # An unattended run (--auto) sets its velocity once; a streaming input would zero it after 0.5 s.
-    op = OperatorInput(streaming=not args.auto)
-    return RobotLink(cfg, robot_id=args.robot_id, operator=op, require_operator=args.require_operator, clock=clock)
+    cfg = LinkConfig.for_robot(
+        listen=args.zenoh_listen,
+        connect=args.zenoh_connect,
+        credentials=args.zenoh_credentials,
+        tls=tls_from_args(args),
+        grants=args.zenoh_grants,
+    )
+    # An unattended run (--auto) sets its velocity once; a streaming input would zero it after 0.5 s. A remote
+    # twist that stops coming is taken back to zero by the link itself, --auto or not.
+    op = OperatorInput(streaming=not args.auto, clock=clock)
+    return RobotLink(
+        cfg,
+        robot_id=args.robot_id,
+        operator=op,
+        require_operator=args.require_operator,
+        clock=clock,
+        allow_remote_reset=args.allow_remote_reset,
+    )
 
 
 def _add_teleop(p: argparse.ArgumentParser) -> None:
@@ -159,7 +190,7 @@ def teleop(args: argparse.Namespace) -> int:
     from masq_deploy.runtime.keyboard import HELP, KeyboardThread
     from masq_deploy.runtime.operator import OperatorInput
 
-    cfg = LinkConfig.for_operator(args.remote, credentials=args.zenoh_credentials)
+    cfg = LinkConfig.for_operator(args.remote, credentials=args.zenoh_credentials, tls=tls_from_args(args))
     link = OperatorLink(cfg, robot_id=args.robot_id, name=args.name).open()
     latest: dict[str, Any] = {}
     interactive = KeyboardThread.available()

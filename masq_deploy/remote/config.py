@@ -8,6 +8,12 @@ interface. Listening anywhere but loopback needs user/password authentication.
 Credentials live in a file of ``user:password`` lines, never on the command line (where ``ps`` shows
 them). On an accepting side every line is a user that may connect; a connecting side authenticates as
 the first line.
+
+User/password authenticates, but encrypts nothing: off loopback, use ``tls/HOST:PORT`` endpoints
+(:class:`TlsFiles`). A robot's listener with a CA asks every operator for a certificate that CA signed
+(mutual TLS). A grants file (:func:`read_grants`) turns on zenoh's access control on the robot's listener:
+everything is refused except what lets each granted user (by user name or certificate common name) watch
+and command the robot ids it is granted.
 """
 
 from __future__ import annotations
@@ -16,10 +22,13 @@ import dataclasses
 import ipaddress
 import json
 import logging
+import os
 import re
 import stat
+import sys
+import threading
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from masq_deploy.errors import ConfigError, MasqDeployError
 
@@ -38,6 +47,13 @@ MODES = ("peer", "client", "router")
 _IP_PROTOCOLS = ("tcp", "udp", "tls", "quic")
 
 _ENDPOINT = re.compile(r"^(?P<proto>[a-z0-9-]+)/(?P<addr>[^?#]+)(?P<rest>[?#].*)?$")
+
+#: Zenoh's reassembly cap on the robot's session (bytes): bounds what one fragmented message may take there. The
+#: robot's own check before decoding (:data:`messages.MAX_PAYLOAD`) is what refuses an oversized command.
+ROBOT_RX_MAX_BYTES = 1 << 20
+
+_PEM_CERT = re.compile(r"-----BEGIN CERTIFICATE-----")
+_PEM_KEY = re.compile(r"-----BEGIN (?:[A-Z]+ )?PRIVATE KEY-----")
 
 
 class RemoteLinkError(MasqDeployError, ConnectionError):
@@ -109,6 +125,176 @@ def read_credentials(path: Path, *, warn: bool = True) -> tuple[str, str]:
     return pairs[0]
 
 
+def _read_pem(path: Path, what: str, pattern: re.Pattern, flag: str) -> None:
+    try:
+        text = Path(path).read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the TLS {what} given by {flag} ({exc.strerror})") from None
+    if not pattern.search(text):
+        raise ConfigError(f"{path}: expected a PEM {what} ({pattern.pattern.replace('(?:[A-Z]+ )?', '')}) for {flag}")
+
+
+@dataclasses.dataclass(kw_only=True, frozen=True)
+class TlsFiles:
+    """PEM files for ``tls/`` endpoints.
+
+    Attributes:
+        ca: The CA that signed the other side's certificate. Connecting, it is required (the robot's, or the
+            router's, certificate is checked against it and against the endpoint's host). Listening, it asks
+            every client for a certificate it signed: mutual TLS.
+        cert: This side's certificate: the robot's on a listener; an operator's for mutual TLS.
+        key: The private key of ``cert``.
+    """
+
+    ca: Path | None = None
+    cert: Path | None = None
+    key: Path | None = None
+
+    def __post_init__(self) -> None:
+        if (self.cert is None) != (self.key is None):
+            raise ConfigError("zenoh TLS: --zenoh-tls-cert and --zenoh-tls-key go together (a certificate and its key)")
+        for name in ("ca", "cert", "key"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, Path(getattr(self, name)))
+        if self.ca is not None:
+            _read_pem(self.ca, "CA certificate", _PEM_CERT, "--zenoh-tls-ca")
+        if self.cert is not None:
+            _read_pem(self.cert, "certificate", _PEM_CERT, "--zenoh-tls-cert")
+            _read_pem(self.key, "private key", _PEM_KEY, "--zenoh-tls-key")
+            if self.key.stat().st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+                log.warning("%s: the TLS private key is readable by other users (chmod 600 it)", self.key)
+
+    @property
+    def given(self) -> bool:
+        """Whether any file is given."""
+        return any(x is not None for x in (self.ca, self.cert, self.key))
+
+
+def add_tls_arguments(p: Any) -> None:
+    """The TLS flags of every zenoh session (robot, teleop, remote view), for ``tls/HOST:PORT`` endpoints."""
+    p.add_argument(
+        "--zenoh-tls-ca",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="PEM CA that signed the other side's certificate: required to connect over tls/; on a tls/ listener "
+        "it makes every operator present a certificate it signed (mutual TLS)",
+    )
+    p.add_argument(
+        "--zenoh-tls-cert",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="PEM certificate of this side: the robot's on a tls/ listener, an operator's for mutual TLS",
+    )
+    p.add_argument(
+        "--zenoh-tls-key", type=Path, default=None, metavar="FILE", help="PEM private key of --zenoh-tls-cert"
+    )
+
+
+def tls_from_args(args: Any) -> TlsFiles | None:
+    """The :class:`~masq_deploy.remote.config.TlsFiles` the TLS flags give, or None without any.
+
+    Raises:
+        ConfigError: A file is missing, unreadable or not PEM, or a certificate comes without its key.
+    """
+    ca, cert, key = (getattr(args, f"zenoh_tls_{n}", None) for n in ("ca", "cert", "key"))
+    if ca is None and cert is None and key is None:
+        return None
+    return TlsFiles(ca=ca, cert=cert, key=key)
+
+
+def read_grants(path: Path) -> dict[str, tuple[str, ...]]:
+    """Read a grants file: which robot ids each zenoh user may watch and command.
+
+    The file is TOML with one table::
+
+        [grants]
+        alice = ["go2-a", "go2-b"]   # a user of the credentials file, or a client certificate's common name
+        bob = ["go2-b"]
+
+    Returns:
+        User name -> robot ids.
+
+    Raises:
+        ConfigError: Unreadable, not TOML, another key than ``[grants]``, a user name that is not one, or a value
+            that is not a non-empty list of robot ids.
+    """
+    from masq_deploy.config_schema import read_toml
+    from masq_deploy.remote.messages import check_name
+
+    data = read_toml(path)
+    extra = sorted(set(data) - {"grants"})
+    if extra:
+        raise ConfigError(f"{path}: unknown key {extra[0]!r}; expected only a [grants] table of user = [robot ids]")
+    table = data.get("grants")
+    if not isinstance(table, dict) or not table:
+        raise ConfigError(f"{path}: expected a [grants] table with a line user = [robot ids] per operator")
+    out: dict[str, tuple[str, ...]] = {}
+    for user, ids in table.items():
+        if not user or ":" in user or user != user.strip() or any(c.isspace() for c in user):
+            raise ConfigError(f"{path}: grants.{user!r}: expected a user name (no spaces, no ':')")
+        if not isinstance(ids, list) or not ids or not all(isinstance(x, str) for x in ids):
+            raise ConfigError(f"{path}: grants.{user}: expected a non-empty list of robot ids, e.g. [\"go2\"]")
+        for i, rid in enumerate(ids):
+            try:
+                check_name(rid, "robot id")
+            except ConfigError as exc:
+                raise ConfigError(f"{path}: grants.{user}[{i}]: {exc}") from None
+        out[user] = tuple(dict.fromkeys(ids))
+    return out
+
+
+#: What a granted user may do on one robot's keys, and no more: (rule name, flow as this session sees it, zenoh
+#: message kinds, key under ``masq/<robot_id>/``). Found by trial against zenoh 1.10: each one is needed.
+_ACL_RULES = (
+    ("commands", "ingress", ["put"], "cmd/**"),
+    # An operator's declared publishers send only once they know of a matching subscriber.
+    ("commands-subscription", "egress", ["declare_subscriber"], "cmd/**"),
+    ("telemetry", "egress", ["put"], "telemetry/**"),
+    ("telemetry-subscription", "ingress", ["declare_subscriber"], "telemetry/**"),
+    ("operator-token", "ingress", ["liveliness_token"], "operator/*"),
+    ("robot-token", "egress", ["liveliness_token"], "robot"),
+    ("robot-token-watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], "robot"),
+)
+
+
+def access_control(grants: dict[str, tuple[str, ...]]) -> dict:
+    """Zenoh's ``access_control`` section for ``grants``: deny by default; allow each user (by user name, or by
+    client certificate common name) what watching and commanding its robots takes, on those robots' keys only."""
+    robots = sorted({rid for ids in grants.values() for rid in ids})
+    rules = [
+        {
+            "id": f"{rid}:{name}",
+            "permission": "allow",
+            "flows": [flow],
+            "messages": list(messages),
+            "key_exprs": [f"masq/{rid}/{key}"],
+        }
+        for rid in robots
+        for name, flow, messages, key in _ACL_RULES
+    ]
+    subjects, policies = [], []
+    for user, ids in grants.items():
+        subjects += [{"id": f"user:{user}", "usernames": [user]}, {"id": f"cert:{user}", "cert_common_names": [user]}]
+        policies.append({
+            "id": f"grant:{user}",
+            "rules": [f"{rid}:{name}" for rid in ids for name, *_ in _ACL_RULES],
+            "subjects": [f"user:{user}", f"cert:{user}"],
+        })
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def _proto(endpoint: str) -> str:
+    return parse_endpoint(endpoint)[0]
+
+
 @dataclasses.dataclass(kw_only=True, frozen=True)
 class LinkConfig:
     """One zenoh session of the operator link.
@@ -121,6 +307,9 @@ class LinkConfig:
         credentials: A file of ``user:password`` lines; enables zenoh's user/password authentication.
         lease_s: Seconds of silence before zenoh declares a link dead and drops its liveliness tokens
             (zenoh's default is 10 s; the operator-left reaction should not wait that long).
+        tls: PEM files for ``tls/`` endpoints (required when there is one).
+        grants: A grants file (:func:`read_grants`): zenoh's access control on this session's listener.
+        rx_max_bytes: Zenoh's cap on one reassembled message (bytes); zenoh's default (1 GiB) when None.
     """
 
     mode: str = "peer"
@@ -128,6 +317,9 @@ class LinkConfig:
     connect: tuple[str, ...] = ()
     credentials: Path | None = None
     lease_s: float = 3.0
+    tls: TlsFiles | None = None
+    grants: Path | None = None
+    rx_max_bytes: int | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -142,16 +334,68 @@ class LinkConfig:
             raise ConfigError(f"zenoh lease_s: expected 0.5 to 60 s, got {self.lease_s}")
         if self.credentials is not None:
             read_credentials(Path(self.credentials))
+        self._check_tls()
         exposed = [ep for ep in self.listen if not is_loopback(ep)]
-        if exposed and self.credentials is None:
+        unauthenticated = [ep for ep in exposed if self.credentials is None and not self._mutual(ep)]
+        if unauthenticated:
+            tls = any(_proto(ep) == "tls" for ep in unauthenticated)
             raise ConfigError(
-                f"zenoh: listening on {', '.join(exposed)} exposes the robot beyond this computer; "
+                f"zenoh: listening on {', '.join(unauthenticated)} exposes the robot beyond this computer; "
                 "that needs authentication: pass --zenoh-credentials FILE (lines user:password)"
+                + (" or --zenoh-tls-ca FILE (operators then need certificates it signed)" if tls else "")
+            )
+        plain = [ep for ep in exposed if _proto(ep) != "tls"]
+        if plain:
+            log.warning(
+                "zenoh: %s is not encrypted: commands and telemetry travel in clear (use a tls/ endpoint)",
+                ", ".join(plain),
+            )
+        if self.grants is not None:
+            self._check_grants()
+
+    def _mutual(self, endpoint: str) -> bool:
+        """Whether clients of this listening endpoint must present a certificate (mutual TLS)."""
+        return _proto(endpoint) == "tls" and self.tls is not None and self.tls.ca is not None
+
+    def _check_tls(self) -> None:
+        tls_listen = [ep for ep in self.listen if _proto(ep) == "tls"]
+        tls_connect = [ep for ep in self.connect if _proto(ep) == "tls"]
+        files = self.tls if self.tls is not None else TlsFiles()
+        if files.given and not (tls_listen or tls_connect):
+            raise ConfigError("zenoh: TLS files given but no tls/ endpoint to use them (e.g. tls/192.168.123.20:7447)")
+        if tls_listen and files.cert is None:
+            raise ConfigError(
+                f"zenoh: listening on {', '.join(tls_listen)} needs this side's certificate: "
+                "pass --zenoh-tls-cert FILE and --zenoh-tls-key FILE (PEM)"
+            )
+        if tls_connect and files.ca is None:
+            raise ConfigError(
+                f"zenoh: connecting to {', '.join(tls_connect)} needs the CA that signed the other side's "
+                "certificate: pass --zenoh-tls-ca FILE (PEM)"
+            )
+
+    def _check_grants(self) -> None:
+        read_grants(Path(self.grants))
+        if not self.listen:
+            raise ConfigError(
+                "zenoh: a grants file is enforced where operators connect: this session listens on no endpoint "
+                "(with --zenoh-connect only, the router must enforce it)"
+            )
+        if self.credentials is None and not any(self._mutual(ep) for ep in self.listen):
+            raise ConfigError(
+                "zenoh: a grants file names users, so operators must prove who they are: pass "
+                "--zenoh-credentials FILE, or listen on tls/ with --zenoh-tls-ca FILE (client certificates)"
             )
 
     @classmethod
     def for_robot(
-        cls, *, listen: list[str] | None = None, connect: list[str] | None = None, credentials: Path | None = None
+        cls,
+        *,
+        listen: list[str] | None = None,
+        connect: list[str] | None = None,
+        credentials: Path | None = None,
+        tls: TlsFiles | None = None,
+        grants: Path | None = None,
     ) -> LinkConfig:
         """The robot's session: a peer listening on loopback port 7447 unless endpoints are given.
 
@@ -162,14 +406,24 @@ class LinkConfig:
         Raises:
             ConfigError: An endpoint is malformed, or one off loopback has no credentials. A robot that
                 connects to a router elsewhere takes commands from whoever reaches that router, so
-                connecting off loopback needs credentials too.
+                connecting off loopback needs credentials (or a client certificate) too. A TLS file is
+                missing or unreadable, or the grants file is wrong.
         """
         listen, connect = list(listen or []), list(connect or [])
         if not listen and not connect:
             listen = [DEFAULT_ENDPOINT]
         mode = "client" if connect and not listen else "peer"
-        cfg = cls(mode=mode, listen=tuple(listen), connect=tuple(connect), credentials=credentials)
-        remote = [ep for ep in connect if not is_loopback(ep)]
+        cfg = cls(
+            mode=mode,
+            listen=tuple(listen),
+            connect=tuple(connect),
+            credentials=credentials,
+            tls=tls,
+            grants=grants,
+            rx_max_bytes=ROBOT_RX_MAX_BYTES,
+        )
+        certified = tls is not None and tls.cert is not None
+        remote = [ep for ep in connect if not is_loopback(ep) and not (certified and _proto(ep) == "tls")]
         if remote and credentials is None:
             raise ConfigError(
                 f"zenoh: connecting to {', '.join(remote)} lets whoever reaches it command the robot; "
@@ -178,9 +432,9 @@ class LinkConfig:
         return cfg
 
     @classmethod
-    def for_operator(cls, remote: str, *, credentials: Path | None = None) -> LinkConfig:
+    def for_operator(cls, remote: str, *, credentials: Path | None = None, tls: TlsFiles | None = None) -> LinkConfig:
         """An operator's session: a client of the robot (or router) at ``remote``."""
-        return cls(mode="client", connect=(remote,), credentials=credentials)
+        return cls(mode="client", connect=(remote,), credentials=credentials, tls=tls)
 
     def to_json(self) -> dict:
         """The zenoh configuration as a dict (what :func:`zenoh_config` hands to zenoh)."""
@@ -196,7 +450,30 @@ class LinkConfig:
             conf["transport"]["auth"] = {
                 "usrpwd": {"user": user, "password": password, "dictionary_file": str(Path(self.credentials).resolve())}
             }
+        if self.rx_max_bytes is not None:
+            conf["transport"]["link"]["rx"] = {"max_message_size": int(self.rx_max_bytes)}
+        if self.tls is not None and self.tls.given:
+            conf["transport"]["link"]["tls"] = self._tls_json()
+        if self.grants is not None:
+            conf["access_control"] = access_control(read_grants(Path(self.grants)))
         return conf
+
+    def _tls_json(self) -> dict:
+        files = self.tls
+        tls: dict = {}
+        if files.ca is not None:
+            tls["root_ca_certificate"] = str(files.ca.resolve())
+        mutual = False
+        if files.cert is not None:
+            cert, key = str(files.cert.resolve()), str(files.key.resolve())
+            if any(_proto(ep) == "tls" for ep in self.listen):
+                tls["listen_certificate"], tls["listen_private_key"] = cert, key
+                mutual = mutual or files.ca is not None
+            if any(_proto(ep) == "tls" for ep in self.connect):
+                tls["connect_certificate"], tls["connect_private_key"] = cert, key
+                mutual = True
+        tls["enable_mtls"] = mutual
+        return tls
 
 
 def zenoh_config(cfg: LinkConfig) -> zenoh.Config:
@@ -211,8 +488,38 @@ def zenoh_error_text(exc: BaseException) -> str:
     return str(exc).split(" at /", 1)[0].strip()
 
 
-def open_session(cfg: LinkConfig) -> zenoh.Session:
+def _open_niced(conf: zenoh.Config, nice: int) -> zenoh.Session:
+    """``zenoh.open`` from a thread of its own at niceness ``nice``: the threads zenoh starts for the session
+    (Linux: niceness is per thread, and a new thread takes its creator's) inherit it, the caller keeps its own."""
+    import zenoh
+
+    out: dict[str, Any] = {}
+
+    def opener() -> None:
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+        except OSError as exc:
+            log.warning("zenoh: cannot lower the priority of its threads (%s)", exc.strerror)
+        try:
+            out["session"] = zenoh.open(conf)
+        except BaseException as exc:  # handed to the caller's thread
+            out["error"] = exc
+
+    thread = threading.Thread(target=opener, name="zenoh-open")
+    thread.start()
+    thread.join()
+    if "error" in out:
+        raise out["error"]
+    return out["session"]
+
+
+def open_session(cfg: LinkConfig, *, nice: int = 0) -> zenoh.Session:
     """Open a zenoh session for ``cfg``.
+
+    Args:
+        cfg: The session's configuration.
+        nice: On Linux, when above 0 and this is the process's first session, the niceness of the threads zenoh
+            starts (its network I/O): they then yield the CPU to the rest of the process.
 
     Raises:
         RemoteLinkError: zenoh refused, e.g. a client whose robot is not there or whose credentials were
@@ -221,7 +528,10 @@ def open_session(cfg: LinkConfig) -> zenoh.Session:
     import zenoh
 
     try:
-        return zenoh.open(zenoh_config(cfg))
+        conf = zenoh_config(cfg)
+        if nice > 0 and sys.platform.startswith("linux"):
+            return _open_niced(conf, nice)
+        return zenoh.open(conf)
     except zenoh.ZError as exc:
         where = ", ".join(cfg.connect or cfg.listen)
         hint = (
@@ -229,6 +539,11 @@ def open_session(cfg: LinkConfig) -> zenoh.Session:
             if cfg.mode == "client"
             else "is the port already in use?"
         )
+        if cfg.mode == "client" and any(_proto(ep) == "tls" for ep in cfg.connect):
+            hint += (
+                ", or the TLS handshake failed (a certificate not signed by --zenoh-tls-ca, a host that is not "
+                "the certificate's, or no client certificate where the robot asks for one)"
+            )
         raise RemoteLinkError(
             f"zenoh could not open a {cfg.mode} session on {where} ({hint}): {zenoh_error_text(exc)}"
         ) from None

@@ -10,10 +10,10 @@ Keys, under ``masq/<robot_id>/``::
                                                      contact[4], stance[4], force[4], rpy[3]}
     telemetry/event    robot -> operators           {v, t, kind, reason, mode}
     telemetry/summary  robot -> operators, at close {v, summary{...}, link{...}}
-    cmd/twist          operator -> robot, ~20 Hz    {v, vx, vy, wz}      (m/s, m/s, rad/s)
-    cmd/gait           operator -> robot            {v, name}            a gait of the policy's table
-    cmd/mode           operator -> robot            {v, action}          stand|policy|sit|damping|reset
-    cmd/estop          operator -> robot            {v, reason?}
+    cmd/twist          operator -> robot, ~20 Hz    {v, vx, vy, wz, sid, seq}   (m/s, m/s, rad/s)
+    cmd/gait           operator -> robot            {v, name, sid, seq}         a gait of the policy's table
+    cmd/mode           operator -> robot            {v, action, sid, seq}       stand|policy|sit|damping|reset
+    cmd/estop          operator -> robot            {v, reason?, sid, seq, mode_seq?}
     robot              liveliness token of the robot's link
     operator/<name>    liveliness token of each operator
 
@@ -21,14 +21,24 @@ Leg arrays are in SDK leg order (FR, FL, RR, RL); ``vel`` is the estimated body 
 frame), ``cmd`` the velocity command the policy sees (vx, vy, wz), ``contact`` the measured and
 ``stance`` the gait schedule's expected contacts (0/1), ``force`` the foot force readings and ``rpy``
 roll, pitch and yaw from the IMU (rad). A number the robot cannot give (NaN in the state) travels as null.
+
+Every command carries ``sid``, the sending session's random id (16 hex digits, new each time an operator
+opens its link), and ``seq``, that session's count of messages on this key (1, 2, 3, ...). The robot acts
+on a (sid, key, seq) only when seq is above the last one it took from that session on that key
+(:class:`ReplayGuard`), so a captured command played back is dropped. Numbering per key, not per session:
+the keys travel at different priorities and may overtake one another. For the same reason an e-stop carries
+``mode_seq``, the seq of the last ``cmd/mode`` its session sent before it: a mode request of that session
+numbered up to it that arrives after the e-stop was overtaken by it, and is dropped (``estopped``).
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
 import re
+import secrets
 from typing import Any
 
 from masq_deploy.errors import ConfigError
@@ -64,7 +74,17 @@ REASONS = (
     "unknown_action",  # not one of ACTIONS
     "no_operator",  # a motion command while no operator holds a liveliness token (see RobotLink)
     "delete",  # a DELETE sample where only PUT means something
+    "rate_limited",  # over its key's rate (a token bucket per key, judged before the payload is read)
+    "replayed",  # a (sid, seq) at or below the last one taken from that session on that key
+    "remote_reset",  # cmd/mode reset while the robot takes resets only from local inputs (--allow-remote-reset)
+    "estopped",  # a cmd/mode its session sent before an e-stop that overtook it on the way
 )
+
+#: Largest ``seq`` (JSON numbers are exact up to 2**53).
+MAX_SEQ = 2**53
+
+#: Sessions whose last seq :class:`ReplayGuard` keeps (the least recently heard is forgotten first).
+MAX_SESSIONS = 256
 
 _NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
@@ -178,6 +198,7 @@ class Field:
         bound: For numbers, the largest magnitude; for strings, the longest length.
         length: For lists, the exact length.
         nullable: Whether null stands for a number the sender did not have (telemetry only).
+        minimum: For ints, the smallest value; for strings, the shortest length.
     """
 
     kind: str
@@ -185,16 +206,28 @@ class Field:
     bound: float | None = None
     length: int | None = None
     nullable: bool = False
+    minimum: int | None = None
 
 
 _V = MAX_ABS_VELOCITY
 _TEXT = Field("string", bound=500)
+#: The fields every command carries against replay.
+_SEQUENCED = {"sid": Field("string", bound=32, minimum=8), "seq": Field("int", bound=MAX_SEQ, minimum=1)}
 #: key suffix -> field name -> Field.
 SCHEMAS: dict[str, dict[str, Field]] = {
-    "cmd/twist": {"vx": Field("number", bound=_V), "vy": Field("number", bound=_V), "wz": Field("number", bound=_V)},
-    "cmd/gait": {"name": Field("string", bound=32)},
-    "cmd/mode": {"action": Field("string", bound=16)},
-    "cmd/estop": {"reason": Field("string", required=False, bound=200)},
+    "cmd/twist": {
+        "vx": Field("number", bound=_V),
+        "vy": Field("number", bound=_V),
+        "wz": Field("number", bound=_V),
+        **_SEQUENCED,
+    },
+    "cmd/gait": {"name": Field("string", bound=32), **_SEQUENCED},
+    "cmd/mode": {"action": Field("string", bound=16), **_SEQUENCED},
+    "cmd/estop": {
+        "reason": Field("string", required=False, bound=200),
+        **_SEQUENCED,
+        "mode_seq": Field("int", required=False, bound=MAX_SEQ, minimum=0),
+    },
     "telemetry/state": {
         "t": Field("number"),
         "tick": Field("int"),
@@ -240,11 +273,15 @@ def _check_field(value: Any, f: Field, name: str) -> None:
     elif f.kind == "int":
         if isinstance(value, bool) or not isinstance(value, int):
             raise InvalidMessageError("bad_type", f"{name} must be an integer")
+        if (f.bound is not None and value > f.bound) or (f.minimum is not None and value < f.minimum):
+            raise InvalidMessageError("out_of_range", f"{name} outside [{f.minimum}, {f.bound}]")
     elif f.kind == "string":
         if not isinstance(value, str):
             raise InvalidMessageError("bad_type", f"{name} must be a string")
         if f.bound is not None and len(value) > f.bound:
             raise InvalidMessageError("out_of_range", f"{name} longer than {int(f.bound)} characters")
+        if f.minimum is not None and len(value) < f.minimum:
+            raise InvalidMessageError("out_of_range", f"{name} shorter than {f.minimum} characters")
     elif f.kind == "numbers":
         if not isinstance(value, list) or (f.length is not None and len(value) != f.length):
             raise InvalidMessageError("bad_type", f"{name} must be a list of {f.length} numbers")
@@ -312,6 +349,45 @@ def decode_command(suffix: str, payload: bytes, *, gaits: tuple[str, ...] | froz
     if suffix == "cmd/mode" and msg["action"] not in ACTIONS:
         raise InvalidMessageError("unknown_action", msg["action"])
     return msg
+
+
+def new_session_id() -> str:
+    """A random session id for ``sid``: 16 hex digits."""
+    return secrets.token_hex(8)
+
+
+class ReplayGuard:
+    """The newest ``seq`` taken per (session, key): what is at or below it is a replay (or a late duplicate).
+
+    Used by one thread at a time (the robot has one per key). Remembers :data:`MAX_SESSIONS` (session, key)
+    pairs, forgetting the one heard from least recently; a forgotten session's old messages would pass again,
+    so the robot's defence against a capture replayed across its runs is the link's encryption (TLS), not this.
+    """
+
+    def __init__(self, max_sessions: int = MAX_SESSIONS) -> None:
+        self.max_sessions = max_sessions
+        self._last: collections.OrderedDict[tuple[str, str], int] = collections.OrderedDict()
+
+    def check(self, suffix: str, msg: dict) -> int:
+        """Take ``msg`` (a decoded command of key ``suffix``) or refuse it.
+
+        Returns:
+            How many numbers it skipped since the last one taken from its session on this key: messages that
+            never got here (shed by a bounded buffer, refused by a rate limit, or lost on the way).
+
+        Raises:
+            InvalidMessageError: ``replayed``: its seq is not above the last taken from its session on this key.
+        """
+        key = (msg["sid"], suffix)
+        seq = msg["seq"]
+        last = self._last.get(key, 0)
+        if seq <= last:
+            raise InvalidMessageError("replayed", f"session {msg['sid']} seq {seq} <= {last}")
+        self._last[key] = seq
+        self._last.move_to_end(key)
+        while len(self._last) > self.max_sessions:
+            self._last.popitem(last=False)
+        return seq - last - 1
 
 
 def _finite_or_none(x: Any) -> float | None:

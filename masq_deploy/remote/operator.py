@@ -1,7 +1,8 @@
 """The operator's end of the link: send commands, hold a liveliness token, receive telemetry.
 
 :class:`OperatorLink` is one client session to a robot (or a router) with the operator's token
-``masq/<robot_id>/operator/<name>``; the robot reacts when that token goes. :class:`TeleopStreamer`
+``masq/<robot_id>/operator/<name>``; the robot reacts when that token goes. Every command it sends carries
+the session's random id and a number counting up per key, so the robot can drop a replay. :class:`TeleopStreamer`
 forwards a local :class:`~masq_deploy.runtime.operator.OperatorInput` (fed by keyboard keys with the same
 meaning as on the robot) and streams the velocity at ~20 Hz, which doubles as the heartbeat the robot's
 loop needs. :class:`TelemetryListener` validates what the robot publishes.
@@ -50,6 +51,11 @@ class OperatorLink:
         self.name = m.check_name(name or default_operator_name(), "operator name")
         #: Messages sent, per key suffix.
         self.sent: collections.Counter[str] = collections.Counter()
+        #: This session's id in every command (``sid``); a new one each time the link opens.
+        self.session_id = m.new_session_id()
+        # Protects the per-key numbering: the streamer's thread and the caller's may send at once.
+        self._send_lock = threading.Lock()
+        self._seq: collections.Counter[str] = collections.Counter()
         self._robot_seen = threading.Event()
         self._robot_alive = threading.Event()
         self._session: Any = None
@@ -65,6 +71,9 @@ class OperatorLink:
         """
         import zenoh
 
+        with self._send_lock:
+            self.session_id = m.new_session_id()
+            self._seq.clear()
         self._session = s = open_session(self.link)
         cc = zenoh.CongestionControl
         try:
@@ -133,8 +142,11 @@ class OperatorLink:
     def _send(self, suffix: str, **fields: Any) -> None:
         if self._session is None:
             raise RuntimeError("OperatorLink is closed; call open() first")
-        self._pubs[suffix].put(m.encode(suffix, **fields))
-        self.sent[suffix] += 1
+        with self._send_lock:
+            self._seq[suffix] += 1
+            body = m.encode(suffix, **fields, sid=self.session_id, seq=self._seq[suffix])
+            self._pubs[suffix].put(body)
+            self.sent[suffix] += 1
 
     def send_twist(self, vx: float, vy: float, wz: float) -> None:
         """Body velocity command (m/s, m/s, rad/s); also the heartbeat, so send it at ~20 Hz."""
@@ -149,8 +161,9 @@ class OperatorLink:
         self._send("cmd/mode", action=action)
 
     def send_estop(self, reason: str = "operator e-stop") -> None:
-        """Emergency stop: the robot damps on its next tick."""
-        self._send("cmd/estop", reason=reason[:200])
+        """Emergency stop: the robot damps on its next tick; a mode request sent before it that it overtakes
+        on the way is dropped there."""
+        self._send("cmd/estop", reason=reason[:200], mode_seq=self._seq["cmd/mode"])
 
 
 class TeleopStreamer:

@@ -5,11 +5,27 @@ One zenoh session serves three roles:
 - a telemetry :class:`~masq_deploy.telemetry.tap.Sink` (it runs on the telemetry thread): ``state`` at
   ``state_hz``, every safety ``event``, the ``summary`` at the end;
 - an operator source: validated ``cmd/*`` messages become calls on an
-  :class:`~masq_deploy.runtime.operator.OperatorInput` (from zenoh's threads; the input is thread-safe);
+  :class:`~masq_deploy.runtime.operator.OperatorInput`, from reader threads of this link's own, one per
+  command key (an e-stop never waits behind a twist);
 - a watch on operators' liveliness tokens. When the last one goes, the velocity command drops to zero at
   once and further motion commands are dropped until an operator is back; on the next control tick
   :meth:`RobotLink.on_tick` records an ``operator_left`` event, and with ``require_operator`` a robot in
   POLICY sits down.
+
+A flood cannot reach the control loop. Samples wait in zenoh's own small ring buffers, one per key, which
+drop the oldest without running any Python. Each key has a token bucket, judged before a sample is even
+taken: a key over its rate leaves its reader asleep until the next token, so a flood costs this process the
+GIL for its rate's worth of messages and no more; what the ring shed meanwhile is counted as
+``rate_limited`` from the gap in the sender's numbering. A payload over the limit is refused by its length
+before it is copied. What is refused is counted per reason (:data:`messages.REASONS`) and logged once. While
+the loop ticks, a reader does its work (decoding, checking, handing on) just after a tick ends, when the control
+thread sleeps until its next deadline, which keeps that work away from the moment the control thread wakes and
+needs the GIL; an e-stop is handled at once. Zenoh's own threads (its network I/O) run at ``nice`` 10 on Linux,
+so the receiving end of a flood yields the CPU to the rest of the robot's process.
+
+A twist not refreshed within the operator timeout is taken back to zero, with or without ``--auto``. A remote
+``reset`` is refused unless the robot was started with ``allow_remote_reset`` (``--allow-remote-reset``): a
+latched fault is reset at the robot.
 
 Wire it into a run with ``run_session(..., operator=link.operator, sinks=[link.sink], on_tick=link.on_tick)``.
 """
@@ -48,6 +64,55 @@ def _rpy(quat: Any) -> tuple[float, float, float]:
 #: Commands that move the robot or change what it does; refused while no operator is there.
 _MOTION = ("cmd/twist", "cmd/gait", "cmd/mode")
 
+#: Per command key: (messages per second, burst) of its token bucket. A teleop streams twists at up to 100 Hz.
+RATES: dict[str, tuple[float, float]] = {
+    "cmd/twist": (200.0, 40.0),
+    "cmd/gait": (10.0, 5.0),
+    "cmd/mode": (10.0, 5.0),
+    "cmd/estop": (50.0, 20.0),
+}
+#: Samples zenoh keeps waiting per command key; beyond, it drops the oldest, without Python. A burst of twists
+#: (a link that stalled, then delivered what it held) fits; a flood is shed here.
+_RING = {"cmd/estop": 16, "cmd/mode": 8, "cmd/gait": 4, "cmd/twist": 16}
+#: Longest wait for a reader thread to end at shutdown (s).
+_JOIN_S = 2.0
+#: While the loop ticks, a reader starts on a command only this soon after a tick ended (s), when the control
+#: thread is asleep until its next deadline; later, it waits for the next tick's end. Its work then keeps clear of
+#: the moment the control thread wakes and needs the GIL.
+_SLACK_S = 0.0005
+#: The loop counts as ticking while its last tick ended less than this long ago (s).
+_TICKING_S = 0.05
+
+
+class TokenBucket:
+    """``rate`` tokens per second, at most ``burst`` saved up; one per message. Used by one thread.
+
+    Wall-clock time: it protects this computer, whatever clock the loop runs on.
+    """
+
+    def __init__(self, rate: float, burst: float, clock: Callable[[], float] = time.monotonic) -> None:
+        self.rate, self.burst, self.clock = rate, burst, clock
+        self.tokens = burst
+        self._t = clock()
+
+    def _refill(self) -> None:
+        now = self.clock()
+        self.tokens = min(self.burst, self.tokens + (now - self._t) * self.rate)
+        self._t = now
+
+    def wait_s(self) -> float:
+        """Seconds until a token is there (0 when one is)."""
+        self._refill()
+        return 0.0 if self.tokens >= 1.0 else (1.0 - self.tokens) / self.rate
+
+    def take(self) -> bool:
+        """Spend a token; False when there is none."""
+        self._refill()
+        if self.tokens < 1.0:
+            return False
+        self.tokens -= 1.0
+        return True
+
 
 class RobotLink:
     """The robot side of the zenoh operator link.
@@ -64,6 +129,12 @@ class RobotLink:
             contract is known (:meth:`sink`).
         gaits: Gait names ``cmd/gait`` may select; the policy's gait table replaces them (:meth:`sink`).
         duplicate_check_s: How long :meth:`open` listens for another robot with this id (s).
+        allow_remote_reset: Take ``cmd/mode reset`` (it clears a latched fault); refused and counted otherwise.
+        twist_timeout_s: A twist not refreshed for this long (s, on ``clock``) is taken back to zero; the robot
+            config's operator timeout replaces it (:meth:`sink`).
+        rates: Token buckets per command key, ``(per second, burst)``; :data:`RATES` when None.
+        nice: Niceness of zenoh's own threads (Linux; see :func:`~masq_deploy.remote.config.open_session`): the
+            receiving end of a flood then yields the CPU to the rest of the robot's process. 0 to leave them be.
     """
 
     def __init__(
@@ -78,32 +149,58 @@ class RobotLink:
         limits: m.VelocityLimits | None = None,
         gaits: tuple[str, ...] = m.DEFAULT_GAITS,
         duplicate_check_s: float = 0.2,
+        allow_remote_reset: bool = False,
+        twist_timeout_s: float = 0.5,
+        rates: dict[str, tuple[float, float]] | None = None,
+        nice: int = 10,
     ) -> None:
         self.link = link
         self.keys = m.Keys(robot_id)
-        self.operator = operator if operator is not None else OperatorInput(streaming=True)
+        self.operator = operator if operator is not None else OperatorInput(streaming=True, clock=clock)
         self.require_operator = require_operator
         self.clock = clock
         self.state_period = 1.0 / state_hz
         self.limits = limits or m.VelocityLimits()
         self.gaits = frozenset(gaits)
         self.duplicate_check_s = duplicate_check_s
+        self.allow_remote_reset = allow_remote_reset
+        self.twist_timeout_s = twist_timeout_s
+        self.nice = nice
+        rates = RATES if rates is None else rates
+        # One reader thread per command key; each bucket and guard is used by its key's reader only.
+        self._buckets = {suffix: TokenBucket(*rates[suffix]) for suffix in _RING}
+        self._guards = {suffix: m.ReplayGuard() for suffix in _RING}
+        #: Commands never taken, from the gaps in the senders' numbering, when the key was not over its rate
+        #: (lost on the way, or shed by a buffer); gaps while it was are counted as ``rate_limited``.
+        self.missed = 0
+        # Session id -> the last cmd/mode seq its latest e-stop came after: written by the e-stop reader only (one
+        # assignment), read by the commands reader.
+        self._estop_marks: collections.OrderedDict[str, int] = collections.OrderedDict()
         #: Accepted commands per key suffix; dropped messages per reason (:data:`messages.REASONS`).
         self.received: collections.Counter[str] = collections.Counter()
         self.dropped: collections.Counter[str] = collections.Counter()
         #: Telemetry messages sent, per key suffix.
         self.published: collections.Counter[str] = collections.Counter()
-        # Protects the counters, the operator set, the gate and the pending reactions: zenoh calls back
-        # from its own threads, possibly several at once; on_tick reads from the control thread.
+        # Protects the counters, the operator set and the gate among this link's threads (the readers, zenoh's
+        # liveliness callbacks, the telemetry thread). The control thread never takes it: on_tick reads the
+        # deque and the twist time below, whose updates are single atomic steps.
         self._lock = threading.Lock()
         self._operators: set[str] = set()
         self._gated = require_operator
-        self._pending: collections.deque[str] = collections.deque()
+        self._pending: collections.deque[str] = collections.deque(maxlen=32)
+        self._twist_at: float | None = None  # when the last twist was applied (clock); None once taken back
+        self._tick_end: float | None = None  # time.monotonic() at the end of the loop's last tick
+        self._tick_period: float | None = None  # the loop's tick period (s), once the robot config is known
+        #: Twists taken back to zero because none came within ``twist_timeout_s``.
+        self.stale_twists = 0
+        #: When the last e-stop was handed to the operator input (clock), or None.
+        self.estop_at: float | None = None
         self._last_state_t: float | None = None
         self._run_dir: Path | None = None
         self._session: Any = None
         self._pubs: dict[str, Any] = {}
         self._handles: list[Any] = []
+        self._readers: list[tuple[Any, threading.Thread]] = []
 
     # ---- lifecycle --------------------------------------------------------------------------------
     def open(self) -> RobotLink:
@@ -115,7 +212,7 @@ class RobotLink:
         """
         import zenoh
 
-        self._session = s = open_session(self.link)
+        self._session = s = open_session(self.link, nice=self.nice)
         others = threading.Event()
         try:
             # Another holder of our token answers this subscriber's history; a liveliness get would be the
@@ -150,7 +247,8 @@ class RobotLink:
                     f"(or this robot's previous run, for up to {self.link.lease_s:.0f} s after it ended); "
                     "give each robot its own --robot-id"
                 )
-            self._handles.append(s.declare_subscriber(self.keys.commands, self._on_command))
+            for suffix in _RING:  # the e-stop's first
+                self._start_reader(s, suffix)
             self._handles.append(s.liveliness().declare_token(self.keys.robot_token))
         except BaseException:
             self.shutdown()
@@ -165,7 +263,14 @@ class RobotLink:
         self.shutdown()
 
     def shutdown(self) -> None:
-        """Close the session (operators see the robot's token go). Safe to call twice."""
+        """Stop the readers and close the session (operators see the robot's token go). Safe to call twice."""
+        readers, self._readers = self._readers, []
+        for sub, _thread in readers:
+            sub.undeclare()  # its ring closes: the reader's recv raises and it ends
+        for _sub, thread in readers:
+            thread.join(timeout=_JOIN_S)
+            if thread.is_alive():
+                log.warning("zenoh link: reader %s still running after %.0f s", thread.name, _JOIN_S)
         s, self._session = self._session, None
         self._handles, self._pubs = [], {}
         if s is not None and not s.is_closed():
@@ -173,8 +278,15 @@ class RobotLink:
 
     # ---- telemetry sink (telemetry thread) --------------------------------------------------------
     def sink(self, run_dir: Path | None, robot: Any, contract: Any) -> RobotLink:
-        """The sink factory ``run_session`` calls: adopts the policy's gaits and command ranges."""
+        """The sink factory ``run_session`` calls: adopts the policy's gaits and command ranges, and the robot
+        config's operator timeout for twists."""
         self._run_dir = Path(run_dir) if run_dir is not None else None
+        timeout = getattr(getattr(robot, "safety", None), "operator_timeout_s", None)
+        if isinstance(timeout, int | float) and timeout > 0:
+            self.twist_timeout_s = float(timeout)
+        hz = getattr(getattr(robot, "rates", None), "command_hz", None)
+        if isinstance(hz, int | float) and hz > 0:
+            self._tick_period = 1.0 / hz
         if contract is not None:
             self.gaits = frozenset(contract.gait.table)
             self.limits = m.VelocityLimits.from_contract(contract, self.limits)
@@ -226,21 +338,27 @@ class RobotLink:
             (self._run_dir / "remote.json").write_text(json.dumps(stats, indent=2) + "\n", encoding="utf-8")
 
     def stats(self) -> dict:
-        """The link's counters: commands received, messages dropped per reason, telemetry published."""
+        """The link's counters: commands received, messages dropped per reason, ``missed`` (gaps in the senders'
+        numbering: rate-limited, shed by a buffer or lost), twists timed out, when the last e-stop was handed on,
+        telemetry published, and the operator input's own counts."""
         with self._lock:
             return {
                 "robot_id": self.keys.robot_id,
                 "received": dict(self.received),
                 "dropped": dict(self.dropped),
+                "missed": self.missed,
+                "stale_twists": self.stale_twists,
+                "estop_at": self.estop_at,
                 "published": dict(self.published),
                 "operators": sorted(self._operators),
+                "operator_input": self.operator.stats(),
             }
 
-    # ---- commands (zenoh threads) -----------------------------------------------------------------
-    def _drop(self, reason: str, suffix: str, detail: str = "") -> None:
+    # ---- commands (the link's reader threads) -----------------------------------------------------
+    def _drop(self, reason: str, suffix: str, detail: str = "", n: int = 1) -> None:
         with self._lock:
-            self.dropped[reason] += 1
-            first = self.dropped[reason] == 1
+            first = self.dropped[reason] == 0
+            self.dropped[reason] += n
         if first:  # later ones are only counted, so a flood cannot flood the log
             log.warning(
                 "zenoh %s dropped (%s%s); further drops for this reason are only counted",
@@ -249,20 +367,93 @@ class RobotLink:
                 f": {detail}" if detail else "",
             )
 
-    def _on_command(self, sample: Any) -> None:
+    def _start_reader(self, session: Any, suffix: str) -> None:
         import zenoh
 
-        suffix = self.keys.suffix(str(sample.key_expr))
+        sub = session.declare_subscriber(self.keys.key(suffix), zenoh.handlers.RingChannel(_RING[suffix]))
+        thread = threading.Thread(
+            target=self._serve, args=(sub.handler, suffix), name=f"zenoh-{suffix}", daemon=True
+        )
+        self._readers.append((sub, thread))
+        thread.start()
+
+    def _serve(self, handler: Any, suffix: str) -> None:
+        """One key's reader: take samples from zenoh's ring until it closes (:meth:`shutdown`).
+
+        It takes a sample only with a token of the key's bucket in hand, and sleeps until the next token when
+        there is none: a key over its rate costs no Python at all, zenoh's ring sheds the excess (counted from
+        the gap in the numbering of the next command taken).
+        """
+        import zenoh
+
+        bucket = self._buckets[suffix]
+        over = False  # the key went over its rate since the last command taken
+        while True:
+            wait = bucket.wait_s()
+            if wait > 0.0:
+                over = True
+                time.sleep(wait)
+                continue
+            try:
+                sample = handler.recv()  # waits without the GIL
+            except zenoh.ZError:
+                return  # the subscriber was undeclared
+            bucket.take()
+            if suffix != "cmd/estop":  # an e-stop goes at once
+                self._after_a_tick()
+            try:
+                self._take(sample, suffix, over)
+            except Exception:  # a bug here must not end the link: the e-stop still has to come through
+                log.exception("zenoh link: a %s could not be handled", suffix)
+            over = False
+
+    def _after_a_tick(self) -> None:
+        """Wait, while the loop ticks, for the quiet moment after a tick (at most one period)."""
+        end, period = self._tick_end, self._tick_period
+        if end is None or period is None:
+            return
+        since = time.monotonic() - end
+        if since <= _SLACK_S or since > _TICKING_S:
+            return
+        time.sleep(max(0.0, period - since) + 0.0001)
+
+    def _take(self, sample: Any, suffix: str, over: bool) -> None:
+        import zenoh
+
         if sample.kind != zenoh.SampleKind.PUT:
             self._drop("delete", suffix)
             return
+        size = len(sample.payload)  # before the payload becomes a Python object
+        if size > m.MAX_PAYLOAD["cmd"]:
+            self._drop("too_large", suffix, f"{size} bytes")
+            return
         try:
             msg = m.decode_command(suffix, sample.payload.to_bytes(), gaits=self.gaits)
+            gap = self._guards[suffix].check(suffix, msg)
         except m.InvalidMessageError as exc:
             self._drop(exc.reason, suffix, str(exc))
             return
+        if gap:
+            if over:
+                self._drop("rate_limited", suffix, f"{suffix} over {self._buckets[suffix].rate:g}/s", n=gap)
+            else:
+                with self._lock:
+                    self.missed += gap
+        if suffix == "cmd/estop":
+            self._mark_estop(msg)
+        elif suffix == "cmd/mode" and msg["seq"] <= self._estop_marks.get(msg["sid"], 0):
+            self._drop("estopped", suffix, f"session {msg['sid']} sent it before an e-stop that came first")
+            return
+        if suffix == "cmd/mode" and msg["action"] == "reset" and not self.allow_remote_reset:
+            self._drop(
+                "remote_reset",
+                suffix,
+                "a latched fault is reset at the robot (keyboard, wireless remote) unless it runs with "
+                "--allow-remote-reset",
+            )
+            return
         # Judged and applied under the lock, so a twist cannot slip in after the last operator's token
-        # went and the velocity was zeroed (lock order: this lock, then the OperatorInput's).
+        # went and the velocity was zeroed.
         with self._lock:
             gated = suffix in _MOTION and self._gated and not self._operators
             if not gated:
@@ -271,16 +462,27 @@ class RobotLink:
         if gated:
             self._drop("no_operator", suffix)
 
+    def _mark_estop(self, msg: dict) -> None:
+        marks, sid = self._estop_marks, msg["sid"]
+        mark = max(marks.get(sid, 0), int(msg.get("mode_seq", 0)))
+        marks[sid] = mark
+        marks.move_to_end(sid)
+        while len(marks) > m.MAX_SESSIONS:
+            marks.popitem(last=False)
+
     def _apply(self, suffix: str, msg: dict) -> None:
         op = self.operator
         if suffix == "cmd/twist":
             vx, vy, wz = self.limits.clip(msg["vx"], msg["vy"], msg["wz"])
-            op.set_velocity(vx, vy, wz, now=self.clock())
+            now = self.clock()
+            self._twist_at = now
+            op.set_velocity(vx, vy, wz, now=now)
         elif suffix == "cmd/gait":
             op.set_gait(msg["name"])
         elif suffix == "cmd/mode":
-            op.request(msg["action"], f"remote {msg['action']}")
+            op.request(msg["action"], f"remote {msg['action']}", now=self.clock())
         elif suffix == "cmd/estop":
+            self.estop_at = self.clock()
             op.estop(f"remote e-stop: {msg.get('reason') or 'no reason given'}")
 
     # ---- operators' liveliness (zenoh threads) ----------------------------------------------------
@@ -300,6 +502,7 @@ class RobotLink:
             self._gated = True
             self._pending.append(name)
             # Zero at once rather than on the next tick: a policy step may come first.
+            self._twist_at = None
             self.operator.set_velocity(0.0, 0.0, 0.0)
 
     @property
@@ -310,16 +513,31 @@ class RobotLink:
 
     # ---- control thread ---------------------------------------------------------------------------
     def on_tick(self, loop: Any) -> None:
-        """Record an operator that left, and with ``require_operator`` sit down from POLICY.
+        """Take a twist that was not refreshed back to zero; record an operator that left, and with
+        ``require_operator`` sit down from POLICY.
 
         Pass as ``on_tick`` to ``run_session``; it runs on the control thread after every tick, where the
-        supervisor may be touched. Nothing to do costs one deque check.
+        supervisor may be touched. It takes no lock; nothing to do costs two clock reads and a deque check.
         """
+        self._tick_end = time.monotonic()
+        t = self._twist_at
+        if t is not None and self.clock() - t > self.twist_timeout_s:
+            self._twist_at = None
+            self.operator.set_velocity(0.0, 0.0, 0.0)
+            self.stale_twists += 1
+            if not self.operator.streaming:  # a streaming input's own timeout already says so
+                loop.sup.note(
+                    "twist_timeout",
+                    f"no cmd/twist for more than {self.twist_timeout_s} s: velocity command set to zero",
+                )
         if not self._pending:
             return
-        with self._lock:
-            names = list(self._pending)
-            self._pending.clear()
+        names = []
+        while True:
+            try:
+                names.append(self._pending.popleft())
+            except IndexError:
+                break
         mode = loop.sup.mode
         for name in names:
             reason = (
@@ -327,6 +545,7 @@ class RobotLink:
                 f"in {mode.value}: velocity command set to zero"
             )
             if self.require_operator and mode is Mode.POLICY:
-                reason += "; sitting down (--require-operator)"
-                self.operator.request("sit", f"operator {name} left (--require-operator)")
+                # Halt, then sit: sitting straight out of a trot can throw the robot over its own momentum.
+                reason += "; halting, then sitting down (--require-operator)"
+                loop.soft_stop(f"operator {name} left (--require-operator)")
             loop.sup.note("operator_left", reason)

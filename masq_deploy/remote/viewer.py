@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from masq_deploy.errors import MasqDeployError
-from masq_deploy.remote.config import LinkConfig, open_session
+from masq_deploy.remote.config import LinkConfig, add_tls_arguments, open_session, tls_from_args
 from masq_deploy.remote.operator import TelemetryListener
 
 log = logging.getLogger(__name__)
@@ -127,6 +127,7 @@ def add_view_remote_arguments(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="file of user:password lines for zenoh authentication",
     )
+    add_tls_arguments(g)
     g.add_argument(
         "--save",
         type=Path,
@@ -177,7 +178,8 @@ def view_remote(args: argparse.Namespace) -> int:
     """Show a robot's telemetry from the zenoh link; returns an exit code.
 
     Reads from ``args``: ``remote`` (the endpoint, e.g. ``tcp/192.168.123.20:7447``), and where present
-    ``robot_id`` (default ``go2``), ``zenoh_credentials`` (a ``user:password`` file), ``save`` (an ``.rrd``
+    ``robot_id`` (default ``go2``), ``zenoh_credentials`` (a ``user:password`` file), ``zenoh_tls_ca``,
+    ``zenoh_tls_cert`` and ``zenoh_tls_key`` (PEM files for a ``tls/`` endpoint), ``save`` (an ``.rrd``
     path: record to it instead of opening a viewer), ``duration`` (s; default until the robot's run ends
     or Ctrl-C) and ``grpc_port`` (the viewer's port on 127.0.0.1, default 9876); see
     :func:`add_view_remote_arguments`.
@@ -188,7 +190,7 @@ def view_remote(args: argparse.Namespace) -> int:
     creds = getattr(args, "zenoh_credentials", None)
     save = getattr(args, "save", None)
     duration = getattr(args, "duration", None)
-    cfg = LinkConfig.for_operator(args.remote, credentials=Path(creds) if creds else None)
+    cfg = LinkConfig.for_operator(args.remote, credentials=Path(creds) if creds else None, tls=tls_from_args(args))
     session = open_session(cfg)  # first: a refused link fails before a viewer window opens
     rec = None
     listener = None

@@ -354,6 +354,7 @@ def run_session(
             "final_mode": sup.mode.value,
             "events": counts,
             "driver": dict(getattr(driver, "stats", {})),
+            "operator": op.stats(),
         }
         events_io = cleanup.value("close the run directory", rundir.close, {})
         summary["io"] = {"log": log_io.as_dict(), "events": events_io}

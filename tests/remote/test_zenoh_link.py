@@ -59,6 +59,9 @@ def credentials(tmp_path: Path) -> Path:
 
 
 def _robot(closing, ep: str, **kw) -> RobotLink:
+    # Requests that keep for 30 s: these tests pop them after network waits on a shared host (the link's own
+    # input drops a request after 0.5 s of loop time; tests/runtime/test_operator.py covers that).
+    kw.setdefault("operator", OperatorInput(streaming=True, request_ttl_s=30.0))
     creds = kw.pop("credentials", None)
     link = RobotLink(LinkConfig.for_robot(listen=[ep], credentials=creds), **kw)
     closing(link)
@@ -70,6 +73,21 @@ def _operator(closing, ep: str, **kw) -> OperatorLink:
     link = OperatorLink(LinkConfig.for_operator(ep, credentials=creds), **kw)
     closing(link)
     return link.open()
+
+
+#: The session id of the commands these tests put by hand.
+SID = "0123456789abcdef"
+_seq = iter(range(1, 1 << 30))
+
+
+def _cmd(suffix: str, **fields) -> bytes:
+    """A valid command, numbered after every other one this module made."""
+    return m.encode(suffix, **fields, sid=SID, seq=next(_seq))
+
+
+def _tail() -> str:
+    """The replay fields for a hand-written command's JSON."""
+    return f', "sid": "{SID}", "seq": {next(_seq)}'
 
 
 # ---- configuration ------------------------------------------------------------------------------------
@@ -163,13 +181,15 @@ def test_teleop_keys_reach_the_robots_operator_input(closing) -> None:
     local = OperatorInput()
     streamer = TeleopStreamer(op_link, local).start()
     try:
-        for key in "wwwa1t ":
+        for key in "wwwa1t":
             handle_key(local, key, time.monotonic())
         assert wait_until(lambda: abs(robot.operator.snapshot().vx - 0.3) < 1e-9, 5.0), robot.stats()
         assert robot.operator.snapshot().vy == pytest.approx(0.05)
         assert wait_until(lambda: robot.operator.snapshot().gait == "trot", 5.0)
-        assert wait_until(lambda: robot.received["cmd/estop"] == 1, 5.0)
+        assert wait_until(lambda: robot.received["cmd/mode"] == 1, 5.0)
         assert robot.operator.pop_requests() == [("stand", "remote stand")]
+        handle_key(local, " ", time.monotonic())
+        assert wait_until(lambda: robot.received["cmd/estop"] == 1, 5.0)
         assert robot.operator.pop_estops() == ["remote e-stop: keyboard space (e-stop)"]
         # The stream is the heartbeat: it keeps coming while no key is pressed.
         n = robot.received["cmd/twist"]
@@ -196,44 +216,50 @@ def test_malformed_messages_are_dropped_and_counted_never_acted_on(closing) -> N
     closing(raw)
     token = raw.liveliness().declare_token("masq/go2/operator/raw")
     assert wait_until(lambda: robot.operators == {"raw"}, 5.0)
+    t = _tail
     cases = [
         ("cmd/twist", b"{not json", "bad_json"),
         ("cmd/twist", b"\xff\xfe", "bad_json"),
         ("cmd/twist", "[1, 2, 3]", "not_object"),
-        ("cmd/twist", '{"vx": 0.5, "vy": 0, "wz": 0}', "bad_version"),
-        ("cmd/twist", '{"v": 2, "vx": 0.5, "vy": 0, "wz": 0}', "bad_version"),
-        ("cmd/twist", '{"v": true, "vx": 0.5, "vy": 0, "wz": 0}', "bad_version"),
-        ("cmd/twist", '{"v": 1, "vx": "0.5", "vy": 0, "wz": 0}', "bad_type"),
-        ("cmd/twist", '{"v": 1, "vx": true, "vy": 0, "wz": 0}', "bad_type"),
-        ("cmd/twist", '{"v": 1, "vx": NaN, "vy": 0, "wz": 0}', "not_finite"),
-        ("cmd/twist", '{"v": 1, "vx": 1e999, "vy": 0, "wz": 0}', "not_finite"),
-        ("cmd/twist", '{"v": 1, "vx": -Infinity, "vy": 0, "wz": 0}', "not_finite"),
-        ("cmd/twist", '{"v": 1, "vx": 50.0, "vy": 0, "wz": 0}', "out_of_range"),
-        ("cmd/twist", '{"v": 1, "vx": 1' + "0" * 400 + ', "vy": 0, "wz": 0}', "out_of_range"),
-        ("cmd/twist", '{"v": 1, "vx": 1' + "0" * 4400 + ', "vy": 0, "wz": 0}', "too_large"),
-        ("cmd/twist", '{"v": 1, "vx": 0.5, "vy": 0}', "missing_field"),
-        ("cmd/twist", '{"v": 1, "vx": 0.5, "vy": 0, "wz": 0, "turbo": 1}', "unknown_field"),
+        ("cmd/twist", '{"vx": 0.5, "vy": 0, "wz": 0' + t() + "}", "bad_version"),
+        ("cmd/twist", '{"v": 2, "vx": 0.5, "vy": 0, "wz": 0' + t() + "}", "bad_version"),
+        ("cmd/twist", '{"v": true, "vx": 0.5, "vy": 0, "wz": 0' + t() + "}", "bad_version"),
+        ("cmd/twist", '{"v": 1, "vx": "0.5", "vy": 0, "wz": 0' + t() + "}", "bad_type"),
+        ("cmd/twist", '{"v": 1, "vx": true, "vy": 0, "wz": 0' + t() + "}", "bad_type"),
+        ("cmd/twist", '{"v": 1, "vx": NaN, "vy": 0, "wz": 0' + t() + "}", "not_finite"),
+        ("cmd/twist", '{"v": 1, "vx": 1e999, "vy": 0, "wz": 0' + t() + "}", "not_finite"),
+        ("cmd/twist", '{"v": 1, "vx": -Infinity, "vy": 0, "wz": 0' + t() + "}", "not_finite"),
+        ("cmd/twist", '{"v": 1, "vx": 50.0, "vy": 0, "wz": 0' + t() + "}", "out_of_range"),
+        ("cmd/twist", '{"v": 1, "vx": 1' + "0" * 400 + ', "vy": 0, "wz": 0' + t() + "}", "out_of_range"),
+        ("cmd/twist", '{"v": 1, "vx": 1' + "0" * 4400 + ', "vy": 0, "wz": 0' + t() + "}", "too_large"),
+        ("cmd/twist", '{"v": 1, "vx": 0.5, "vy": 0' + t() + "}", "missing_field"),
+        ("cmd/twist", '{"v": 1, "vx": 0.5, "vy": 0, "wz": 0}', "missing_field"),  # no sid, seq
+        ("cmd/twist", '{"v": 1, "vx": 0.5, "vy": 0, "wz": 0, "sid": "short", "seq": 1}', "out_of_range"),
+        ("cmd/twist", '{"v": 1, "vx": 0.5, "vy": 0, "wz": 0, "sid": "' + SID + '", "seq": 0}', "out_of_range"),
+        ("cmd/twist", '{"v": 1, "vx": 0.5, "vy": 0, "wz": 0, "turbo": 1' + t() + "}", "unknown_field"),
         ("cmd/twist", b"{" + b" " * 5000 + b"}", "too_large"),
-        ("cmd/gait", '{"v": 1, "name": "moonwalk"}', "unknown_gait"),
-        ("cmd/gait", '{"v": 1, "name": 3}', "bad_type"),
-        ("cmd/mode", '{"v": 1, "action": "fly"}', "unknown_action"),
-        ("cmd/estop", '{"v": 1, "reason": 7}', "bad_type"),
-        ("cmd/estop", '{"v": 1, "reason": "' + "x" * 300 + '"}', "out_of_range"),
-        ("cmd/launch", '{"v": 1}', "unknown_key"),
+        ("cmd/gait", '{"v": 1, "name": "moonwalk"' + t() + "}", "unknown_gait"),
+        ("cmd/gait", '{"v": 1, "name": 3' + t() + "}", "bad_type"),
+        ("cmd/mode", '{"v": 1, "action": "fly"' + t() + "}", "unknown_action"),
+        ("cmd/estop", '{"v": 1, "reason": 7' + t() + "}", "bad_type"),
+        ("cmd/estop", '{"v": 1, "reason": "' + "x" * 300 + '"' + t() + "}", "out_of_range"),
     ]
     expected: dict[str, int] = {}
     for suffix, payload, reason in cases:
         _raw_put(raw, f"masq/go2/{suffix}", payload)
         expected[reason] = expected.get(reason, 0) + 1
+        # One at a time: unnumbered, a message shed by the link's buffer would go uncounted.
+        assert wait_until(lambda: dict(robot.dropped) == expected, 5.0), (dict(robot.dropped), expected)
     raw.delete("masq/go2/cmd/estop")
     expected["delete"] = 1
+    _raw_put(raw, "masq/go2/cmd/launch", '{"v": 1}')  # no such command: nobody listens on that key
     assert wait_until(lambda: dict(robot.dropped) == expected, 5.0), (dict(robot.dropped), expected)
     snap = robot.operator.snapshot()
     assert (snap.vx, snap.vy, snap.wz, snap.gait, snap.last_heard) == (0.0, 0.0, 0.0, None, None)
     assert robot.operator.pop_requests() == [] and robot.operator.pop_estops() == []
     assert sum(robot.received.values()) == 0
     # The link still works, and a plausible but large command is clipped rather than dropped.
-    _raw_put(raw, "masq/go2/cmd/twist", '{"v": 1, "vx": 3.0, "vy": -2.0, "wz": 0.2}')
+    _raw_put(raw, "masq/go2/cmd/twist", '{"v": 1, "vx": 3.0, "vy": -2.0, "wz": 0.2' + t() + "}")
     assert wait_until(lambda: robot.received["cmd/twist"] == 1, 5.0)
     snap = robot.operator.snapshot()
     assert (snap.vx, snap.vy, snap.wz) == (1.0, -0.5, 0.2)
@@ -259,8 +285,8 @@ def test_a_client_without_credentials_cannot_command_the_robot(
     closing(peer)
     token = peer.liveliness().declare_token("masq/go2/operator/mallory")
     for _ in range(5):
-        peer.put("masq/go2/cmd/twist", m.encode("cmd/twist", vx=0.5, vy=0.0, wz=0.0))
-        peer.put("masq/go2/cmd/estop", m.encode("cmd/estop", reason="mallory"))
+        peer.put("masq/go2/cmd/twist", _cmd("cmd/twist", vx=0.5, vy=0.0, wz=0.0))
+        peer.put("masq/go2/cmd/estop", _cmd("cmd/estop", reason="mallory"))
         time.sleep(0.05)
     time.sleep(0.5)
     assert robot.operators == set() and sum(robot.received.values()) == 0 and robot.dropped == {}
@@ -291,9 +317,9 @@ def test_operator_leaving_zeroes_velocity_and_gates_motion_commands(closing) -> 
     # A twist still in flight, or from a session without a token, cannot bring the motion back...
     raw = open_session(LinkConfig.for_operator(ep))
     closing(raw)
-    raw.put("masq/go2/cmd/twist", m.encode("cmd/twist", vx=0.6, vy=0.0, wz=0.0))
-    raw.put("masq/go2/cmd/mode", m.encode("cmd/mode", action="policy"))
-    raw.put("masq/go2/cmd/estop", m.encode("cmd/estop", reason="still honoured"))
+    raw.put("masq/go2/cmd/twist", _cmd("cmd/twist", vx=0.6, vy=0.0, wz=0.0))
+    raw.put("masq/go2/cmd/mode", _cmd("cmd/mode", action="policy"))
+    raw.put("masq/go2/cmd/estop", _cmd("cmd/estop", reason="still honoured"))
     assert wait_until(lambda: robot.dropped["no_operator"] == 2 and robot.received["cmd/estop"] == 1, 5.0)
     assert robot.operator.snapshot().vx == 0.0 and robot.operator.pop_requests() == []
     assert robot.operator.pop_estops() == ["remote e-stop: still honoured"]
@@ -378,9 +404,9 @@ def test_lockstep_run_takes_commands_from_teleop_and_reacts_to_the_operator_leav
     )
     assert "walked_at" in log, log
     if require_operator:
-        # Sitting starts two ticks after the token went (noted on one tick, applied on the next), before
-        # the next policy step.
-        assert log["sit_at"] - log["left_at"] <= 0.005
+        # The walk halts at zero velocity for 1 s of the loop's clock from the tick that noted the token gone, then
+        # sits (the sit request is applied on the tick after the halt ends).
+        assert log["sit_at"] - log["left_at"] == pytest.approx(1.0, abs=0.005)
     else:
         # The next policy step (every 20 ms) after the token went already walks with zero velocity, long
         # before the 0.5 s heartbeat timeout could have done it.
@@ -392,7 +418,7 @@ def test_lockstep_run_takes_commands_from_teleop_and_reacts_to_the_operator_leav
     transitions = [e["reason"] for e in events if e["kind"] == "transition"]
     sit = [r for r in transitions if r.startswith("POLICY -> SIT")]
     if require_operator:
-        assert "sitting down" in left[0]["reason"]
+        assert "halting, then sitting down" in left[0]["reason"]
         assert sit and "teleop left (--require-operator)" in sit[0]
     else:
         assert sit and "duration reached" in sit[0]
@@ -407,7 +433,9 @@ def test_robot_ids_keep_robots_on_one_router_apart(closing) -> None:
     ep = free_endpoint()
     router = open_session(LinkConfig(mode="router", listen=(ep,)))
     closing(router)
-    alpha = RobotLink(LinkConfig.for_robot(connect=[ep]), robot_id="alpha")
+    alpha = RobotLink(
+        LinkConfig.for_robot(connect=[ep]), robot_id="alpha", operator=OperatorInput(streaming=True, request_ttl_s=30.0)
+    )
     closing(alpha)
     alpha.open()
     bravo = RobotLink(LinkConfig.for_robot(connect=[ep]), robot_id="bravo")
