@@ -42,18 +42,6 @@ def free_endpoint(proto: str = "tcp") -> str:
         return f"{proto}/127.0.0.1:{s.getsockname()[1]}"
 
 
-@pytest.fixture
-def closing():
-    """Collects links and sessions and closes them, last opened first, whatever the test did."""
-    opened: list = []
-    yield opened.append
-    for obj in reversed(opened):
-        for name in ("shutdown", "stop", "close"):
-            if hasattr(obj, name):
-                getattr(obj, name)()
-                break
-
-
 def _robot(closing, ep: str, **kw) -> RobotLink:
     cfg = LinkConfig.for_robot(
         listen=[ep], credentials=kw.pop("credentials", None), tls=kw.pop("tls", None), grants=kw.pop("grants", None)

@@ -39,18 +39,6 @@ def free_endpoint() -> str:
 
 
 @pytest.fixture
-def closing():
-    """Collects links and sessions and closes them, last opened first, whatever the test did."""
-    opened: list = []
-    yield opened.append
-    for obj in reversed(opened):
-        for name in ("shutdown", "stop", "close"):
-            if hasattr(obj, name):
-                getattr(obj, name)()
-                break
-
-
-@pytest.fixture
 def credentials(tmp_path: Path) -> Path:
     p = tmp_path / "zenoh_users"
     p.write_text("operator:correct-horse\n", encoding="utf-8")

@@ -26,19 +26,13 @@ import threading
 import warnings
 from pathlib import Path
 
+from pipe_helpers import fill
+
 
 def stick_stderr() -> int:
     """Put a full pipe nobody reads on file descriptor 2; return the number of bytes it holds."""
     r, w = os.pipe()
-    os.set_blocking(w, False)
-    filled = 0
-    for chunk in (b"x" * 4096, b"x"):
-        while True:
-            try:
-                filled += os.write(w, chunk)
-            except BlockingIOError:
-                break
-    os.set_blocking(w, True)
+    filled = fill(w)
     os.dup2(w, 2)
     os.close(w)
     # The read end stays open and unread: a write blocks instead of failing with EPIPE.

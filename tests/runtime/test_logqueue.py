@@ -22,6 +22,7 @@ import warnings
 from pathlib import Path
 
 import pytest
+from pipe_helpers import fill
 
 from masq_deploy.runtime.logqueue import LOG_FILE, Handoff, Tally, nonblocking_logging
 
@@ -33,16 +34,7 @@ GENEROUS_S = 60.0
 def _full_pipe() -> tuple[int, int, int]:
     """A pipe whose buffer is full: (read end, blocking write end, bytes in it). The next write blocks."""
     r, w = os.pipe()
-    os.set_blocking(w, False)
-    filled = 0
-    for chunk in (b"x" * 4096, b"x"):
-        while True:
-            try:
-                filled += os.write(w, chunk)
-            except BlockingIOError:
-                break
-    os.set_blocking(w, True)
-    return r, w, filled
+    return r, w, fill(w)
 
 
 def _unread(fd: int) -> int:

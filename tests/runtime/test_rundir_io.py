@@ -17,6 +17,8 @@ import termios
 import threading
 from pathlib import Path
 
+from pipe_helpers import fill
+
 from masq_deploy.runtime.rundir import RunDir
 from masq_deploy.safety.supervisor import Mode, SafetyEvent
 
@@ -38,13 +40,7 @@ def _stalled_fifo(path: Path) -> tuple[int, int]:
     os.mkfifo(path)
     r = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     w = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
-    filled = 0
-    for chunk in (b"\n" * 4096, b"\n"):
-        while True:
-            try:
-                filled += os.write(w, chunk)
-            except BlockingIOError:
-                break
+    filled = fill(w, b"\n")
     os.close(w)
     return r, filled
 
