@@ -223,6 +223,8 @@ def read_grants(path: Path) -> dict[str, tuple[str, ...]]:
     from masq_deploy.config_schema import read_toml
     from masq_deploy.remote.messages import check_name
 
+    if not Path(path).is_file():
+        raise ConfigError(f"{path}: the grants file given by --zenoh-grants does not exist")
     data = read_toml(path)
     extra = sorted(set(data) - {"grants"})
     if extra:

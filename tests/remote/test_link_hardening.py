@@ -494,4 +494,4 @@ def test_a_bad_grants_file_fails_in_one_line(tmp_path: Path, capsys) -> None:
         LinkConfig.for_robot(connect=[free_endpoint()], credentials=users, grants=good)
     code = main(["run", "--zenoh-listen", free_endpoint(), "--zenoh-grants", str(tmp_path / "none.toml"), "--no-rt"])
     err = capsys.readouterr().err.strip()
-    assert code == 1 and len(err.splitlines()) == 1 and "none.toml" in err
+    assert code == 1 and len(err.splitlines()) == 1 and "none.toml: the grants file given by --zenoh-grants" in err
