@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
+import struct
+import termios
+import threading
 
 
 def fill(fd: int, byte: bytes = b"x") -> int:
@@ -19,3 +23,21 @@ def fill(fd: int, byte: bytes = b"x") -> int:
                 break
     os.set_blocking(fd, was_blocking)
     return filled
+
+
+def unread(fd: int) -> int:
+    """Bytes waiting in the pipe ``fd`` (its read end)."""
+    return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+
+
+def drain(fd: int, into: bytearray) -> threading.Thread:
+    """Read ``fd`` to its end (every writer closed) into ``into``, on a thread."""
+    os.set_blocking(fd, True)
+
+    def run() -> None:
+        while chunk := os.read(fd, 65536):
+            into.extend(chunk)
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t

@@ -26,7 +26,7 @@ import threading
 import warnings
 from pathlib import Path
 
-from pipe_helpers import fill
+from pipe_helpers import fill, unread
 
 
 def stick_stderr() -> int:
@@ -116,18 +116,9 @@ def main() -> None:
 
         out = {"error": traceback.format_exc()}
     out["stderr_filled"] = filled
-    out["stderr_unread"] = _unread(stick_stderr.read_end)  # type: ignore[attr-defined]
+    out["stderr_unread"] = unread(stick_stderr.read_end)  # type: ignore[attr-defined]
     result.write_text(json.dumps(out, default=str))
     os._exit(0)
-
-
-def _unread(fd: int) -> int:
-    """Bytes waiting in the pipe ``fd`` reads from."""
-    import fcntl
-    import struct
-    import termios
-
-    return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
 
 
 if __name__ == "__main__":

@@ -8,21 +8,18 @@ subprocess put on such a pipe.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import logging
 import os
 import re
-import struct
 import subprocess
 import sys
-import termios
 import threading
 import warnings
 from pathlib import Path
 
 import pytest
-from pipe_helpers import fill
+from pipe_helpers import drain, fill, unread
 
 from masq_deploy.runtime.logqueue import LOG_FILE, Handoff, Tally, nonblocking_logging
 
@@ -35,22 +32,6 @@ def _full_pipe() -> tuple[int, int, int]:
     """A pipe whose buffer is full: (read end, blocking write end, bytes in it). The next write blocks."""
     r, w = os.pipe()
     return r, w, fill(w)
-
-
-def _unread(fd: int) -> int:
-    return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
-
-
-def _drain(fd: int, into: bytearray) -> threading.Thread:
-    """Read ``fd`` to its end on a thread."""
-
-    def run() -> None:
-        while chunk := os.read(fd, 65536):
-            into.extend(chunk)
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    return t
 
 
 def _join_writers(timeout_s: float = GENEROUS_S) -> None:
@@ -95,13 +76,13 @@ def test_a_producer_never_waits_for_a_writer_blocked_on_a_full_pipe(root_logger)
         producer.join(GENEROUS_S)
         assert done.is_set(), "the producer waited on the blocked writer"
         # It finished while the pipe was still full: nothing got through, the writer is blocked in its first write.
-        assert _unread(r) == filled
+        assert unread(r) == filled
         live = stats.output(stuck)
         assert live["offered"] == n and live["written"] == 0 and live["dropped"] > 0, live
         assert live["pending"] + live["in_writer"] + live["dropped"] == n, live
         assert live["pending"] <= capacity, live
         received = bytearray()
-        reader = _drain(r, received)
+        reader = drain(r, received)
     # Leaving the block let the writer write what was queued, now that the pipe is read.
     assert stats.records == n and stats.as_dict()["drained"] is True
     final = stats.output(stuck)
@@ -136,12 +117,12 @@ def test_leaving_waits_a_bounded_time_for_a_writer_that_stays_blocked(root_logge
     assert final["pending"] + final["in_writer"] + final["dropped"] == 100 and final["pending"] > 0, final
     # Frozen at the end of the block, whatever the writer does once it wakes.
     received = bytearray()
-    reader = _drain(r, received)
+    reader = drain(r, received)
     _join_writers()
     assert stats.output(stuck) == final
     stream.close()
     reader.join(GENEROUS_S)
-    assert _unread(r) == 0
+    assert unread(r) == 0
 
 
 def test_the_run_log_keeps_every_record_while_stderr_is_stuck(root_logger, tmp_path) -> None:
@@ -159,12 +140,12 @@ def test_the_run_log_keeps_every_record_while_stderr_is_stuck(root_logger, tmp_p
             if stats.as_dict()["outputs"]["run.log"]["written"] == 300:
                 break
             threading.Event().wait(0.1)
-        assert stats.output(stuck)["written"] == 0 and _unread(r) == filled
+        assert stats.output(stuck)["written"] == 0 and unread(r) == filled
         assert [line.rsplit(": ", 1)[1] for line in run_log.read_text().splitlines()] == [
             f"record {i}" for i in range(300)
         ]
         received = bytearray()
-        reader = _drain(r, received)
+        reader = drain(r, received)
     assert stats.output(stuck)["written"] == 300 and stats.dropped == 0, stats.as_dict()
     stream.close()
     reader.join(GENEROUS_S)

@@ -7,17 +7,14 @@ subprocess whose stderr is an unread full pipe.
 
 from __future__ import annotations
 
-import fcntl
 import json
 import os
-import struct
 import subprocess
 import sys
-import termios
 import threading
 from pathlib import Path
 
-from pipe_helpers import fill
+from pipe_helpers import drain, fill, unread
 
 from masq_deploy.runtime.rundir import RunDir
 from masq_deploy.safety.supervisor import Mode, SafetyEvent
@@ -31,10 +28,6 @@ def _ev(i: int) -> SafetyEvent:
     return SafetyEvent(i * 0.002, "joint_limit", f"target clamped ({i})", Mode.POLICY)
 
 
-def _unread(fd: int) -> int:
-    return struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
-
-
 def _stalled_fifo(path: Path) -> tuple[int, int]:
     """A FIFO with a reader that never reads and a full buffer: (read end, bytes in it). The next write blocks."""
     os.mkfifo(path)
@@ -43,19 +36,6 @@ def _stalled_fifo(path: Path) -> tuple[int, int]:
     filled = fill(w, b"\n")
     os.close(w)
     return r, filled
-
-
-def _drain(fd: int, into: bytearray) -> threading.Thread:
-    """Read ``fd`` to its end (every writer closed) on a thread."""
-    os.set_blocking(fd, True)
-
-    def run() -> None:
-        while chunk := os.read(fd, 65536):
-            into.extend(chunk)
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    return t
 
 
 def test_events_on_a_full_disk_are_counted_and_never_raised(tmp_path) -> None:
@@ -86,12 +66,12 @@ def test_events_to_a_stalled_file_return_at_once_and_drops_are_counted(tmp_path)
     producer.start()
     producer.join(GENEROUS_S)
     assert done.is_set(), "event() waited on the blocked writer"
-    assert _unread(r) == filled, "nothing can have been written: the FIFO is full and unread"
+    assert unread(r) == filled, "nothing can have been written: the FIFO is full and unread"
     live = rd.event_stats()
     assert live["offered"] == n and live["written"] == 0 and live["dropped"] > 0, live
     assert live["pending"] + live["in_writer"] + live["dropped"] == n and live["pending"] <= capacity, live
     received = bytearray()
-    reader = _drain(r, received)
+    reader = drain(r, received)
     stats = rd.close(timeout_s=GENEROUS_S)
     reader.join(GENEROUS_S)
     assert stats["drained"] and stats["write_errors"] == 0, stats
@@ -115,7 +95,7 @@ def test_close_waits_a_bounded_time_for_a_blocked_writer(tmp_path) -> None:
     assert stats["pending"] + stats["in_writer"] + stats["dropped"] == 30 and stats["pending"] > 0, stats
     # Once the file is read again, the writer left behind writes nothing more, closes the file and ends.
     received = bytearray()
-    _drain(r, received).join(GENEROUS_S)
+    drain(r, received).join(GENEROUS_S)
     assert len(received) - filled <= len(json.dumps({"t": 0.0}).encode()) * 10, "at most the line it was writing"
 
 
