@@ -41,6 +41,25 @@ _TICK_WRAP = 1 << 32
 DEFAULT_WATCHDOG_S = 0.05
 
 
+def _lowcmd_buffer() -> LowCmdBuffer:
+    """A LowCmd with the low-level header, the 12 leg motors in FOC mode and every other slot stopped."""
+    tx = LowCmdBuffer()
+    tx.set_low_level_header()
+    tx.set_motors_stopped()
+    tx.mode[:] = 0
+    tx.mode[:NUM_JOINTS] = MODE_FOC
+    return tx
+
+
+def _fill(tx: LowCmdBuffer, cmd: JointCommand) -> None:
+    """Put ``cmd`` into the leg motors' slots of ``tx``."""
+    tx.q[:NUM_JOINTS] = cmd.q
+    tx.dq[:NUM_JOINTS] = cmd.dq
+    tx.kp[:NUM_JOINTS] = cmd.kp
+    tx.kd[:NUM_JOINTS] = cmd.kd
+    tx.tau[:NUM_JOINTS] = cmd.tau
+
+
 def tick_advances(new: int, ref: int) -> bool:
     """Whether the u32 ms tick ``new`` is after ``ref`` (modulo its wrap, 49.7 days)."""
     return 0 < (new - ref) % _TICK_WRAP < _TICK_WRAP // 2
@@ -108,11 +127,7 @@ class Go2Driver(Driver):
         )
         self._rx = self._filter.latest
         self._state = RobotState()
-        self._tx = LowCmdBuffer()
-        self._tx.set_low_level_header()
-        self._tx.set_motors_stopped()
-        self._tx.mode[:] = 0
-        self._tx.mode[:NUM_JOINTS] = MODE_FOC
+        self._tx = _lowcmd_buffer()
         self._sent = JointCommand()
         #: CRC of the last LowCmd published (it identifies the frame on the wire); 0 before the first.
         self.last_crc = 0
@@ -140,16 +155,8 @@ class Go2Driver(Driver):
         self.watchdog_frames = 0
         self.watchdog_write_errors = 0
         self._damp = JointCommand.damping(robot.gains.damping_kd)
-        wd = LowCmdBuffer()
-        wd.set_low_level_header()
-        wd.set_motors_stopped()
-        wd.mode[:] = 0
-        wd.mode[:NUM_JOINTS] = MODE_FOC
-        wd.q[:NUM_JOINTS] = self._damp.q
-        wd.dq[:NUM_JOINTS] = 0.0
-        wd.kp[:NUM_JOINTS] = 0.0
-        wd.kd[:NUM_JOINTS] = self._damp.kd
-        wd.tau[:NUM_JOINTS] = 0.0
+        wd = _lowcmd_buffer()
+        _fill(wd, self._damp)
         self._watchdog_frame = bytes(wd.encode())
         #: CRC of the watchdog's damping frame (it names the frame on the wire).
         self.watchdog_crc = int(wd.crc)
@@ -350,11 +357,7 @@ class Go2Driver(Driver):
         tx, sent = self._tx, self._sent
         sent.copy_from(cmd)
         np.clip(sent.tau, -self._tau_max, self._tau_max, out=sent.tau)
-        tx.q[:NUM_JOINTS] = sent.q
-        tx.dq[:NUM_JOINTS] = sent.dq
-        tx.kp[:NUM_JOINTS] = sent.kp
-        tx.kd[:NUM_JOINTS] = sent.kd
-        tx.tau[:NUM_JOINTS] = sent.tau
+        _fill(tx, sent)
         self.transport.write_lowcmd(tx.encode())
         self.last_crc = int(tx.crc)
         self.stats["commands_sent"] += 1
