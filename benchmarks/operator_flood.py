@@ -28,7 +28,6 @@ import argparse
 import json
 import os
 import shutil
-import socket
 import statistics
 import subprocess
 import sys
@@ -41,6 +40,9 @@ from results import commit, machine
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests" / "remote"))
+
+from link_helpers import free_endpoint  # noqa: E402
 
 #: The walking command (m/s, m/s, rad/s); the flood's twists repeat it.
 COMMAND = (0.3, 0.0, 0.0)
@@ -61,12 +63,6 @@ def cpu_times() -> tuple[int, int]:
     """(steal, total) jiffies of all CPUs so far: the share a hypervisor took from this machine."""
     fields = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
     return (fields[7] if len(fields) > 7 else 0), sum(fields[:8])
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 # ---- the flooder (a process of its own) ---------------------------------------------------------------

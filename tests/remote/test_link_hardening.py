@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -18,6 +17,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+from link_helpers import free_endpoint
 
 from masq_deploy.cli import main
 from masq_deploy.cli.remote_cmd import add_robot_link_arguments, robot_link_from_args
@@ -33,13 +33,6 @@ from masq_deploy.safety.supervisor import Supervisor
 from masq_deploy.telemetry.tap import wait_until
 
 ROBOT = load_robot_config("go2")
-
-
-def free_endpoint(proto: str = "tcp") -> str:
-    """A loopback endpoint nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"{proto}/127.0.0.1:{s.getsockname()[1]}"
 
 
 def _robot(closing, ep: str, **kw) -> RobotLink:

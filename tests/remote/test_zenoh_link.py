@@ -7,7 +7,6 @@ session is closed by its fixture or test, and every wait is bounded.
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import threading
@@ -16,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from link_helpers import free_endpoint
 
 from masq_deploy.cli import main
 from masq_deploy.errors import ConfigError
@@ -29,13 +29,6 @@ from masq_deploy.safety.supervisor import Mode, SafetyEvent
 from masq_deploy.telemetry.tap import TickSnapshot, wait_until
 
 HERE = Path(__file__).resolve().parent
-
-
-def free_endpoint() -> str:
-    """A loopback TCP endpoint nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 @pytest.fixture
