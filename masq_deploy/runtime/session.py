@@ -296,8 +296,9 @@ def run_session(
                 if stop_requests["n"] == 1:
                     loop.soft_stop(f"{name}: stopping, then sitting down")
                 else:
+                    # Latched on the next tick; the run then ends (until() sees DAMPING). Stopping the loop here
+                    # instead could end it within this tick, before the e-stop was applied.
                     op.estop(f"{name} again: damping")
-                    loop.stop()
 
             for sig in STOP_SIGNALS:
                 previous_handlers[sig] = signal.signal(sig, _interrupt)
