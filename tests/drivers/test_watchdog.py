@@ -185,13 +185,20 @@ def test_a_hung_control_thread_is_damped_by_the_driver_over_dds(tmp_path) -> Non
             # Tripped already only if the host itself held this thread past the limit between two writes.
             longest = float(np.diff(written).max())
             assert drv.fault() is None or longest > 0.045, (drv.fault(), longest)
+            hang_tick = drv.read().tick
             time.sleep(1.0)  # the hung tick
             fault = drv.fault()
             frames = drv.watchdog_frames
             drv.read()
             drv.write(JointCommand(q=q0, kp=np.full(12, 20.0), kd=np.full(12, 0.5)))
             after = drv.last_crc
+            # A fake robot the host held up catches up afterwards: wait until its motors have run past the hang.
+            deadline = time.monotonic() + 10.0
+            while drv.read().tick < hang_tick + 1100 and time.monotonic() < deadline:
+                time.sleep(PERIOD)
+            caught_up = drv.read().tick - hang_tick
         stats = robot.stop()
+    assert caught_up >= 1100, f"the fake robot simulated {caught_up} ms in the 11 s after the hang began"
     assert fault is not None and fault.startswith("the control thread sent nothing for "), fault
     assert fault.endswith("(limit 50 ms): the driver's watchdog damped")
     # At the command rate through most of the second it hung.
@@ -200,6 +207,7 @@ def test_a_hung_control_thread_is_damped_by_the_driver_over_dds(tmp_path) -> Non
     crcs = log.crc.tolist()
     stiff_set = set(stiff_crcs)
     last_stiff = max(i for i, c in enumerate(crcs) if c in stiff_set)
+    assert last_stiff + 1 < len(crcs), f"nothing reached the motors after the last stiff frame: {stats}"
     assert crcs[last_stiff + 1] == drv.watchdog_crc, "the next frame at the motors was the watchdog's damping"
     gap_ms = log.applied_ms[last_stiff + 1] - log.applied_ms[last_stiff]
     assert 0 < gap_ms < 500, gap_ms

@@ -336,7 +336,10 @@ def test_sdk_style_010_controller_releases_sport_mode_and_stands_the_fake_robot(
     assert done["lowcmd_data_representation"][0] == 0, "the 0.10.x writer should write XCDR1 by default"
 
     assert stats.get("lowcmd_bad_crc", 0) == 0 and stats.get("lowcmd_bad_frame", 0) == 0, stats
-    assert stats.get("lowcmd_applied", 0) > 0 and stats["lowcmd_applied"] >= done["lowcmd_sent"] // 2, stats
+    # Delivery is counted, not how many ticks acted: a fake robot the host held up acts on the newest frame of
+    # each tick, so on a busy host fewer ticks apply more frames each. The stand below shows they acted.
+    assert stats.get("lowcmd_received", 0) >= done["lowcmd_sent"] // 2, stats
+    assert stats["lowcmd_valid"] == stats["lowcmd_received"] and stats.get("lowcmd_applied", 0) > 0, stats
     assert stats.get("lowcmd_ignored_sport_mode", 0) == 0, "commands arrived before the release"
 
     h = np.array(heights)
