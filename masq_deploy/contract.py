@@ -9,7 +9,12 @@ Two kinds of policy share this contract:
 
 - ``multi_agent`` (MASQ): one actor shared by the four legs, a batch of 4 agents, each observing its own
   leg plus the shared body state; obs [4, D], actions [4, 3] (hip, thigh, calf of that agent's leg).
-- ``single_agent`` (a whole-body PPO baseline): obs [1, D], actions [1, 12] over the legs in leg order.
+- ``single_agent`` (a whole-body policy: rsl_rl, legged_gym, Isaac Lab): obs [1, D], actions [1, 12] over the
+  joints in the policy's joint order (leg-major by default, or any order of joint names, as Isaac Lab's
+  type-grouped one).
+
+A term may stack past frames (``history``), oldest or newest first, as the training stack did; a recurrent network
+carries a GRU state (h) or an LSTM state (h and c).
 """
 
 from __future__ import annotations
@@ -26,6 +31,11 @@ from masq_deploy.errors import ConfigError, ContractError
 CONTRACT_VERSION = 1
 LEGS = ("FL", "FR", "RL", "RR")
 LEG_JOINTS = ("hip", "thigh", "calf")
+#: Every joint's name, leg-major.
+ALL_JOINTS = tuple(f"{leg}_{j}_joint" for leg in LEGS for j in LEG_JOINTS)
+HISTORY_ORDERS = ("oldest_first", "newest_first")
+HISTORY_FILLS = ("first", "zeros")
+ARCHITECTURES = ("mappo_rnn", "harl_rnn", "mlp", "onnx_graph", "rsl_rl_rnn", "torchscript")
 
 #: The 15 walk-these-ways commands MASQ reuses, in order, with their observation scales and defaults.
 WTW_COMMANDS = (
@@ -105,6 +115,9 @@ class PolicySection:
     dt: float = dataclasses.field(default=0.02, metadata={"min": 0.001, "max": 1.0})
     #: Leg order of the agents (multi_agent) or of the action vector (single_agent).
     leg_order: list[str] = dataclasses.field(default_factory=lambda: list(LEGS), metadata={"length": 4})
+    #: The 12 joints in the order of the policy's joint terms and actions, as SDK joint names (single_agent only);
+    #: unset: leg-major, legs in ``leg_order``, each hip, thigh, calf.
+    joint_order: list[str] | None = dataclasses.field(default=None, metadata={"length": 12})
     #: Agent id value fed to each agent, in leg order (multi_agent only).
     agent_ids: list[float] = dataclasses.field(default_factory=lambda: [0.0, 1.0, 2.0, 3.0], metadata={"length": 4})
     #: Free text.
@@ -120,6 +133,13 @@ class PolicySection:
         check(
             sorted(self.leg_order) == sorted(LEGS), "leg_order", f"a permutation of {list(LEGS)}, got {self.leg_order}"
         )
+        if self.joint_order is not None:
+            check(self.kind == "single_agent", "joint_order",
+                  "no joint_order for a multi_agent policy (each agent is one leg: hip, thigh, calf)")
+            unknown = [n for n in self.joint_order if n not in ALL_JOINTS]
+            check(not unknown, "joint_order", f"joint names like 'FL_hip_joint' (legs {list(LEGS)}, joints "
+                  f"{list(LEG_JOINTS)}), got {unknown}")
+            check(len(set(self.joint_order)) == 12, "joint_order", "each of the 12 joints once")
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -134,29 +154,47 @@ class ObsTerm:
     scale: float | list[float] = 1.0
     #: Clip of the scaled values to [-clip, clip]; 0 means no clip.
     clip: float = dataclasses.field(default=0.0, metadata={"min": 0.0})
+    #: Clip the raw values, then scale (Isaac Lab's order); by default scale, then clip (legged_gym's).
+    clip_first: bool = False
+    #: Frames of this term in the vector: the newest and the ones before it, one per policy step.
+    history: int = dataclasses.field(default=1, metadata={"min": 1, "max": 100})
+    #: Order of the frames: ``oldest_first`` (Isaac Lab) or ``newest_first``.
+    history_order: str = dataclasses.field(default="oldest_first", metadata={"choices": HISTORY_ORDERS})
+    #: The frames before the first after a reset: ``first`` (each slot holds the first frame, as Isaac Lab's
+    #: circular buffer) or ``zeros``.
+    history_fill: str = dataclasses.field(default="first", metadata={"choices": HISTORY_FILLS})
 
     def scales(self) -> list[float]:
         """The scale expanded to one value per element."""
         assert self.size is not None
         return [float(self.scale)] * self.size if isinstance(self.scale, float) else list(self.scale)
 
+    @property
+    def width(self) -> int:
+        """Values of this term in the vector: ``size`` per frame, ``history`` frames."""
+        assert self.size is not None
+        return self.size * self.history
+
 
 @dataclasses.dataclass(kw_only=True)
 class ActionSection:
-    """How an action becomes joint targets: q_des = default + scale * clip(action)."""
+    """How an action becomes joint targets: q_des = default + scale * clip(action).
 
-    #: Action scale (rad per unit action).
-    scale: float = dataclasses.field(default=0.25, metadata={"min": 0.0})
+    Per-joint lists (12 values) follow the policy's joint order (:meth:`PolicyContract.policy_joint_names`).
+    """
+
+    #: Action scale (rad per unit action): one value, or 12 (one per joint).
+    scale: float | list[float] = dataclasses.field(default=0.25, metadata={"min": 0.0})
     #: Extra factor on the hip joints' scale (walk-these-ways uses 0.5).
     hip_scale_reduction: float = dataclasses.field(default=1.0, metadata={"min": 0.0, "max": 1.0})
     #: Actions are clipped to [-clip, clip] before scaling; 0 means no clip.
     clip: float = dataclasses.field(default=100.0, metadata={"min": 0.0})
-    #: Stiffness (N m/rad): one value, or [hip, thigh, calf].
+    #: Stiffness (N m/rad): one value, [hip, thigh, calf], or 12 (one per joint).
     kp: float | list[float] = 20.0
-    #: Damping (N m s/rad): one value, or [hip, thigh, calf].
+    #: Damping (N m s/rad): one value, [hip, thigh, calf], or 12 (one per joint).
     kd: float | list[float] = 0.5
-    #: Default joint angles (rad) the actions are offsets from, per leg: [hip, thigh, calf].
-    default_pos: dict[str, list[float]] = dataclasses.field(
+    #: Default joint angles (rad) the actions are offsets from: per leg [hip, thigh, calf], or per joint name.
+    default_pos: dict[str, list[float] | float] = dataclasses.field(
         default_factory=lambda: {
             "FL": [0.1, 0.8, -1.5],
             "FR": [-0.1, 0.8, -1.5],
@@ -166,25 +204,42 @@ class ActionSection:
     )
 
     def __post_init__(self) -> None:
-        check(
-            sorted(self.default_pos) == sorted(LEGS),
-            "default_pos",
-            f"one entry per leg {list(LEGS)}, got {sorted(self.default_pos)}",
-        )
-        for leg, v in self.default_pos.items():
-            check(len(v) == 3, f"default_pos.{leg}", f"3 values [hip, thigh, calf], got {len(v)}")
+        per_leg = sorted(self.default_pos) == sorted(LEGS)
+        check(per_leg or sorted(self.default_pos) == sorted(ALL_JOINTS), "default_pos",
+              f"one entry per leg {list(LEGS)} or per joint (12 names like 'FL_hip_joint'), "
+              f"got {sorted(self.default_pos)}")
+        for key, v in self.default_pos.items():
+            if per_leg:
+                check(isinstance(v, list) and len(v) == 3, f"default_pos.{key}", "3 values [hip, thigh, calf], got "
+                      f"{len(v) if isinstance(v, list) else 'one number'}")
+            else:
+                check(isinstance(v, float), f"default_pos.{key}", "one number (rad)")
+        check(isinstance(self.scale, float) or len(self.scale) == 12, "scale", "one number or 12 values (per joint)")
         for key in ("kp", "kd"):
             v = getattr(self, key)
-            check(isinstance(v, float) or len(v) == 3, key, "one number or 3 values [hip, thigh, calf]")
+            check(isinstance(v, float) or len(v) in (3, 12), key,
+                  "one number, 3 values [hip, thigh, calf] or 12 (per joint)")
 
-    def joint_scale(self) -> list[float]:
-        """Scale per joint of one leg: [hip, thigh, calf]."""
-        return [self.scale * self.hip_scale_reduction, self.scale, self.scale]
+    def joint_pose(self) -> dict[str, float]:
+        """The default angle of each joint, by SDK joint name."""
+        if sorted(self.default_pos) == sorted(ALL_JOINTS):
+            return {name: float(v) for name, v in self.default_pos.items()}  # type: ignore[arg-type]
+        return {f"{leg}_{j}_joint": float(v[i])  # type: ignore[index]
+                for leg, v in self.default_pos.items() for i, j in enumerate(LEG_JOINTS)}
 
-    def leg_gain(self, key: str) -> list[float]:
-        """kp or kd per joint of one leg: [hip, thigh, calf]."""
+    def per_joint(self, key: str, joints: list[str]) -> list[float]:
+        """``scale``, ``kp`` or ``kd`` for each of ``joints`` (names, the policy's joint order).
+
+        A scale of one number takes ``hip_scale_reduction`` on the hips; three values apply per joint type.
+        """
         v = getattr(self, key)
-        return [float(v)] * 3 if isinstance(v, float) else list(v)
+        kinds = [n.split("_")[1] for n in joints]
+        if isinstance(v, float):
+            reduce = self.hip_scale_reduction if key == "scale" else 1.0
+            return [v * reduce if k == "hip" else v for k in kinds]
+        if len(v) == 3:
+            return [float(v[LEG_JOINTS.index(k)]) for k in kinds]
+        return [float(x) for x in v]
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -257,14 +312,23 @@ class CommandsSection:
 class NetworkSection:
     """The network's dimensions; filled in by export from the checkpoint."""
 
-    #: ``mappo_rnn`` (MAPPO R_Actor with GRU), ``harl_rnn``, ``mlp``.
-    architecture: str = dataclasses.field(metadata={"choices": ("mappo_rnn", "harl_rnn", "mlp")})
+    #: ``mappo_rnn`` (MAPPO R_Actor with GRU), ``harl_rnn``, ``mlp`` (rsl_rl), or an imported network:
+    #: ``onnx_graph`` (Isaac Lab, unitree_rl_lab), ``rsl_rl_rnn``, ``torchscript`` (legged_gym).
+    architecture: str = dataclasses.field(metadata={"choices": ARCHITECTURES})
     obs_dim: int = dataclasses.field(metadata={"min": 1})
     act_dim: int = dataclasses.field(metadata={"min": 1})
     hidden: list[int]
-    #: GRU layers; 0 for a feed-forward policy (then the ONNX file has no h_in/h_out).
+    #: Recurrent layers; 0 for a feed-forward policy (then the ONNX file has no h_in/h_out).
     recurrent_n: int = dataclasses.field(default=0, metadata={"min": 0})
     rnn_hidden: int = dataclasses.field(default=0, metadata={"min": 0})
+    #: ``gru`` (state h: h_in -> h_out) or ``lstm`` (states h and c: h_in, c_in -> h_out, c_out).
+    rnn_type: str = dataclasses.field(default="gru", metadata={"choices": ("gru", "lstm")})
+
+    def state_names(self) -> tuple[tuple[str, str], ...]:
+        """The graph's recurrent (input, output) name pairs: none, h, or h and c."""
+        if self.recurrent_n == 0:
+            return ()
+        return (("h_in", "h_out"), ("c_in", "c_out")) if self.rnn_type == "lstm" else (("h_in", "h_out"),)
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -337,8 +401,8 @@ class PolicyContract:
 
     @property
     def obs_dim(self) -> int:
-        """Observation size per agent."""
-        return sum(t.size or 0 for t in self.observation)
+        """Observation size per agent, every frame of every term."""
+        return sum(t.width for t in self.observation)
 
     @property
     def act_dim(self) -> int:
@@ -346,16 +410,27 @@ class PolicyContract:
         return 3 if self.multi_agent else 12
 
     def term_slices(self) -> dict[str, slice]:
-        """Where each term lies in an agent's observation vector."""
+        """Where each term lies in an agent's observation vector (all its frames)."""
         out, start = {}, 0
         for t in self.observation:
-            out[t.term] = slice(start, start + t.size)
-            start += t.size
+            out[t.term] = slice(start, start + t.width)
+            start += t.width
         return out
 
     def policy_joint_names(self) -> list[str]:
-        """The 12 joints in the policy's order (legs in leg_order, each hip, thigh, calf)."""
+        """The 12 joints in the policy's order: ``joint_order``, or legs in leg_order, each hip, thigh, calf."""
+        if self.policy.joint_order is not None:
+            return list(self.policy.joint_order)
         return [f"{leg}_{j}_joint" for leg in self.policy.leg_order for j in LEG_JOINTS]
+
+    def default_pose(self) -> list[float]:
+        """The default joint angles (rad) in the policy's joint order."""
+        pose = self.action.joint_pose()
+        return [pose[n] for n in self.policy_joint_names()]
+
+    def joint_values(self, key: str) -> list[float]:
+        """``action.scale``, ``action.kp`` or ``action.kd`` per joint, in the policy's joint order."""
+        return self.action.per_joint(key, self.policy_joint_names())
 
     def leg_phase_offsets(self, gait: str) -> list[float]:
         """Delta_i of a gait, in the policy's leg order."""

@@ -44,7 +44,8 @@ BAD = [
     (["train-reference", "--seed", "x"], "argument --seed: expected a whole number from 0 to 4294967295, got 'x'"),
     (["train-reference", "--shards", "0"], "argument --shards: expected a whole number from 1 to 8, got '0'"),
     ([*EXPORT, "--steps", "0"], "argument --steps: expected a whole number >= 1, got '0'"),
-    ([*EXPORT, "--tol", "0"], "argument --tol: expected a number > 0, got '0'"),
+    ([*EXPORT, "--atol", "-1"], "argument --atol/--tol: expected a number >= 0, got '-1'"),
+    ([*EXPORT, "--rtol", "nan"], "argument --rtol: expected a number >= 0, got 'nan'"),
     ([*EXPORT, "--seed", "-1"], "argument --seed: expected a whole number from 0 to 4294967295, got '-1'"),
     (["view", "--web-port", "70000"], "argument --web-port: expected a whole number from 1 to 65535, got '70000'"),
     (["view", "--grpc-port", "0"], "argument --grpc-port: expected a whole number from 1 to 65535, got '0'"),
@@ -83,7 +84,7 @@ def test_values_at_the_edges_of_each_range_are_accepted() -> None:
     assert _parse(["run", "--cpu", str(cpu)]).cpu == cpu
     assert _parse(["check", "--latency"]).latency == 10.0 and _parse(["check"]).latency is None
     assert _parse(["evaluate", "--trials", "1000"]).trials == 1000
-    assert _parse([*EXPORT, "--steps", "1", "--tol", "1e-12"]).tol == 1e-12
+    assert _parse([*EXPORT, "--steps", "1", "--tol", "1e-12"]).atol == 1e-12  # --tol: the former name of --atol
     assert _parse(["view", "--web-port", "65535"]).web_port == 65535
     assert _parse(["train-reference", "--workers", "0"]).workers == 0
 

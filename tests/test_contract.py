@@ -128,3 +128,45 @@ def test_commands_clip_to_range_and_follow_the_gait() -> None:
     cmd.apply_gait("bound")
     assert cmd.get("gait_phase") == 0.0 and cmd.get("gait_offset") == 0.5
     assert cmd.scaled()[0] == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"policy": {"kind": "multi_agent", "joint_order": [f"{leg}_{j}_joint" for leg in ("FL", "FR", "RL", "RR")
+                                                             for j in ("hip", "thigh", "calf")]}},
+         "policy.joint_order: expected no joint_order for a multi_agent policy"),
+        ({"policy": {"kind": "single_agent", "joint_order": ["FL_hip_joint"] * 12}},
+         "policy.joint_order: expected each of the 12 joints once"),
+        ({"policy": {"kind": "single_agent", "joint_order": ["FL_hip"] + ["FR_hip_joint"] * 11}},
+         r"policy.joint_order: expected joint names like 'FL_hip_joint'.*got \['FL_hip'\]"),
+        ({"policy": {"kind": "single_agent", "joint_order": ["FL_hip_joint"]}},
+         "policy.joint_order: expected a list of 12 values"),
+        ({"action": {"scale": [0.25] * 5}}, "action.scale: expected one number or 12 values"),
+        ({"action": {"kp": [20.0] * 4}}, "action.kp: expected one number, 3 values"),
+        ({"action": {"default_pos": {"FL_hip_joint": 0.1}}}, "action.default_pos: expected one entry per leg"),
+        ({"observation": [{"term": "dof_pos", "history": 0}]}, r"observation\[0\].history: expected a value >= 1"),
+        ({"observation": [{"term": "dof_pos", "history_order": "latest"}]}, "history_order: expected one of"),
+        ({"network": {"architecture": "mlp", "obs_dim": 35, "act_dim": 3, "hidden": [], "rnn_type": "rnn"}},
+         "network.rnn_type: expected one of 'gru', 'lstm'"),
+    ],
+)
+def test_new_fields_refuse_bad_values_in_one_line(data: dict, message: str) -> None:
+    from masq_deploy.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=message) as info:
+        PolicyContract.from_dict(data, "spec.toml")
+    assert str(info.value).startswith("spec.toml: ") and "\n" not in str(info.value)
+
+
+def test_history_widens_the_layout_and_old_contracts_stay_valid() -> None:
+    c = PolicyContract.from_dict({"policy": {"kind": "single_agent"},
+                                  "observation": [{"term": "dof_pos", "history": 5}, {"term": "projected_gravity"}]},
+                                 "t")
+    assert c.obs_dim == 63 and c.term_slices() == {"dof_pos": slice(0, 60), "projected_gravity": slice(60, 63)}
+    old = PolicyContract().to_dict()
+    for term in old["observation"]:
+        for key in ("history", "history_order", "history_fill", "clip_first"):
+            del term[key]
+    del old["policy"]["joint_order"]
+    assert PolicyContract.from_dict(old, "v1").to_dict() == PolicyContract().to_dict()

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from masq_deploy.cli import argtypes, command
 from masq_deploy.contract import PolicyContract
+from masq_deploy.export.parity import ATOL, RTOL
 
 
 def _add_export(p: argparse.ArgumentParser) -> None:
@@ -21,8 +22,10 @@ def _add_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--out", type=Path, required=True, help="ONNX file to write")
     p.add_argument("--steps", type=argtypes.whole_number(1), default=200,
                    help="length of the torch/onnxruntime parity rollout")
-    p.add_argument("--tol", type=argtypes.number(above=0.0), default=1e-5,
-                   help="largest acceptable parity error (max abs, > 0)")
+    p.add_argument("--atol", "--tol", dest="atol", type=argtypes.number(at_least=0.0), default=ATOL,
+                   help=f"parity: absolute tolerance, each value |a - b| <= atol + rtol |b| (default {ATOL:g})")
+    p.add_argument("--rtol", type=argtypes.number(at_least=0.0), default=RTOL,
+                   help=f"parity: relative tolerance (default {RTOL:g})")
     p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the parity observations")
 
 
@@ -31,7 +34,8 @@ def run_export(args: argparse.Namespace) -> int:
     """Export, print the layout found, the parity figure and the written file."""
     from masq_deploy.export import export_policy
 
-    r = export_policy(args.checkpoint, args.spec, args.out, steps=args.steps, tol=args.tol, seed=args.seed)
+    r = export_policy(args.checkpoint, args.spec, args.out, steps=args.steps, atol=args.atol, rtol=args.rtol,
+                      seed=args.seed)
     p = r.parity
     c = r.contract
     print(f"checkpoint  {r.checkpoint} (sha256 {r.checkpoint_sha256[:16]}...)")
@@ -43,7 +47,8 @@ def run_export(args: argparse.Namespace) -> int:
                   f"{segments})")
     else:
         detail = f" ({segments})"
-    print(f"parity      max abs error {r.max_abs_err:.3g} <= tol {r.tol:g} over {p.steps} steps{detail}")
+    print(f"parity      max abs error {r.max_abs_err:.3g}, max rel error {r.max_rel_err:.3g} within atol {r.atol:g} "
+          f"+ rtol {r.rtol:g} |value| over {p.steps} steps{detail}")
     print(f"wrote       {r.path} ({r.file_bytes} bytes, {r.num_params} parameters, sha256 {r.onnx_sha256[:16]}...)")
     return 0
 
@@ -68,30 +73,30 @@ def describe_contract(c: PolicyContract) -> list[str]:
     """The contract as readable text, one list entry per line."""
     out = []
     clip = f"clip +-{c.obs_clip:g}" if c.obs_clip > 0 else "no clip"
-    out.append(f"observation ({c.obs_dim} per agent, whole vector {clip} after scaling)")
-    rows = [["offset", "size", "term", "scale", "clip"]]
+    out.append(f"observation ({c.obs_dim} per agent, whole vector {clip} after the terms)")
+    rows = [["offset", "size", "term", "scale", "clip", "history"]]
     for term, sl in zip(c.observation, c.term_slices().values(), strict=True):
-        rows.append([str(sl.start), str(term.size), term.term, _num(term.scale), _num(term.clip) if term.clip else "-"])
+        tclip = (f"{term.clip:g}" + (" before scale" if term.clip_first else "")) if term.clip else "-"
+        hist = "-" if term.history == 1 else (f"{term.history} {term.history_order.replace('_', ' ')}, "
+                                              f"fill {term.history_fill}")
+        rows.append([str(sl.start), str(term.size), term.term, _num(term.scale), tclip, hist])
     out += _table(rows)
 
     joints = c.policy_joint_names()
+    a = c.action
     if c.multi_agent:
         out.append("agents (one batch row per leg)")
         rows = [["row", "leg", "agent_id", "actions"]]
         for i, (leg, aid) in enumerate(zip(c.policy.leg_order, c.policy.agent_ids, strict=True)):
             rows.append([str(i), leg, f"{aid:g}", ", ".join(joints[3 * i:3 * i + 3])])
-    else:
-        out.append("actions (one row, 12 values in leg order)")
-        rows = [["index", "joint"]] + [[str(i), name] for i, name in enumerate(joints)]
-    out += _table(rows)
-
-    a = c.action
+        out += _table(rows)
+    order = "joint_order" if c.policy.joint_order is not None else "leg order"
     aclip = f"clip(action, +-{a.clip:g})" if a.clip > 0 else "action"
-    out.append(f"action: q_des = default_pos + scale * {aclip}; scale [hip, thigh, calf] = {_num(a.joint_scale())} "
-               f"(scale {a.scale:g}, hip x{a.hip_scale_reduction:g})")
-    out.append(f"  kp {_num(a.leg_gain('kp'))} N m/rad, kd {_num(a.leg_gain('kd'))} N m s/rad")
-    rows = [["leg", "hip", "thigh", "calf"]] + [[leg, *(f"{x:g}" for x in a.default_pos[leg])]
-                                                for leg in c.policy.leg_order]
+    out.append(f"action: q_des = default_pos + scale * {aclip}; per joint ({order}):")
+    rows = [["index", "joint", "default", "scale", "kp", "kd"]]
+    for i, (name, q, sc, kp, kd) in enumerate(zip(joints, c.default_pose(), c.joint_values("scale"),
+                                                  c.joint_values("kp"), c.joint_values("kd"), strict=True)):
+        rows.append([str(i), name, f"{q:g}", f"{sc:g}", f"{kp:g}", f"{kd:g}"])
     out += _table(rows)
 
     out.append(f"timing: dt {c.policy.dt:g} s ({1.0 / c.policy.dt:g} Hz)")
@@ -140,7 +145,7 @@ def run_inspect(args: argparse.Namespace) -> int:
           f"(sha256 {meta[META_CHECKPOINT_SHA256]})")
     print(f"policy      {c.policy.name}: {c.policy.kind}, activation {c.policy.activation}"
           + (f" - {c.policy.description}" if c.policy.description else ""))
-    rnn = f", GRU {net.rnn_hidden} x {net.recurrent_n}" if net.recurrent_n else ""
+    rnn = f", {net.rnn_type.upper()} {net.rnn_hidden} x {net.recurrent_n}" if net.recurrent_n else ""
     print(f"network     {net.architecture}: obs {net.obs_dim}, hidden {net.hidden}{rnn}, act {net.act_dim}")
     for label, io in (("inputs", policy.inputs), ("outputs", policy.outputs)):
         for i, (name, (shape, elem)) in enumerate(io.items()):

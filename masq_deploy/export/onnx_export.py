@@ -4,7 +4,8 @@ The graph is traced with torch's TorchScript-based exporter (``dynamo=False``): 
 LayerNormalization operators and keeps every weight inside the protobuf, so the file needs no ``.onnx.data``
 companion. Parity is part of export: torch eager (in MAPPO's own convention, agent-major state and reset masks)
 and onnxruntime (through :class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy`, exactly as the robot loads it)
-step side by side; the file only moves into place when they agree within ``tol``.
+step side by side; the file only moves into place when every value agrees as ``|a - b| <= atol + rtol * |b|``
+(b the torch value): the absolute term covers values near zero, the relative one float32 rounding in large outputs.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import masq_deploy
 from masq_deploy.contract import PolicyContract, load_policy_spec
 from masq_deploy.errors import ContractError, ExportError, require_package
 from masq_deploy.export.checkpoint import ActorSpec, Checkpoint, load_checkpoint, sha256_file
+from masq_deploy.export.parity import ATOL, RTOL, Agreement
 from masq_deploy.runtime.onnx_policy import (
     META_CHECKPOINT_SHA256,
     META_CONTRACT,
@@ -43,13 +45,16 @@ PARITY_SEGMENTS = ("random", "sinusoid", "constant", "large")
 #: ONNX opset: 17 is the first with a LayerNormalization operator, which onnxruntime runs as one fused kernel.
 OPSET = 17
 
-
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ParityResult:
     """torch eager vs onnxruntime over one recurrent rollout."""
 
     #: Largest |torch - onnxruntime| over every action and GRU-state value of every step.
     max_abs_err: float
+    #: Largest |torch - onnxruntime| relative to the largest |torch| of the same step's tensor.
+    max_rel_err: float
+    #: Largest |torch - onnxruntime| / (atol + rtol |torch|): at most 1 when the rollout agrees.
+    worst: float
     #: The same, over actions only.
     action_err: float
     #: The same, over the GRU state only (0 for a feed-forward policy).
@@ -72,10 +77,12 @@ class ExportReport:
     path: Path
     #: True once the file is in place.
     written: bool
-    #: Parity figure: the largest |torch - onnxruntime| over actions and GRU state.
+    #: Parity figures: the largest |torch - onnxruntime| over actions and GRU state, and the largest relative one.
     max_abs_err: float
-    #: The tolerance the figure was held to.
-    tol: float
+    max_rel_err: float
+    #: The tolerances they were held to: |a - b| <= atol + rtol * |b|.
+    atol: float
+    rtol: float
     #: Steps of the parity rollout.
     steps: int
     #: Details of the parity rollout.
@@ -164,7 +171,8 @@ def parity_observations(steps: int, num_agents: int, obs_dim: int, *, seed: int,
     return out
 
 
-def run_parity(actor: nn.Module, policy: OnnxPolicy, obs: np.ndarray, reset_step: int) -> ParityResult:
+def run_parity(actor: nn.Module, policy: OnnxPolicy, obs: np.ndarray, reset_step: int, *, atol: float = ATOL,
+               rtol: float = RTOL) -> ParityResult:
     """Step torch eager and onnxruntime side by side and measure how far apart they get.
 
     torch runs MAPPO's convention (state [N, recurrent_n, H], a mask of zeros at ``reset_step``); onnxruntime
@@ -175,6 +183,8 @@ def run_parity(actor: nn.Module, policy: OnnxPolicy, obs: np.ndarray, reset_step
         policy: The exported file, loaded.
         obs: float32 [steps, N, obs_dim].
         reset_step: Step index before which both sides reset.
+        atol: Absolute tolerance of the agreement figure.
+        rtol: Relative tolerance of the agreement figure.
 
     Returns:
         The errors over the rollout.
@@ -182,7 +192,7 @@ def run_parity(actor: nn.Module, policy: OnnxPolicy, obs: np.ndarray, reset_step
     torch = require_package("torch", "export")
     steps, n = obs.shape[0], obs.shape[1]
     act_err, hid_err = np.zeros(steps), np.zeros(steps)
-    finite = True
+    agree = Agreement(atol=atol, rtol=rtol)
     policy.reset()
     with torch.inference_mode():
         state = None
@@ -199,18 +209,16 @@ def run_parity(actor: nn.Module, policy: OnnxPolicy, obs: np.ndarray, reset_step
             else:
                 ref = actor(x)
             got = policy.step(obs[k])
-            ref_np = ref.numpy()
-            finite &= bool(np.isfinite(ref_np).all() and np.isfinite(got).all())
-            act_err[k] = np.abs(ref_np - got).max()
+            act_err[k] = agree.add(ref.numpy(), got)
             if state is not None:
-                hid = np.abs(state.transpose(0, 1).numpy() - policy.hidden)
-                finite &= bool(np.isfinite(hid).all())
-                hid_err[k] = hid.max()
+                hid_err[k] = agree.add(state.transpose(0, 1).numpy(), policy.hidden)
     worst = np.maximum(act_err, hid_err)
     cut = _cuts(steps)
     segments = {name: float(worst[cut[i]:cut[i + 1]].max(initial=0.0)) for i, name in enumerate(PARITY_SEGMENTS)}
-    return ParityResult(max_abs_err=float(worst.max()) if finite else float("nan"), action_err=float(act_err.max()),
-                        hidden_err=float(hid_err.max()), steps=steps, reset_step=reset_step, finite=finite,
+    finite = agree.finite
+    return ParityResult(max_abs_err=agree.max_abs if finite else float("nan"), max_rel_err=agree.max_rel,
+                        worst=agree.worst if finite else float("inf"), action_err=float(np.nanmax(act_err)),
+                        hidden_err=float(np.nanmax(hid_err)), steps=steps, reset_step=reset_step, finite=finite,
                         segments=segments)
 
 
@@ -292,7 +300,7 @@ def _staged(out: Path, data: bytes) -> Iterator[Path]:
 
 
 def export_policy(checkpoint: str | Path, spec: str | Path, out: str | Path, *, steps: int = 200,
-                  tol: float = 1e-5, seed: int = 0) -> ExportReport:
+                  atol: float = ATOL, rtol: float = RTOL, seed: int = 0) -> ExportReport:
     """Export a training checkpoint to a self-describing ONNX policy, verified against torch.
 
     Args:
@@ -300,7 +308,8 @@ def export_policy(checkpoint: str | Path, spec: str | Path, out: str | Path, *, 
         spec: The policy spec (TOML) of the training run.
         out: Where to write the ``.onnx`` file; an existing file is replaced only on success.
         steps: Length of the parity rollout (>= 8: four observation segments and a reset midway).
-        tol: Largest acceptable |torch - onnxruntime| over actions and GRU state.
+        atol: Absolute tolerance: every action and GRU-state value must agree as |a - b| <= atol + rtol * |b|.
+        rtol: Relative tolerance of the same bound.
         seed: Seed of the parity observations.
 
     Returns:
@@ -310,15 +319,16 @@ def export_policy(checkpoint: str | Path, spec: str | Path, out: str | Path, *, 
         ConfigError: The spec file is malformed.
         CheckpointError: The checkpoint cannot be read or matches no layout.
         ContractError: The spec cannot describe the checkpoint (kind, observation or action size).
-        ExportError: The parity figure exceeds ``tol`` or is not finite; nothing is written, the report is in
+        ExportError: A value is outside the parity bound or not finite; nothing is written, the report is in
             the exception's ``report`` attribute.
         MissingDependencyError: torch is not installed.
     """
     require_package("torch", "export")
     if steps < 8:
         raise ExportError(f"parity needs at least 8 steps (four segments and a reset), got {steps}")
-    if not tol >= 0.0:
-        raise ExportError(f"tol must be a number >= 0, got {tol}")
+    for name, value in (("atol", atol), ("rtol", rtol)):
+        if not value >= 0.0:
+            raise ExportError(f"{name} must be a number >= 0, got {value}")
     checkpoint, spec, out = Path(checkpoint), Path(spec), Path(out)
     contract = load_policy_spec(spec)
     ckpt = load_checkpoint(checkpoint)
@@ -330,18 +340,20 @@ def export_policy(checkpoint: str | Path, spec: str | Path, out: str | Path, *, 
     magnitude = contract.obs_clip if contract.obs_clip > 0 else 100.0
     obs = parity_observations(steps, contract.num_agents, ckpt.spec.obs_dim, seed=seed, magnitude=magnitude)
     with _staged(out, data) as tmp:
-        parity = run_parity(actor, OnnxPolicy.load(tmp), obs, reset_step=_cuts(steps)[2])
-        ok = parity.finite and parity.max_abs_err <= tol
+        parity = run_parity(actor, OnnxPolicy.load(tmp), obs, reset_step=_cuts(steps)[2], atol=atol, rtol=rtol)
+        ok = parity.finite and parity.worst <= 1.0
         if ok:
             num_params = graph_parameter_count(tmp)
             os.replace(tmp, out)
-    report = ExportReport(path=out, written=ok, max_abs_err=parity.max_abs_err, tol=tol, steps=steps, parity=parity,
+    report = ExportReport(path=out, written=ok, max_abs_err=parity.max_abs_err, max_rel_err=parity.max_rel_err,
+                          atol=atol, rtol=rtol, steps=steps, parity=parity,
                           checkpoint=ckpt.path, checkpoint_sha256=ckpt.sha256,
                           onnx_sha256=sha256_file(out) if ok else "", file_bytes=len(data),
                           num_params=num_params if ok else 0, actor=ckpt.spec, contract=contract)
     if not ok:
         why = ("outputs are not finite (NaN or inf)" if not parity.finite else
-               f"max abs error {parity.max_abs_err:.3g} exceeds tol {tol:g}")
+               f"max abs error {parity.max_abs_err:.3g}, max rel error {parity.max_rel_err:.3g} exceed atol {atol:g} "
+               f"+ rtol {rtol:g} * |value| ({parity.worst:.3g} times the bound)")
         err = ExportError(f"{ckpt.path}: torch and onnxruntime disagree over {steps} steps: {why} (actions "
                           f"{parity.action_err:.3g}, GRU state {parity.hidden_err:.3g}); {out} was not written")
         err.report = report  # type: ignore[attr-defined]

@@ -303,11 +303,10 @@ class LockstepEvaluator:
 
     def _gains(self, controller: Any) -> tuple[np.ndarray, np.ndarray]:
         kp, kd = getattr(controller, "kp", None), getattr(controller, "kd", None)
-        act = self.contract.action
         if kp is None:
-            kp = self.joints.to_sdk(np.tile(np.asarray(act.leg_gain("kp"), dtype=np.float64), 4))
+            kp = self.joints.to_sdk(np.asarray(self.contract.joint_values("kp"), dtype=np.float64))
         if kd is None:
-            kd = self.joints.to_sdk(np.tile(np.asarray(act.leg_gain("kd"), dtype=np.float64), 4))
+            kd = self.joints.to_sdk(np.asarray(self.contract.joint_values("kd"), dtype=np.float64))
         return np.asarray(kp, dtype=np.float64).reshape(12), np.asarray(kd, dtype=np.float64).reshape(12)
 
     def run(self, controller: Any, scenario: Scenario,

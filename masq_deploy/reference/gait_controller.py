@@ -271,12 +271,10 @@ class GaitController:
         self.kd = np.tile(np.asarray(cfg.kd, dtype=np.float64), 4)
         # SDK leg index of each contract leg: phases arrive in the contract's leg order.
         self._leg_sdk = self.joints.leg_policy_to_sdk
-        act = contract.action
-        default_pol = np.array([v for leg in contract.policy.leg_order for v in act.default_pos[leg]], dtype=np.float64)
         #: (12,) the contract's default pose (rad), SDK order: actions are offsets from it.
-        self.default_pos = self.joints.to_sdk(default_pol)
+        self.default_pos = self.joints.to_sdk(np.array(contract.default_pose(), dtype=np.float64))
         #: (12,) rad per unit action, SDK order (the hip's reduced scale included).
-        self.action_scale = self.joints.to_sdk(np.tile(np.asarray(act.joint_scale(), dtype=np.float64), 4))
+        self.action_scale = self.joints.to_sdk(np.array(contract.joint_values("scale"), dtype=np.float64))
         # Per-gait parameters, made on first use: (config, nominal feet, their yaw tangents).
         self._params: dict[str, tuple[GaitControllerConfig, np.ndarray, np.ndarray]] = {}
         #: The gait the last act() recognised in the phases.

@@ -108,8 +108,10 @@ class ControlLoop:
 
     # ---- policy -----------------------------------------------------------------------------------
     def _enter_policy(self, tick: int) -> None:
-        """Fresh hidden state, zero action history, gait clock at 0, first step on this tick."""
+        """Fresh hidden state, zero action history, empty observation history, gait clock at 0, first step on this
+        tick."""
         self.policy.reset()
+        self.builder.reset()
         self.inputs.last_action[:] = 0.0
         self.inputs.last_last_action[:] = 0.0
         self.gait.reset()

@@ -4,8 +4,12 @@ The contract lists terms in order with sizes and scales; each term has one sourc
 slice offsets are written by hand: a term's place in the vector comes from the contract.
 
 Per-leg terms (joint positions and velocities, previous actions, director, agent id) cover the agent's
-own leg for a multi-agent (MASQ) policy, one row per leg, and all legs in leg order for a single-agent
-policy. Body terms (gravity, velocities, commands) are the same for every agent.
+own leg for a multi-agent (MASQ) policy, one row per leg, and all joints in the policy's joint order for a
+single-agent policy. Body terms (gravity, velocities, commands) are the same for every agent.
+
+A term with ``history`` > 1 keeps its last frames (each scaled and clipped as the term says) in a ring, and lays
+them out oldest or newest first; :meth:`ObservationBuilder.reset` starts them again, as the training stack did at an
+episode start.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from collections.abc import Callable
 import numpy as np
 
 from masq_deploy.config import RobotConfig
-from masq_deploy.contract import PolicyContract
+from masq_deploy.contract import ObsTerm, PolicyContract
 from masq_deploy.joints import JointMap
 
 
@@ -127,43 +131,93 @@ def _agent_id(b: ObservationBuilder, x: ObsInputs, out: np.ndarray) -> None:
     out[:] = b.agent_ids
 
 
+class _History:
+    """The last ``n`` frames of one term, laid out into its slice of the observation."""
+
+    def __init__(self, term: ObsTerm, frame: np.ndarray, out: np.ndarray) -> None:
+        self.frame = frame  # (agents, size): this step's frame, a view of the builder's frame buffer
+        self.out = out  # (agents, size * n): the term's place in the observation
+        self.n = term.history
+        self.newest_first = term.history_order == "newest_first"
+        self.fill_first = term.history_fill == "first"
+        self.ring = np.zeros((self.n, *frame.shape))
+        self.count = 0  # frames pushed since the last reset
+
+    def reset(self) -> None:
+        self.count = 0
+        self.ring.fill(0.0)
+
+    def push(self) -> None:
+        """Add this step's frame and write every frame, in order, into the observation."""
+        if self.count == 0 and self.fill_first:
+            self.ring[:] = self.frame
+        else:
+            self.ring[self.count % self.n] = self.frame
+        self.count += 1
+        size = self.frame.shape[1]
+        newest = (self.count - 1) % self.n
+        for age in range(self.n):
+            slot = self.ring[(newest - age) % self.n]
+            place = age if self.newest_first else self.n - 1 - age
+            self.out[:, place * size:(place + 1) * size] = slot
+
+
 class ObservationBuilder:
     """Fills a preallocated [num_agents, obs_dim] float32 array from :class:`ObsInputs`."""
 
     def __init__(self, contract: PolicyContract, robot: RobotConfig) -> None:
         self.contract = contract
         self.joints = JointMap.build(robot, contract)
-        self.default_pos = np.array(
-            [v for leg in contract.policy.leg_order for v in contract.action.default_pos[leg]], dtype=np.float64
-        )
+        self.default_pos = np.array(contract.default_pose(), dtype=np.float64)
         self.command_scales = np.array(contract.commands.scales, dtype=np.float64)
         self.agent_ids = np.array(contract.policy.agent_ids, dtype=np.float64).reshape(4, 1)
         self._tmp12 = np.zeros(12)
         self.obs = np.zeros((contract.num_agents, contract.obs_dim), dtype=np.float32)
-        self._raw = np.zeros_like(self.obs, dtype=np.float64)
+        # One frame of every term (size values each); terms without history are their own slice of the output.
+        frame_dim = sum(t.size or 0 for t in contract.observation)
+        self._frame = np.zeros((contract.num_agents, frame_dim))
+        self._raw = np.zeros((contract.num_agents, contract.obs_dim))
         self._terms = []
-        scales = []
+        self._history: list[_History] = []
+        start = 0
         for term, sl in zip(contract.observation, contract.term_slices().values(), strict=True):
-            self._terms.append((_SOURCES[term.term], self._raw[:, sl], term.clip))
-            scales.extend(term.scales())
-        self._scales = np.array(scales, dtype=np.float64)
+            assert term.size is not None
+            if term.history == 1:
+                view = self._raw[:, sl]
+            else:
+                view = self._frame[:, start:start + term.size]
+                self._history.append(_History(term, view, self._raw[:, sl]))
+            start += term.size
+            scales = np.array(term.scales(), dtype=np.float64)
+            self._terms.append((_SOURCES[term.term], view, scales, term.clip, term.clip_first))
         self._clip = contract.obs_clip
 
+    def reset(self) -> None:
+        """Forget the history: the next :meth:`build` is the first of an episode."""
+        for h in self._history:
+            h.reset()
+
     def build(self, inputs: ObsInputs) -> np.ndarray:
-        """The observation for these inputs. The returned array is reused by the next call."""
-        for fill, view, _clip in self._terms:
+        """The observation for these inputs. The returned array is reused by the next call.
+
+        With history, each call is one policy step: it pushes a frame.
+        """
+        for fill, view, scales, clip, clip_first in self._terms:
             fill(self, inputs, view)
-        np.multiply(self._raw, self._scales, out=self._raw)
-        for _fill, view, clip in self._terms:
-            if clip:
+            if clip and clip_first:
                 np.clip(view, -clip, clip, out=view)
+            np.multiply(view, scales, out=view)
+            if clip and not clip_first:
+                np.clip(view, -clip, clip, out=view)
+        for h in self._history:
+            h.push()
         if self._clip:
             np.clip(self._raw, -self._clip, self._clip, out=self._raw)
         self.obs[:] = self._raw
         return self.obs
 
     def term(self, name: str) -> np.ndarray:
-        """A view of one term in the last built observation, shape (num_agents, size)."""
+        """A view of one term in the last built observation, shape (num_agents, size * history)."""
         return self.obs[:, self.contract.term_slices()[name]]
 
 
@@ -172,14 +226,12 @@ class ActionDecoder:
 
     def __init__(self, contract: PolicyContract, robot: RobotConfig) -> None:
         self.joints = JointMap.build(robot, contract)
-        legs = contract.policy.leg_order
-        act = contract.action
-        self.default_pos = np.array([v for leg in legs for v in act.default_pos[leg]], dtype=np.float64)
-        self.scale = np.tile(act.joint_scale(), 4).astype(np.float64)
-        self.clip = act.clip
+        self.default_pos = np.array(contract.default_pose(), dtype=np.float64)
+        self.scale = np.array(contract.joint_values("scale"), dtype=np.float64)
+        self.clip = contract.action.clip
         #: Gains per joint in SDK order.
-        self.kp = self.joints.to_sdk(np.tile(act.leg_gain("kp"), 4).astype(np.float64))
-        self.kd = self.joints.to_sdk(np.tile(act.leg_gain("kd"), 4).astype(np.float64))
+        self.kp = self.joints.to_sdk(np.array(contract.joint_values("kp"), dtype=np.float64))
+        self.kd = self.joints.to_sdk(np.array(contract.joint_values("kd"), dtype=np.float64))
         #: The default pose in SDK order.
         self.default_pos_sdk = self.joints.to_sdk(self.default_pos)
         self._pol = np.zeros(12)

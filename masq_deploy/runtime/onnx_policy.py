@@ -22,8 +22,10 @@ META_VERSION = "masq_deploy.version"
 META_SOURCE_CHECKPOINT = "masq_deploy.source_checkpoint"
 REQUIRED_METADATA = (META_CONTRACT, META_CHECKPOINT_SHA256, META_VERSION, META_SOURCE_CHECKPOINT)
 
-#: Graph input and output names: recurrent policies carry the GRU state through h_in -> h_out.
+#: Graph input and output names: a GRU carries its state through h_in -> h_out, an LSTM through h_in, c_in ->
+#: h_out, c_out.
 RECURRENT_IO = (("obs", "h_in"), ("actions", "h_out"))
+LSTM_IO = (("obs", "h_in", "c_in"), ("actions", "h_out", "c_out"))
 FEEDFORWARD_IO = (("obs",), ("actions",))
 
 
@@ -61,7 +63,7 @@ class OnnxPolicy:
     Attributes:
         path: The ONNX file.
         contract: The policy contract stored in the file.
-        recurrent: True when the policy carries a GRU state (graph inputs obs and h_in).
+        recurrent: True when the policy carries a recurrent state (a GRU's h, or an LSTM's h and c).
         num_agents: Rows of obs/actions: 4 (one agent per leg) or 1 (whole body).
         obs_dim: Observation size per agent.
         act_dim: Action size per agent.
@@ -87,21 +89,25 @@ class OnnxPolicy:
         self._session = session
         self._obs = np.zeros((self.num_agents, self.obs_dim), np.float32)
         self._actions = np.zeros((self.num_agents, self.act_dim), np.float32)
-        # Two state buffers: each step reads one and writes the other, so the state never moves or gets copied.
-        state_shape = (net.recurrent_n, self.num_agents, net.rnn_hidden) if self.recurrent else (0,)
-        self._h = (np.zeros(state_shape, np.float32), np.zeros(state_shape, np.float32))
+        #: The recurrent state's (input, output) names: none, h, or h and c.
+        self.state_names = net.state_names()
+        # Two buffers per state: each step reads one and writes the other, so the state never moves or gets copied.
+        state_shape = (net.recurrent_n, self.num_agents, net.rnn_hidden)
+        self._states = [(np.zeros(state_shape, np.float32), np.zeros(state_shape, np.float32))
+                        for _ in self.state_names]
         self._k = 0
         # OrtValues over the numpy buffers share their memory; keep them referenced for the bindings' lifetime.
-        self._values = [ort.OrtValue.ortvalue_from_numpy(a) for a in (self._obs, self._actions, *self._h)]
-        ov_obs, ov_act, ov_h0, ov_h1 = self._values
+        ov_obs, ov_act = (ort.OrtValue.ortvalue_from_numpy(a) for a in (self._obs, self._actions))
+        ov_states = [tuple(ort.OrtValue.ortvalue_from_numpy(a) for a in pair) for pair in self._states]
+        self._values = [ov_obs, ov_act, *ov_states]
         self._bindings = []
-        for h_in, h_out in ((ov_h0, ov_h1), (ov_h1, ov_h0)) if self.recurrent else ((None, None),):
+        for k in (0, 1) if self.recurrent else (0,):
             binding = session.io_binding()
             binding.bind_ortvalue_input("obs", ov_obs)
             binding.bind_ortvalue_output("actions", ov_act)
-            if self.recurrent:
-                binding.bind_ortvalue_input("h_in", h_in)
-                binding.bind_ortvalue_output("h_out", h_out)
+            for (name_in, name_out), pair in zip(self.state_names, ov_states, strict=True):
+                binding.bind_ortvalue_input(name_in, pair[k])
+                binding.bind_ortvalue_output(name_out, pair[1 - k])
             self._bindings.append(binding)
         self._expected_obs = (self.num_agents, self.obs_dim)
 
@@ -128,11 +134,11 @@ class OnnxPolicy:
         inputs = {a.name: a for a in session.get_inputs()}
         outputs = {a.name: a for a in session.get_outputs()}
         io = (tuple(inputs), tuple(outputs))
-        if io not in (RECURRENT_IO, FEEDFORWARD_IO):
+        if io not in (RECURRENT_IO, LSTM_IO, FEEDFORWARD_IO):
             raise PolicyLoadError(
                 f"{path}: graph has inputs {list(io[0])} and outputs {list(io[1])}; expected inputs "
-                f"{list(RECURRENT_IO[0])} -> outputs {list(RECURRENT_IO[1])} (recurrent) or "
-                f"{list(FEEDFORWARD_IO[0])} -> {list(FEEDFORWARD_IO[1])} (feed-forward)")
+                f"{list(RECURRENT_IO[0])} -> outputs {list(RECURRENT_IO[1])} (GRU), {list(LSTM_IO[0])} -> "
+                f"{list(LSTM_IO[1])} (LSTM) or {list(FEEDFORWARD_IO[0])} -> {list(FEEDFORWARD_IO[1])} (feed-forward)")
         metadata = dict(session.get_modelmeta().custom_metadata_map)
         missing = [k for k in REQUIRED_METADATA if k not in metadata]
         if missing:
@@ -144,9 +150,10 @@ class OnnxPolicy:
 
     # ---- stepping -------------------------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Zero the GRU state, as at an episode start (MAPPO's mask = 0). A no-op for feed-forward policies."""
-        self._h[0].fill(0.0)
-        self._h[1].fill(0.0)
+        """Zero the recurrent state, as at an episode start (MAPPO's mask = 0). A no-op for feed-forward policies."""
+        for pair in self._states:
+            pair[0].fill(0.0)
+            pair[1].fill(0.0)
         self._k = 0
 
     def step(self, obs: np.ndarray) -> np.ndarray:
@@ -173,8 +180,16 @@ class OnnxPolicy:
 
     @property
     def hidden(self) -> np.ndarray:
-        """The GRU state the next step reads, [recurrent_n, num_agents, rnn_hidden]; a read-only view."""
-        view = self._h[self._k].view()
+        """The state h the next step reads, [recurrent_n, num_agents, rnn_hidden]; a read-only view (empty for a
+        feed-forward policy)."""
+        return self.state("h_in")
+
+    def state(self, name: str) -> np.ndarray:
+        """The state the next step reads as input ``name`` (``h_in`` or ``c_in``); a read-only view."""
+        names = [n for n, _ in self.state_names]
+        if name not in names:
+            return np.zeros((0,), np.float32)
+        view = self._states[names.index(name)][self._k].view()
         view.flags.writeable = False
         return view
 
@@ -193,10 +208,14 @@ def _check_graph(path: Path, contract: PolicyContract, inputs: dict[str, Any], o
     if recurrent != (net.recurrent_n > 0):
         raise PolicyLoadError(f"{path}: graph is {'recurrent' if recurrent else 'feed-forward'} but the contract "
                               f"says recurrent_n = {net.recurrent_n}")
+    lstm = "c_in" in inputs
+    if recurrent and lstm != (net.rnn_type == "lstm"):
+        raise PolicyLoadError(f"{path}: graph carries {'h and c (an LSTM)' if lstm else 'h only (a GRU)'} but the "
+                              f"contract says rnn_type = {net.rnn_type!r}")
     n = contract.num_agents
     expected = {"obs": (n, net.obs_dim), "actions": (n, net.act_dim)}
-    if recurrent:
-        expected["h_in"] = expected["h_out"] = (net.recurrent_n, n, net.rnn_hidden)
+    for name_in, name_out in net.state_names():
+        expected[name_in] = expected[name_out] = (net.recurrent_n, n, net.rnn_hidden)
     problems = []
     for name, arg in {**inputs, **outputs}.items():
         shape = _shape(arg)

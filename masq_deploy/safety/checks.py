@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from masq_deploy.config import BOUNDS, RobotConfig
-from masq_deploy.contract import LEG_JOINTS, PolicyContract
+from masq_deploy.contract import PolicyContract
 from masq_deploy.drivers.base import RobotState
 from masq_deploy.errors import SafetyError
 
@@ -37,21 +37,16 @@ def check_contract(contract: PolicyContract, robot: RobotConfig) -> None:
             f"startup check: policy dt {contract.policy.dt} s is not a whole number of "
             f"{robot.rates.command_hz} Hz command ticks"
         )
-    for key in ("kp", "kd"):
-        gains = contract.action.leg_gain(key)
-        bound = BOUNDS[f"gains.{key}"]
-        for joint, g in zip(LEG_JOINTS, gains, strict=True):
-            if not bound.admits(g):
+    joints = contract.policy_joint_names()
+    for key in ("kp", "kd", "scale"):
+        field = "action.scale" if key == "scale" else f"gains.{key}"
+        bound = BOUNDS[field]
+        for joint, value in zip(joints, contract.joint_values(key), strict=True):
+            if not bound.admits(value):
                 raise SafetyError(
-                    f"startup check: policy action.{key} {gains}: {joint} {g:g} is outside {bound.describe()} "
-                    f"(the bound on gains.{key})"
+                    f"startup check: policy action.{key} {_fmt(getattr(contract.action, key))}: {joint} {value:g} is "
+                    f"outside {bound.describe()} (the bound on {field})"
                 )
-    bound = BOUNDS["action.scale"]
-    if not bound.admits(contract.action.scale):
-        raise SafetyError(
-            f"startup check: policy action.scale {contract.action.scale:g} is outside {bound.describe()} "
-            "(the bound on action.scale)"
-        )
     cs = contract.commands
     for name in BOUNDED_COMMANDS:
         if name in cs.names:
@@ -71,12 +66,16 @@ def check_contract(contract: PolicyContract, robot: RobotConfig) -> None:
                     f"safety.tilt_limit {tilt:g} rad (a commanded lean would trip the tilt check): expected inside "
                     f"(-{tilt:g}, {tilt:g})"
                 )
-    for leg, pose in contract.action.default_pos.items():
-        for j, q in zip(("hip", "thigh", "calf"), pose, strict=True):
-            i = robot.robot.joint_names.index(f"{leg}_{j}_joint")
-            lo, hi = robot.joints.pos_min[i], robot.joints.pos_max[i]
-            if not lo <= q <= hi:
-                raise SafetyError(f"startup check: policy default pose {leg}_{j} {q} rad is outside [{lo}, {hi}]")
+    for name, q in contract.action.joint_pose().items():
+        i = robot.robot.joint_names.index(name)
+        lo, hi = robot.joints.pos_min[i], robot.joints.pos_max[i]
+        if not lo <= q <= hi:
+            raise SafetyError(f"startup check: policy default pose {name.removesuffix('_joint')} {q} rad is outside "
+                              f"[{lo}, {hi}]")
+
+
+def _fmt(v: float | list[float]) -> str:
+    return f"{v:g}" if isinstance(v, float) else "[" + ", ".join(f"{x:g}" for x in v) + "]"
 
 
 def check_state(state: RobotState, robot: RobotConfig, *, crc_errors: int = 0, states_valid: int = 1) -> None:

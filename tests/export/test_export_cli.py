@@ -37,7 +37,8 @@ def test_export_prints_layout_parity_and_path(exported):
     out, text = exported
     lines = {line.split()[0]: line for line in text.splitlines()}
     assert "MAPPO R_Actor (GRU): obs 35 -> LayerNorm -> MLP [64, 64] -> GRU 64 x1" in lines["layout"]
-    assert "max abs error" in lines["parity"] and "<= tol 1e-05 over 200 steps" in lines["parity"]
+    assert "max abs error" in lines["parity"] and "max rel error" in lines["parity"]
+    assert "within atol 5e-05 + rtol 0.0001 |value| over 200 steps" in lines["parity"]
     assert "GRU reset at step 100" in lines["parity"]
     assert lines["wrote"].startswith(f"wrote       {out} (") and out.is_file()
 
@@ -54,10 +55,10 @@ def test_inspect_prints_io_sizes_provenance_and_contract(exported, capsys):
                    "timing: dt 0.02 s (50 Hz)", "gait (default trot"):
         assert needle in text, needle
     rows = [line.split() for line in text.splitlines()]
-    assert ["3", "3", "dof_vel", "0.05", "-"] in rows  # offset, size, term, scale, clip
-    assert ["34", "1", "agent_id", "1", "-"] in rows
+    assert ["3", "3", "dof_vel", "0.05", "-", "-"] in rows  # offset, size, term, scale, clip, history
+    assert ["34", "1", "agent_id", "1", "-", "-"] in rows
     assert ["1", "FR", "1", "FR_hip_joint,", "FR_thigh_joint,", "FR_calf_joint"] in rows
-    assert ["RL", "0.1", "1", "-1.5"] in rows  # default pose
+    assert ["7", "RL_thigh_joint", "1", "0.25", "20", "0.5"] in rows  # index, joint, default, scale, kp, kd
     assert ["trot", "2", "0.5", "0.5", "0", "0", "0.5"] in rows  # Delta_i per leg FL FR RL RR
     assert ["9", "footswing_height", "0.08", "0.15", "0.03", "0.35"] in rows
 
@@ -84,9 +85,10 @@ def test_export_errors_are_one_line_on_stderr(tmp_path, capsys):
 def test_export_refusal_prints_the_figure(tmp_path, capsys):
     out = tmp_path / "p.onnx"
     rc = main(["export", str(MASQ / "actor.pt"), "--spec", str(MASQ / "spec.toml"), "-o", str(out),
-               "--tol", "1e-12", "--steps", "40"])
+               "--atol", "1e-12", "--rtol", "0", "--steps", "40"])
     err = capsys.readouterr().err
-    assert rc == 1 and "max abs error" in err and "exceeds tol 1e-12" in err and not out.exists()
+    assert rc == 1 and not out.exists()
+    assert "max abs error" in err and "max rel error" in err and "exceed atol 1e-12 + rtol 0 * |value|" in err
 
 
 def test_export_of_a_bad_checkpoint(tmp_path, capsys):
@@ -128,4 +130,5 @@ def test_ppo_export_and_inspect(tmp_path, capsys):
     assert main(["inspect", str(out)]) == 0
     text = capsys.readouterr().out
     assert "obs [1, 45] float32" in text and "h_in" not in text
-    assert "actions (one row, 12 values in leg order)" in text
+    assert "action: q_des = default_pos + scale * clip(action, +-100); per joint (leg order):" in text
+    assert "0      FL_hip_joint    0.1      0.25   20  0.5" in text

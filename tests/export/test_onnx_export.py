@@ -137,11 +137,12 @@ def test_parity_failure_refuses_to_write_and_reports_the_figure(tmp_path):
     out = tmp_path / "policy.onnx"
     out.write_bytes(b"previous export")
     with pytest.raises(ExportError) as info:
-        export_policy(MASQ / "actor.pt", MASQ / "spec.toml", out, tol=1e-12)
+        export_policy(MASQ / "actor.pt", MASQ / "spec.toml", out, atol=1e-12, rtol=0.0)
     msg = str(info.value)
     report = info.value.report
-    assert report.max_abs_err > 1e-12 and not report.written
-    assert f"max abs error {report.max_abs_err:.3g} exceeds tol 1e-12" in msg
+    assert report.max_abs_err > 1e-12 and not report.written and report.parity.worst > 1.0
+    assert (f"max abs error {report.max_abs_err:.3g}, max rel error {report.max_rel_err:.3g} exceed atol 1e-12 + "
+            "rtol 0 * |value|") in msg
     assert f"{out} was not written" in msg and "\n" not in msg
     assert out.read_bytes() == b"previous export"  # the earlier file is untouched
     assert sorted(os.listdir(tmp_path)) == ["policy.onnx"]  # and the staged file is gone
@@ -174,8 +175,63 @@ def test_action_size_must_match_the_policy_kind(builders, write_pt, write_spec, 
 def test_too_few_steps_and_bad_tol_are_refused(tmp_path):
     with pytest.raises(ExportError, match="at least 8 steps"):
         export_policy(MASQ / "actor.pt", MASQ / "spec.toml", tmp_path / "p.onnx", steps=4)
-    with pytest.raises(ExportError, match="tol must be a number >= 0"):
-        export_policy(MASQ / "actor.pt", MASQ / "spec.toml", tmp_path / "p.onnx", tol=float("nan"))
+    with pytest.raises(ExportError, match="atol must be a number >= 0, got nan"):
+        export_policy(MASQ / "actor.pt", MASQ / "spec.toml", tmp_path / "p.onnx", atol=float("nan"))
+    with pytest.raises(ExportError, match="rtol must be a number >= 0, got -1"):
+        export_policy(MASQ / "actor.pt", MASQ / "spec.toml", tmp_path / "p.onnx", rtol=-1.0)
+
+
+def _large_output_actor(builders) -> dict:
+    """A healthy 128-wide, 2-layer recurrent actor whose actions reach about 30 (a large output layer)."""
+    sd = builders["mappo"](hidden=128, layer_n=2, recurrent_n=2, seed=3)
+    sd["act.action_out.fc_mean.weight"] = sd["act.action_out.fc_mean.weight"] * 20.0
+    return sd
+
+
+def test_a_large_output_actor_is_not_refused_for_float32_rounding(builders, write_pt, write_spec, tmp_path):
+    path, spec = write_pt(_large_output_actor(builders)), write_spec()
+    report = export_policy(path, spec, tmp_path / "p.onnx")
+    p = report.parity
+    big = np.abs(p_actions := _rollout_actions(report.path)).max()
+    assert big > 5.0, f"the actions should reach several units, got {big:.3g} (of {p_actions.shape})"
+    assert report.written and p.worst <= 1.0
+    assert 1e-5 < report.max_abs_err < 1e-4 and report.max_rel_err < 1e-4, report
+    # The former check, absolute error alone within 1e-5, refuses this healthy actor.
+    with pytest.raises(ExportError, match="exceed atol 1e-05 [+] rtol 0"):
+        export_policy(path, spec, tmp_path / "q.onnx", atol=1e-5, rtol=0.0)
+
+
+def _rollout_actions(path) -> np.ndarray:
+    policy = OnnxPolicy.load(path)
+    rng = np.random.default_rng(0)
+    return np.stack([policy.step(rng.standard_normal((4, 35)).astype(np.float32)).copy() for _ in range(50)])
+
+
+def test_a_wrong_weight_is_caught_by_the_default_tolerance(builders, write_pt, write_spec, tmp_path):
+    """The graph's first GRU weight off by 1e-3 of its value, one element: parity at the defaults refuses it."""
+    import onnx
+    import torch
+
+    from masq_deploy.export.checkpoint import load_checkpoint
+    from masq_deploy.export.onnx_export import _cuts, parity_observations, run_parity
+
+    path = write_pt(_large_output_actor(builders))
+    report = export_policy(path, write_spec(), tmp_path / "p.onnx")
+    model = onnx.load(str(report.path))
+    init = max(model.graph.initializer, key=lambda t: int(np.prod(t.dims)))
+    values = onnx.numpy_helper.to_array(init).copy()
+    flat = values.reshape(-1)
+    i = int(np.abs(flat).argmax())
+    flat[i] *= 1.001
+    init.CopyFrom(onnx.numpy_helper.from_array(values, init.name))
+    bad = tmp_path / "bad.onnx"
+    onnx.save(model, str(bad))
+    actor = load_checkpoint(path).build_actor("relu")
+    obs = parity_observations(200, 4, 35, seed=0, magnitude=100.0)
+    with torch.inference_mode():
+        wrong = run_parity(actor, OnnxPolicy.load(bad), obs, reset_step=_cuts(200)[2])
+        right = run_parity(actor, OnnxPolicy.load(report.path), obs, reset_step=_cuts(200)[2])
+    assert right.worst <= 1.0 and wrong.worst > 1.0, (right.worst, wrong.worst)
 
 
 def test_examples_regenerate_from_their_seed(tmp_path):

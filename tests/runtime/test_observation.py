@@ -86,3 +86,82 @@ def test_action_decoder_scales_hips_and_maps_legs() -> None:
     assert np.allclose(q[:3], ROBOT.joints.default_pos[:3])
     a[0] = 1000.0  # clipped to 100
     assert d.decode(a)[4] == pytest.approx(0.8 + 25.0)
+
+
+# ---- whole-body policies from other stacks: joint order by name, per-joint actions, history ---------------------
+GROUPED = [f"{leg}_{j}_joint" for j in ("hip", "thigh", "calf") for leg in ("FL", "FR", "RL", "RR")]
+
+
+def _single(**policy: object) -> dict:
+    return {"policy": {"kind": "single_agent", **policy}}
+
+
+def test_joint_order_by_name_reorders_joint_terms_and_actions() -> None:
+    c = PolicyContract.from_dict({**_single(joint_order=GROUPED), "obs_clip": 0.0,
+                                  "observation": [{"term": "dof_pos", "scale": 1.0}, {"term": "dof_vel"}]}, "t")
+    b = ObservationBuilder(c, ROBOT)
+    x = _inputs(c)
+    obs = b.build(x)
+    sdk = ROBOT.robot.joint_names
+    q_grouped = np.array([x.q[sdk.index(n)] for n in GROUPED])
+    default = np.array([c.action.joint_pose()[n] for n in GROUPED])
+    assert np.allclose(obs[0, :12], q_grouped - default)
+    assert np.allclose(obs[0, 12:], [x.dq[sdk.index(n)] for n in GROUPED])
+    # Action i drives GROUPED[i]: a unit action on index 1 (FR hip) moves SDK motor 0 (FR_hip) by the hip's scale.
+    d = ActionDecoder(c, ROBOT)
+    a = np.zeros((1, 12), np.float32)
+    a[0, 1] = 1.0
+    q = d.decode(a)
+    moved = np.flatnonzero(~np.isclose(q, d.default_pos_sdk))
+    assert moved.tolist() == [sdk.index("FR_hip_joint")] and np.isclose(q[moved[0]] - d.default_pos_sdk[moved[0]], 0.25)
+
+
+def test_per_joint_scale_gains_and_default_pose_follow_the_joint_order() -> None:
+    pose = {n: 0.01 * i for i, n in enumerate(GROUPED)}
+    c = PolicyContract.from_dict({**_single(joint_order=GROUPED), "action": {
+        "scale": [0.1 + 0.01 * i for i in range(12)], "kp": [20.0 + i for i in range(12)], "kd": 0.5,
+        "default_pos": pose}}, "t")
+    d = ActionDecoder(c, ROBOT)
+    sdk = ROBOT.robot.joint_names
+    for i, name in enumerate(GROUPED):
+        k = sdk.index(name)
+        assert d.kp[k] == 20.0 + i and d.default_pos_sdk[k] == pytest.approx(0.01 * i)
+    q = d.decode(np.ones((1, 12), np.float32))
+    assert np.allclose([q[sdk.index(n)] for n in GROUPED], [0.01 * i + 0.1 + 0.01 * i for i in range(12)])
+
+
+@pytest.mark.parametrize(("order", "fill"), [("oldest_first", "first"), ("newest_first", "zeros")])
+def test_history_stacks_frames_in_order_and_restarts_on_reset(order: str, fill: str) -> None:
+    c = PolicyContract.from_dict({**_single(), "observation": [
+        {"term": "projected_gravity", "history": 3, "history_order": order, "history_fill": fill, "scale": 2.0},
+        {"term": "base_lin_vel"}]}, "t")
+    assert c.obs_dim == 12 and c.term_slices()["base_lin_vel"] == slice(9, 12)
+    b = ObservationBuilder(c, ROBOT)
+    x = ObsInputs.zeros(c)
+
+    def frames(k: int) -> list[list[float]]:
+        x.projected_gravity[:] = [k, k + 0.5, -1.0]
+        x.base_lin_vel[:] = [k, 0.0, 0.0]
+        obs = b.build(x)[0]
+        assert obs[9] == k  # no history: this step's value only
+        f = obs[:9].reshape(3, 3) / 2.0
+        return (f if order == "oldest_first" else f[::-1]).tolist()  # oldest first
+
+    first = [[1.0, 1.5, -1.0]] * 3 if fill == "first" else [[0.0, 0.0, 0.0]] * 2 + [[1.0, 1.5, -1.0]]
+    assert frames(1) == first
+    assert frames(2) == [*first[1:], [2.0, 2.5, -1.0]]
+    assert frames(3) == [*first[2:], [2.0, 2.5, -1.0], [3.0, 3.5, -1.0]]
+    assert frames(4) == [[2.0, 2.5, -1.0], [3.0, 3.5, -1.0], [4.0, 4.5, -1.0]]
+    b.reset()
+    assert frames(9)[-1] == [9.0, 9.5, -1.0] and frames(9)[0] == ([9.0, 9.5, -1.0] if fill == "first" else [0.0] * 3)
+
+
+def test_clip_first_clips_the_raw_value_then_scales() -> None:
+    terms = [{"term": "base_lin_vel", "scale": 2.0, "clip": 1.0, "clip_first": True},
+             {"term": "projected_gravity", "scale": 2.0, "clip": 1.0}]
+    c = PolicyContract.from_dict({**_single(), "observation": terms}, "t")
+    x = ObsInputs.zeros(c)
+    x.base_lin_vel[:] = [3.0, 0.75, -0.25]
+    x.projected_gravity[:] = [3.0, 0.75, -0.25]
+    obs = ObservationBuilder(c, ROBOT).build(x)[0]
+    assert np.allclose(obs[:3], [2.0, 1.5, -0.5]) and np.allclose(obs[3:], [1.0, 1.0, -0.5])

@@ -180,7 +180,8 @@ def test_wrong_input_name(exported, tmp_path):
 
     msg = _load_error(_edited(exported["masq"], tmp_path / "renamed.onnx", rename))
     assert "graph has inputs ['observation', 'h_in'] and outputs ['actions', 'h_out']" in msg
-    assert "expected inputs ['obs', 'h_in'] -> outputs ['actions', 'h_out'] (recurrent)" in msg
+    assert "expected inputs ['obs', 'h_in'] -> outputs ['actions', 'h_out'] (GRU)" in msg
+    assert "['obs', 'h_in', 'c_in'] -> ['actions', 'h_out', 'c_out'] (LSTM)" in msg
 
 
 def test_file_without_contract_metadata(exported, tmp_path):
@@ -241,3 +242,74 @@ def test_runtime_never_imports_torch(exported):
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "(4, 3)"
+
+
+@pytest.fixture(scope="module")
+def lstm_policy(tmp_path_factory) -> tuple[Path, object]:
+    """A whole-body LSTM policy (2 layers of 16) as an ONNX file with h and c state, and its torch twin."""
+    torch = pytest.importorskip("torch")
+    from masq_deploy.contract import PolicyContract
+
+    class Net(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.rnn = torch.nn.LSTM(10, 16, num_layers=2)
+            self.out = torch.nn.Linear(16, 12)
+
+        def forward(self, obs, h, c):
+            y, (h2, c2) = self.rnn(obs.unsqueeze(0), (h, c))
+            return self.out(y.squeeze(0)), h2, c2
+
+    torch.manual_seed(0)
+    net = Net().eval()
+    path = tmp_path_factory.mktemp("lstm") / "lstm.onnx"
+    z = torch.zeros(2, 1, 16)
+    torch.onnx.export(net, (torch.zeros(1, 10), z, z), str(path), input_names=["obs", "h_in", "c_in"],
+                      output_names=["actions", "h_out", "c_out"], opset_version=17, dynamo=False)
+    contract = PolicyContract.from_dict({
+        "policy": {"kind": "single_agent"}, "obs_clip": 0.0,
+        "observation": [{"term": "projected_gravity"}, {"term": "base_lin_vel"}, {"term": "base_ang_vel"},
+                        {"term": "commands", "size": 1}],
+        "network": {"architecture": "rsl_rl_rnn", "obs_dim": 10, "act_dim": 12, "hidden": [16],
+                    "recurrent_n": 2, "rnn_hidden": 16, "rnn_type": "lstm"}}, "t")
+    model = onnx.load(str(path))
+    for key, value in (("masq_deploy.contract", contract.to_json()), ("masq_deploy.checkpoint_sha256", "0" * 64),
+                       ("masq_deploy.version", "0"), ("masq_deploy.source_checkpoint", "lstm.pt")):
+        model.metadata_props.add(key=key, value=value)
+    onnx.save(model, str(path))
+    return path, net
+
+
+def test_an_lstm_policy_carries_h_and_c_and_matches_torch(lstm_policy):
+    import torch
+
+    path, net = lstm_policy
+    policy = OnnxPolicy.load(path)
+    assert policy.recurrent and policy.state_names == (("h_in", "h_out"), ("c_in", "c_out"))
+    obs = _obs(1, 30, (1, 10))
+    h = c = torch.zeros(2, 1, 16)
+    with torch.inference_mode():
+        for k, o in enumerate(obs):
+            if k == 15:
+                policy.reset()
+                h = c = torch.zeros(2, 1, 16)
+            ref, h, c = net(torch.from_numpy(o), h, c)
+            np.testing.assert_allclose(policy.step(o), ref.numpy(), atol=1e-5, rtol=1e-5)
+            np.testing.assert_allclose(policy.state("c_in"), c.numpy(), atol=1e-5)
+            np.testing.assert_allclose(policy.hidden, h.numpy(), atol=1e-5)
+    assert np.abs(policy.state("c_in")).max() > 0.01
+    policy.reset()
+    assert not policy.state("c_in").any() and not policy.hidden.any()
+
+
+def test_an_lstm_graph_that_disagrees_with_its_contract_is_refused(lstm_policy, tmp_path):
+    path, _ = lstm_policy
+    data = _contract_json(path)
+    data["network"]["rnn_type"] = "gru"
+    gru = _edited(path, tmp_path / "gru.onnx", lambda m: _set_meta(m, "masq_deploy.contract", json.dumps(data)))
+    assert "graph carries h and c (an LSTM) but the contract says rnn_type = 'gru'" in _load_error(gru)
+    data = _contract_json(path)
+    data["network"]["rnn_hidden"] = 32
+    wide = _edited(path, tmp_path / "wide.onnx", lambda m: _set_meta(m, "masq_deploy.contract", json.dumps(data)))
+    msg = _load_error(wide)
+    assert "h_in [2, 1, 16] expected [2, 1, 32]" in msg and "c_in [2, 1, 16] expected [2, 1, 32]" in msg

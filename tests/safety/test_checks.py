@@ -46,15 +46,15 @@ def test_the_bundled_and_example_contracts_fit_the_robots_bounds() -> None:
 @pytest.mark.parametrize(
     ("contract", "message"),
     [
-        (_contract(kp=150.0), r"policy action.kp \[150.0, 150.0, 150.0\]: hip 150 is outside \(0, 100\] N m/rad "
+        (_contract(kp=150.0), r"policy action.kp 150: FL_hip_joint 150 is outside \(0, 100\] N m/rad "
                               r"\(the bound on gains.kp\)$"),
-        (_contract(kp=[40.0, 40.0, 0.0]), r"policy action.kp \[40.0, 40.0, 0.0\]: calf 0 is outside \(0, 100\]"),
+        (_contract(kp=[40.0, 40.0, 0.0]), r"policy action.kp \[40, 40, 0\]: FL_calf_joint 0 is outside \(0, 100\]"),
         (_contract(kd=[1.0, 12.0, 1.0]),
-         r"policy action.kd \[1.0, 12.0, 1.0\]: thigh 12 is outside \(0, 10\] N m s/rad"),
-        (_contract(kd=0.0), r"policy action.kd \[0.0, 0.0, 0.0\]: hip 0 is outside \(0, 10\]"),
-        (_contract(kp=float("nan")), r"policy action.kp \[nan, nan, nan\]: hip nan is outside"),
-        (_contract(scale=2.0), r"policy action.scale 2 is outside \(0, 0.5\] rad per unit action"),
-        (_contract(scale=0.0), r"policy action.scale 0 is outside \(0, 0.5\]"),
+         r"policy action.kd \[1, 12, 1\]: FL_thigh_joint 12 is outside \(0, 10\] N m s/rad"),
+        (_contract(kd=0.0), r"policy action.kd 0: FL_hip_joint 0 is outside \(0, 10\]"),
+        (_contract(kp=float("nan")), r"policy action.kp nan: FL_hip_joint nan is outside"),
+        (_contract(scale=2.0), r"policy action.scale 2: FL_hip_joint 2 is outside \(0, 0.5\] rad per unit action"),
+        (_contract(scale=0.0), r"policy action.scale 0: FL_hip_joint 0 is outside \(0, 0.5\]"),
         (_with_range("lin_vel_x", -1.0, 5.0), r"policy commands lin_vel_x range -1..5 is outside \[-2, 2\] m/s "
                                                r"\(the bound on commands.lin_vel_x\)$"),
         (_with_range("lin_vel_y", -3.0, 0.5), r"policy commands lin_vel_y range -3..0.5 is outside \[-1, 1\] m/s"),
