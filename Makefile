@@ -14,7 +14,7 @@ ARGS ?=
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -c constraints.txt -e '.[export,test]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[export,import,test]'
 	touch $(STAMP)
 
 dry-run: $(STAMP)

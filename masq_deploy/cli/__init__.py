@@ -21,6 +21,7 @@ _COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Calla
 _VERB_MODULES = (
     "masq_deploy.cli.config_cmd",
     "masq_deploy.cli.export_cmd",
+    "masq_deploy.cli.import_cmd",
     "masq_deploy.cli.sim_cmd",
     "masq_deploy.cli.run_cmd",
     "masq_deploy.cli.check_cmd",
