@@ -67,7 +67,11 @@ def run(args: argparse.Namespace) -> int:
     )
     print("  observation sources:")
     for term, sl in zip(c.observation, c.term_slices().values(), strict=True):
-        print(f"    [{sl.start:2d}:{sl.stop:2d}] {term.term:18s} {SOURCES[term.term]}")
+        frames = ""
+        if term.history > 1:
+            fill = "the first frame" if term.history_fill == "first" else "zeros"
+            frames = f" ({term.history} policy steps, {term.history_order.replace('_', ' ')}; after a reset {fill})"
+        print(f"    [{sl.start:2d}:{sl.stop:2d}] {term.term:18s} {SOURCES[term.term]}{frames}")
     cs = c.commands
     velocity = [(n, u) for n, u in zip(VELOCITY_COMMANDS, ("m/s", "m/s", "rad/s"), strict=True) if n in cs.names]
     if velocity:

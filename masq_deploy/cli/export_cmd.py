@@ -100,12 +100,13 @@ def describe_contract(c: PolicyContract) -> list[str]:
     out += _table(rows)
 
     out.append(f"timing: dt {c.policy.dt:g} s ({1.0 / c.policy.dt:g} Hz)")
-    out.append(f"gait (default {c.gait.default}; leg offsets Delta_i in cycles, legs in leg order)")
-    rows = [["gait", "freq Hz", "stance", *c.policy.leg_order]]
-    for name, g in c.gait.table.items():
-        offsets = c.leg_phase_offsets(name)
-        rows.append([name, f"{g.frequency:g}", f"{g.duration:g}", *(f"{d:g}" for d in offsets)])
-    out += _table(rows)
+    if any(t.term == "director" for t in c.observation):
+        out.append(f"gait (default {c.gait.default}; leg offsets Delta_i in cycles, legs in leg order)")
+        rows = [["gait", "freq Hz", "stance", *c.policy.leg_order]]
+        for name, g in c.gait.table.items():
+            offsets = c.leg_phase_offsets(name)
+            rows.append([name, f"{g.frequency:g}", f"{g.duration:g}", *(f"{d:g}" for d in offsets)])
+        out += _table(rows)
 
     cm = c.commands
     out.append(f"commands ({len(cm.names)})")
