@@ -18,7 +18,8 @@ import numpy as np
 from masq_deploy.contract import PolicyContract
 from masq_deploy.errors import ConfigError, ContractError, require_package
 from masq_deploy.importers.common import SourcePolicy
-from masq_deploy.importers.isaaclab_yaml import deploy_contract, env_contract
+from masq_deploy.importers.isaaclab_yaml import env_contract
+from masq_deploy.importers.unitree_deploy import deploy_contract
 
 __all__ = ["contract_from_deploy_yaml", "contract_from_env_yaml", "load", "load_unitree_rl_lab"]
 

@@ -96,7 +96,7 @@ def read_yaml(path: Path) -> dict[str, Any]:
 
 
 # ---- small readers ---------------------------------------------------------------------------------------------------
-class _Src:
+class ConfigSource:
     """A file and the one-line errors about its fields."""
 
     def __init__(self, path: Path) -> None:
@@ -151,7 +151,7 @@ def _func_name(func: Any) -> str:
     return str(func).rsplit(":", 1)[-1].rsplit(".", 1)[-1]
 
 
-def _joint_names(joint_order: list[str] | None, src: _Src) -> list[str]:
+def _joint_names(joint_order: list[str] | None, src: ConfigSource) -> list[str]:
     if joint_order is None:
         return list(ISAACLAB_GO2_JOINTS)
     if sorted(joint_order) != sorted(ISAACLAB_GO2_JOINTS):
@@ -164,10 +164,10 @@ def _collapse(values: list[float]) -> float | list[float]:
     return values[0] if len(set(values)) == 1 else values
 
 
-class _Terms:
+class TermTable:
     """Observation terms mapped one by one to masq-deploy terms."""
 
-    def __init__(self, src: _Src, where: str, map_term: dict[str, str] | None) -> None:
+    def __init__(self, src: ConfigSource, where: str, map_term: dict[str, str] | None) -> None:
         self.src, self.where, self.map_term = src, where, dict(map_term or {})
         self.terms: list[dict[str, Any]] = []
         self.mapped: set[str] = set()
@@ -237,7 +237,7 @@ class _Terms:
         return self.terms
 
 
-def _commands(ranges: Any, src: _Src, key: str) -> dict[str, list[Any]]:
+def command_section(ranges: Any, src: ConfigSource, key: str) -> dict[str, list[Any]]:
     """The three velocity commands with Isaac Lab's ranges, observed unscaled."""
     out: dict[str, list[Any]] = {"names": [], "scales": [], "defaults": [], "min": [], "max": []}
     for isaac, ours in _COMMANDS:
@@ -255,7 +255,7 @@ def _commands(ranges: Any, src: _Src, key: str) -> dict[str, list[Any]]:
     return out
 
 
-def _target_clip(bounds: list[list[float]], src: _Src, key: str, notes: list[str]) -> None:
+def target_clip(bounds: list[list[float]], src: ConfigSource, key: str, notes: list[str]) -> None:
     """Accept a per-joint clip of the joint targets only when it never binds; refuse otherwise."""
     if all(lo <= -_NO_OP_TARGET_CLIP and hi >= _NO_OP_TARGET_CLIP for lo, hi in bounds):
         notes.append(f"{key}: the joint-target clip ({bounds[0][0]:g}, {bounds[0][1]:g}) lies beyond any Go2 joint's "
@@ -265,7 +265,7 @@ def _target_clip(bounds: list[list[float]], src: _Src, key: str, notes: list[str
                         "(action.clip bounds the raw action); retrain without it or with bounds beyond +-2 pi")
 
 
-def _contract(name: str, description: str, dt: float, joints: list[str], terms: _Terms, action: dict[str, Any],
+def contract_dict(name: str, description: str, dt: float, joints: list[str], terms: TermTable, action: dict[str, Any],
               commands: dict[str, list[Any]]) -> dict[str, Any]:
     return {
         "policy": {"name": name, "kind": "single_agent", "activation": "elu", "dt": dt, "leg_order": list(LEGS),
@@ -281,8 +281,8 @@ def _contract(name: str, description: str, dt: float, joints: list[str], terms: 
 def env_contract(env_yaml: Path, *, joint_order: list[str] | None = None, map_term: dict[str, str] | None = None,
                  name: str | None = None) -> tuple[dict[str, Any], list[str]]:
     """The contract (no network section) from an Isaac Lab ``params/env.yaml``, and notes on what it assumed."""
-    src, env, notes = _Src(env_yaml), read_yaml(env_yaml), []
-    agent_src = _Src(env_yaml.parent / "agent.yaml")
+    src, env, notes = ConfigSource(env_yaml), read_yaml(env_yaml), []
+    agent_src = ConfigSource(env_yaml.parent / "agent.yaml")
     agent = read_yaml(agent_src.path) if agent_src.path.exists() else {}
     joints = _joint_names(joint_order, src)
     if joint_order is None:
@@ -303,7 +303,7 @@ def env_contract(env_yaml: Path, *, joint_order: list[str] | None = None, map_te
               "kp": kp, "kd": kd, "default_pos": dict(zip(joints, pose, strict=True))}
 
     run = env_yaml.resolve().parent.parent
-    contract = _contract(name or str(agent.get("experiment_name") or f"{run.parent.name}_{run.name}"),
+    contract = contract_dict(name or str(agent.get("experiment_name") or f"{run.parent.name}_{run.name}"),
                          f"imported from Isaac Lab run {run.name}", dt, joints, terms, action,
                          _env_commands(src, env, terms, notes))
     activation = str((agent.get("policy") or {}).get("activation", "elu"))
@@ -312,7 +312,8 @@ def env_contract(env_yaml: Path, *, joint_order: list[str] | None = None, map_te
     return contract, notes
 
 
-def _env_observations(src: _Src, env: dict[str, Any], map_term: dict[str, str] | None, notes: list[str]) -> _Terms:
+def _env_observations(src: ConfigSource, env: dict[str, Any], map_term: dict[str, str] | None,
+                      notes: list[str]) -> TermTable:
     """The policy group's terms, in vector order, with the group's history applied as Isaac Lab does."""
     group = src.get(env, "observations.policy")
     if group.get("concatenate_terms", True) is not True:
@@ -320,7 +321,7 @@ def _env_observations(src: _Src, env: dict[str, Any], map_term: dict[str, str] |
     if group.get("concatenate_dim", -1) not in (-1, 0):
         raise src.fail("observations.policy.concatenate_dim", f"expected -1, got {group['concatenate_dim']!r}")
     group_history = group.get("history_length")
-    terms = _Terms(src, "observations.policy", map_term)
+    terms = TermTable(src, "observations.policy", map_term)
     for key, cfg in group.items():
         if key in _GROUP_SETTINGS or not isinstance(cfg, dict) or "func" not in cfg:
             continue  # a group setting, or a term set to None
@@ -340,7 +341,7 @@ def _env_observations(src: _Src, env: dict[str, Any], map_term: dict[str, str] |
     return terms
 
 
-def _env_action(src: _Src, env: dict[str, Any], joints: list[str], pose: list[float], terms: _Terms,
+def _env_action(src: ConfigSource, env: dict[str, Any], joints: list[str], pose: list[float], terms: TermTable,
                 notes: list[str]) -> tuple[list[float], list[float]]:
     """Per-joint action scale and the default pose, from the one JointPositionAction over all 12 joints."""
     action_terms = {k: v for k, v in src.get(env, "actions").items() if isinstance(v, dict)}
@@ -358,7 +359,7 @@ def _env_action(src: _Src, env: dict[str, Any], joints: list[str], pose: list[fl
                                              f"{order}")
     scale = src.per_joint(src.get(act, "scale"), f"{key}.scale", joints)
     offset = pose if act.get("use_default_offset") else src.per_joint(act.get("offset", 0.0), f"{key}.offset", joints)
-    pose = _offset_pose(src, f"{key}.offset", pose, offset, terms, notes)
+    pose = offset_pose(src, f"{key}.offset", pose, offset, terms, notes)
     clip = act.get("clip")
     if clip is not None:
         if not isinstance(clip, dict):
@@ -369,11 +370,11 @@ def _env_action(src: _Src, env: dict[str, Any], joints: list[str], pose: list[fl
             if len(hits) > 1:
                 raise src.fail(f"{key}.clip", f"{joint} matches more than one key {hits}; expected at most one")
             bounds.append(src.numbers(clip[hits[0]], f"{key}.clip.{hits[0]}", 2) if hits else [-math.inf, math.inf])
-        _target_clip(bounds, src, f"{key}.clip", notes)
+        target_clip(bounds, src, f"{key}.clip", notes)
     return scale, pose
 
 
-def _env_commands(src: _Src, env: dict[str, Any], terms: _Terms, notes: list[str]) -> dict[str, list[Any]]:
+def _env_commands(src: ConfigSource, env: dict[str, Any], terms: TermTable, notes: list[str]) -> dict[str, list[Any]]:
     """The velocity commands from commands.base_velocity (its limit_ranges when it has them)."""
     base = (env.get("commands") or {}).get("base_velocity")
     key = "commands.base_velocity.ranges"
@@ -381,17 +382,17 @@ def _env_commands(src: _Src, env: dict[str, Any], terms: _Terms, notes: list[str
         if any(t["term"] == "commands" for t in terms.terms):
             raise src.fail("commands.base_velocity", "missing, but the policy observes velocity commands")
         notes.append("commands: no commands.base_velocity; the velocity commands stay at 0")
-        return _commands(None, src, key)
+        return command_section(None, src, key)
     if base.get("limit_ranges") is not None:
         key = "commands.base_velocity.limit_ranges"
         notes.append("commands: ranges from commands.base_velocity.limit_ranges (the curriculum's limits)")
     if base.get("heading_command"):
         notes.append("commands: training drove ang_vel_z from a heading controller (heading_command); here "
                      "ang_vel_yaw is commanded directly")
-    return _commands(src.get(env, key), src, key)
+    return command_section(src.get(env, key), src, key)
 
 
-def _gains(src: _Src, actuators: Any, joints: list[str], notes: list[str]) -> tuple[list[float], list[float]]:
+def _gains(src: ConfigSource, actuators: Any, joints: list[str], notes: list[str]) -> tuple[list[float], list[float]]:
     """kp and kd per joint from the actuator groups (each joint in exactly one group)."""
     if not isinstance(actuators, dict):
         raise src.fail("scene.robot.actuators", f"expected a mapping of actuator groups, got {actuators!r}")
@@ -426,7 +427,7 @@ def _gains(src: _Src, actuators: Any, joints: list[str], notes: list[str]) -> tu
     return gains["stiffness"], gains["damping"]
 
 
-def _action_joints(src: _Src, names: Any, preserve_order: bool, joints: list[str], key: str) -> list[str]:
+def _action_joints(src: ConfigSource, names: Any, preserve_order: bool, joints: list[str], key: str) -> list[str]:
     """The joints an action term drives, in its order (Isaac Lab's find_joints)."""
     exprs = [names] if isinstance(names, str) else list(names or [])
     if preserve_order:
@@ -437,7 +438,7 @@ def _action_joints(src: _Src, names: Any, preserve_order: bool, joints: list[str
     return [j for j in joints if any(src.fullmatch(e, j, f"{key}.joint_names") for e in exprs)]
 
 
-def _offset_pose(src: _Src, key: str, pose: list[float], offset: list[float], terms: _Terms,
+def offset_pose(src: ConfigSource, key: str, pose: list[float], offset: list[float], terms: TermTable,
                  notes: list[str]) -> list[float]:
     """One default pose for both the joint observation and the action offset."""
     if all(abs(a - b) <= 1e-6 for a, b in zip(pose, offset, strict=True)):
@@ -447,59 +448,3 @@ def _offset_pose(src: _Src, key: str, pose: list[float], offset: list[float], te
                             "observes from; masq-deploy has one default pose for both")
     notes.append(f"{key}: the action offset is the default pose (the policy observes no relative joint positions)")
     return offset
-
-
-# ---- unitree_rl_lab deploy.yaml --------------------------------------------------------------------------------------
-def deploy_contract(deploy_yaml: Path, *, joint_order: list[str] | None = None, map_term: dict[str, str] | None = None,
-                    name: str | None = None) -> tuple[dict[str, Any], list[str]]:
-    """The contract (no network section) from a unitree_rl_lab ``params/deploy.yaml``, and notes."""
-    src, cfg = _Src(deploy_yaml), read_yaml(deploy_yaml)
-    notes = ["deploy.yaml rounds every number to 3 significant digits (unitree_rl_lab export_deploy_cfg)"]
-    ids = src.get(cfg, "joint_ids_map")
-    if not isinstance(ids, list) or sorted(ids) != list(range(12)) or not all(isinstance(i, int) for i in ids):
-        raise src.fail("joint_ids_map", f"expected the 12 SDK indices 0..11 once each, got {ids!r}")
-    joints = [SDK_JOINTS[i] for i in ids]
-    if joint_order is not None and list(joint_order) != joints:
-        raise src.fail("joint_ids_map", f"gives the joint order {joints}, not --joint-order {list(joint_order)}")
-    dt = src.number(src.get(cfg, "step_dt"), "step_dt")
-    stiffness = src.numbers(src.get(cfg, "stiffness"), "stiffness", 12)
-    damping = src.numbers(src.get(cfg, "damping"), "damping", 12)
-    kp, kd = [stiffness[i] for i in ids], [damping[i] for i in ids]  # SDK order -> policy order
-    pose = src.numbers(src.get(cfg, "default_joint_pos"), "default_joint_pos", 12)
-
-    terms = _Terms(src, "observations", map_term)
-    for key, term in src.get(cfg, "observations").items():
-        term = term if isinstance(term, dict) else {}
-        history = term.get("history_length", 1)
-        if not isinstance(history, int) or history < 1:
-            raise src.fail(f"observations.{key}.history_length", f"expected a whole number >= 1, got {history!r}")
-        terms.add(key, key, term, history)
-    terms.finish()
-
-    actions = {k: v for k, v in src.get(cfg, "actions").items() if isinstance(v, dict)}
-    if list(actions) != ["JointPositionAction"]:
-        raise src.fail("actions", f"expected one JointPositionAction term, got {sorted(actions)}")
-    act = actions["JointPositionAction"]
-    joint_ids = act.get("joint_ids")
-    if not (joint_ids is None or joint_ids == slice(None) or joint_ids == list(range(12))):
-        raise src.fail("actions.JointPositionAction.joint_ids", f"expected all 12 joints in order, got {joint_ids!r}")
-    raw_scale = src.get(act, "scale")
-    scale = src.numbers(raw_scale, "actions.JointPositionAction.scale", 12) if isinstance(raw_scale, list) \
-        else [src.number(raw_scale, "actions.JointPositionAction.scale")] * 12
-    offset = src.numbers(act.get("offset", [0.0] * 12), "actions.JointPositionAction.offset", 12)
-    pose = _offset_pose(src, "actions.JointPositionAction.offset", pose, offset, terms, notes)
-    if act.get("clip") is not None:
-        clip = act["clip"]
-        if not isinstance(clip, list) or len(clip) != 12:
-            raise src.fail("actions.JointPositionAction.clip", f"expected 12 [min, max] pairs, got {clip!r}")
-        bounds = [src.numbers(b, f"actions.JointPositionAction.clip[{i}]", 2) for i, b in enumerate(clip)]
-        _target_clip(bounds, src, "actions.JointPositionAction.clip", notes)
-
-    commands = _commands(src.get(cfg, "commands.base_velocity.ranges"), src, "commands.base_velocity.ranges")
-    run = deploy_yaml.resolve().parent.parent
-    action = {"scale": scale, "hip_scale_reduction": 1.0, "clip": 0.0, "kp": kp, "kd": kd,
-              "default_pos": dict(zip(joints, pose, strict=True))}
-    contract = _contract(name or f"{run.parent.name}_{run.name}", f"imported from unitree_rl_lab run {run.name}", dt,
-                         joints, terms, action, commands)
-    return contract, notes
-
