@@ -40,6 +40,7 @@ def _add(p: argparse.ArgumentParser) -> None:
 @command("check", help="check that a policy fits a robot, and where each observation comes from", add_arguments=_add)
 def run(args: argparse.Namespace) -> int:
     """Load both, run the startup checks that need no robot, print the observation's sources."""
+    # Imported when the verb runs: `masq-deploy --help` imports every verb's module.
     from masq_deploy.config import load_robot_config
     from masq_deploy.joints import JointMap
     from masq_deploy.runtime.gait import VELOCITY_COMMANDS

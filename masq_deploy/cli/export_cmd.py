@@ -12,7 +12,15 @@ from pathlib import Path
 
 from masq_deploy.cli import argtypes, command
 from masq_deploy.contract import PolicyContract
+from masq_deploy.export import export_policy
 from masq_deploy.export.parity import ATOL, RTOL
+from masq_deploy.runtime.onnx_policy import (
+    META_CHECKPOINT_SHA256,
+    META_SOURCE_CHECKPOINT,
+    META_VERSION,
+    OnnxPolicy,
+    graph_parameter_count,
+)
 
 
 def _add_export(p: argparse.ArgumentParser) -> None:
@@ -32,8 +40,6 @@ def _add_export(p: argparse.ArgumentParser) -> None:
 @command("export", help="export a training checkpoint to a verified ONNX policy", add_arguments=_add_export)
 def run_export(args: argparse.Namespace) -> int:
     """Export, print the layout found, the parity figure and the written file."""
-    from masq_deploy.export import export_policy
-
     r = export_policy(args.checkpoint, args.spec, args.out, steps=args.steps, atol=args.atol, rtol=args.rtol,
                       seed=args.seed)
     p = r.parity
@@ -120,15 +126,7 @@ def describe_contract(c: PolicyContract) -> list[str]:
 @command("inspect", help="show an exported policy's inputs, outputs and contract", add_arguments=_add_inspect)
 def run_inspect(args: argparse.Namespace) -> int:
     """Load the policy with the runtime's own checks, then print what it holds."""
-    import onnx
-
-    from masq_deploy.runtime.onnx_policy import (
-        META_CHECKPOINT_SHA256,
-        META_SOURCE_CHECKPOINT,
-        META_VERSION,
-        OnnxPolicy,
-        graph_parameter_count,
-    )
+    import onnx  # a few hundred ms to load: only for this verb
 
     policy = OnnxPolicy.load(args.policy)
     c = policy.contract

@@ -7,10 +7,11 @@ The file written is the same self-describing policy ``export`` writes: ``inspect
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 from masq_deploy.cli import argtypes, command
-from masq_deploy.contract import ALL_JOINTS, LEG_JOINTS, LEGS, OBS_TERMS
+from masq_deploy.contract import ALL_JOINTS, LEG_JOINTS, LEGS, OBS_TERMS, PolicyContract
 from masq_deploy.export.parity import ATOL, RTOL
 from masq_deploy.importers import FORMATS
 
@@ -68,9 +69,7 @@ def _add_import(p: argparse.ArgumentParser) -> None:
          add_arguments=_add_import)
 def run_import(args: argparse.Namespace) -> int:
     """Read the source, write the verified file, print what was read, assumed and measured."""
-    import dataclasses
-
-    from masq_deploy.contract import PolicyContract
+    # Imported when the verb runs: `masq-deploy --help` imports every verb's module.
     from masq_deploy.importers import load_source, write_imported
 
     src = load_source(args.format, args.source, config=args.config, spec=args.spec, onnx=args.onnx,

@@ -324,7 +324,8 @@ class Checkpoint:
             A :class:`~masq_deploy.export.actor.RecurrentActor` or :class:`~masq_deploy.export.actor.MlpActor`.
         """
         require_package("torch", "export")
-        from masq_deploy.export.actor import MlpActor, RecurrentActor
+        from masq_deploy.export.actor import MlpActor, RecurrentActor  # imports torch
+
 
         s = self.spec
         if s.recurrent:

@@ -137,7 +137,7 @@ def with_network(contract: PolicyContract, actor: ActorSpec, source: str) -> Pol
     return PolicyContract.from_dict(data, source)
 
 
-def _cuts(steps: int) -> list[int]:
+def segment_starts(steps: int) -> list[int]:
     """Segment boundaries: the first step of each segment, then ``steps``."""
     return [round(steps * q) for q in (0.0, 0.25, 0.5, 0.75, 1.0)]
 
@@ -160,7 +160,7 @@ def parity_observations(steps: int, num_agents: int, obs_dim: int, *, seed: int,
     """
     rng = np.random.default_rng(seed)
     shape = (num_agents, obs_dim)
-    cut = _cuts(steps)
+    cut = segment_starts(steps)
     out = np.empty((steps, *shape), np.float32)
     out[cut[0]:cut[1]] = rng.standard_normal((cut[1] - cut[0], *shape))
     t = np.arange(cut[2] - cut[1])[:, None, None] * 0.02
@@ -213,7 +213,7 @@ def run_parity(actor: nn.Module, policy: OnnxPolicy, obs: np.ndarray, reset_step
             if state is not None:
                 hid_err[k] = agree.add(state.transpose(0, 1).numpy(), policy.hidden)
     worst = np.maximum(act_err, hid_err)
-    cut = _cuts(steps)
+    cut = segment_starts(steps)
     segments = {name: float(worst[cut[i]:cut[i + 1]].max(initial=0.0)) for i, name in enumerate(PARITY_SEGMENTS)}
     finite = agree.finite
     return ParityResult(max_abs_err=agree.max_abs if finite else float("nan"), max_rel_err=agree.max_rel,
@@ -234,7 +234,7 @@ def trace_onnx(actor: nn.Module, spec: ActorSpec, num_agents: int) -> bytes:
         The model's bytes.
     """
     torch = require_package("torch", "export")
-    from masq_deploy.export.actor import StepGraph
+    from masq_deploy.export.actor import StepGraph  # imports torch
 
     args: tuple[Any, ...] = (torch.zeros(num_agents, spec.obs_dim),)
     names_in, names_out = ["obs"], ["actions"]
@@ -283,7 +283,7 @@ def _finish_model(raw: bytes, contract: PolicyContract, ckpt: Checkpoint) -> byt
 
 
 @contextlib.contextmanager
-def _staged(out: Path, data: bytes) -> Iterator[Path]:
+def staged_file(out: Path, data: bytes) -> Iterator[Path]:
     """``data`` in a temporary file beside ``out`` (same file system, so the final move is atomic).
 
     The file is deleted on exit unless the caller moved it into place. It is created with ``open(..., "xb")``
@@ -339,8 +339,8 @@ def export_policy(checkpoint: str | Path, spec: str | Path, out: str | Path, *, 
 
     magnitude = contract.obs_clip if contract.obs_clip > 0 else 100.0
     obs = parity_observations(steps, contract.num_agents, ckpt.spec.obs_dim, seed=seed, magnitude=magnitude)
-    with _staged(out, data) as tmp:
-        parity = run_parity(actor, OnnxPolicy.load(tmp), obs, reset_step=_cuts(steps)[2], atol=atol, rtol=rtol)
+    with staged_file(out, data) as tmp:
+        parity = run_parity(actor, OnnxPolicy.load(tmp), obs, reset_step=segment_starts(steps)[2], atol=atol, rtol=rtol)
         ok = parity.finite and parity.worst <= 1.0
         if ok:
             num_params = graph_parameter_count(tmp)

@@ -20,6 +20,7 @@ import numpy as np
 import masq_deploy
 from masq_deploy.contract import PolicyContract
 from masq_deploy.errors import ExportError
+from masq_deploy.export.onnx_export import parity_observations, segment_starts, staged_file
 from masq_deploy.export.parity import ATOL, RTOL, Agreement
 from masq_deploy.runtime.onnx_policy import (
     META_CHECKPOINT_SHA256,
@@ -90,6 +91,7 @@ def sha256_of(path: Path) -> str:
 
 def finish_graph(src: SourcePolicy, sha256: str) -> bytes:
     """The graph with masq-deploy's metadata, checked by the ONNX checker, every weight inside."""
+    # onnx loads in a few hundred ms: imported when a file is written, not when the package is.
     import onnx
     from onnx.external_data_helper import uses_external_data
 
@@ -146,8 +148,6 @@ def write_imported(src: SourcePolicy, out: str | Path, *, steps: int = 200, atol
             graph the ONNX checker refuses, or a bad argument.
         PolicyLoadError: The graph's inputs and outputs do not match the contract.
     """
-    from masq_deploy.export.onnx_export import _cuts, _staged, parity_observations
-
     if steps < 8:
         raise ExportError(f"parity needs at least 8 steps (four segments and a reset), got {steps}")
     for name, value in (("atol", atol), ("rtol", rtol)):
@@ -159,8 +159,8 @@ def write_imported(src: SourcePolicy, out: str | Path, *, steps: int = 200, atol
     c = src.contract
     magnitude = c.obs_clip if c.obs_clip > 0 else 10.0
     obs = parity_observations(steps, 1, c.obs_dim, seed=seed, magnitude=magnitude)
-    reset_step = _cuts(steps)[2]
-    with _staged(out, data) as tmp:
+    reset_step = segment_starts(steps)[2]
+    with staged_file(out, data) as tmp:
         agree = parity_rollout(src.reference, OnnxPolicy.load(tmp), obs, reset_step, atol=atol, rtol=rtol)
         if agree.ok:
             os.replace(tmp, out)

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 from masq_deploy.contract import PolicyContract
 from masq_deploy.errors import CheckpointError, ContractError, require_package
+from masq_deploy.export.checkpoint import load_checkpoint
 from masq_deploy.importers.common import SourcePolicy
 from masq_deploy.importers.torch_nets import (
     ACTIVATIONS,
@@ -314,8 +315,6 @@ def build_step_module(actor: RslActor, activation: str) -> nn.Module:
 
 def _export_mlp(path: Path, activation: str, actor: RslActor) -> nn.Module | None:
     """export's own MlpActor for a plain rsl_rl ActorCritic it reads (None where its layout does not fit)."""
-    from masq_deploy.export.checkpoint import load_checkpoint
-
     fits = (actor.wrapper == "model_state_dict" and not actor.recurrent and actor.out_rows == actor.act_dim
             and activation in ("elu", "relu", "tanh"))
     if not fits:

@@ -213,7 +213,7 @@ def test_a_wrong_weight_is_caught_by_the_default_tolerance(builders, write_pt, w
     import torch
 
     from masq_deploy.export.checkpoint import load_checkpoint
-    from masq_deploy.export.onnx_export import _cuts, parity_observations, run_parity
+    from masq_deploy.export.onnx_export import parity_observations, run_parity, segment_starts
 
     path = write_pt(_large_output_actor(builders))
     report = export_policy(path, write_spec(), tmp_path / "p.onnx")
@@ -229,8 +229,8 @@ def test_a_wrong_weight_is_caught_by_the_default_tolerance(builders, write_pt, w
     actor = load_checkpoint(path).build_actor("relu")
     obs = parity_observations(200, 4, 35, seed=0, magnitude=100.0)
     with torch.inference_mode():
-        wrong = run_parity(actor, OnnxPolicy.load(bad), obs, reset_step=_cuts(200)[2])
-        right = run_parity(actor, OnnxPolicy.load(report.path), obs, reset_step=_cuts(200)[2])
+        wrong = run_parity(actor, OnnxPolicy.load(bad), obs, reset_step=segment_starts(200)[2])
+        right = run_parity(actor, OnnxPolicy.load(report.path), obs, reset_step=segment_starts(200)[2])
     assert right.worst <= 1.0 and wrong.worst > 1.0, (right.worst, wrong.worst)
 
 
