@@ -35,6 +35,7 @@ LEG_JOINTS = ("hip", "thigh", "calf")
 ALL_JOINTS = tuple(f"{leg}_{j}_joint" for leg in LEGS for j in LEG_JOINTS)
 HISTORY_ORDERS = ("oldest_first", "newest_first")
 HISTORY_FILLS = ("first", "zeros")
+ACTIVATIONS = ("relu", "tanh", "elu", "selu", "crelu", "lrelu", "sigmoid", "identity")
 ARCHITECTURES = ("mappo_rnn", "harl_rnn", "mlp", "onnx_graph", "rsl_rl_rnn", "torchscript")
 
 #: The 15 walk-these-ways commands MASQ reuses, in order, with their observation scales and defaults.
@@ -108,9 +109,10 @@ class PolicySection:
     name: str = "policy"
     #: ``multi_agent`` (MASQ: one actor shared by the legs) or ``single_agent`` (whole body).
     kind: str = dataclasses.field(default="multi_agent", metadata={"choices": ("multi_agent", "single_agent")})
-    #: Hidden-layer activation; not visible in a state_dict.
+    #: Hidden-layer activation; not visible in a state_dict. rsl_rl's names: an imported policy may use any of them,
+    #: ``export`` builds relu, tanh and elu.
     #: Defaults to relu for multi_agent (MAPPO's default) and elu for single_agent (rsl_rl's default).
-    activation: str | None = dataclasses.field(default=None, metadata={"choices": ("relu", "tanh", "elu")})
+    activation: str | None = dataclasses.field(default=None, metadata={"choices": ACTIVATIONS})
     #: Policy period (s): one action per dt; the command loop runs faster and holds the target.
     dt: float = dataclasses.field(default=0.02, metadata={"min": 0.001, "max": 1.0})
     #: Leg order of the agents (multi_agent) or of the action vector (single_agent).

@@ -42,6 +42,9 @@ if TYPE_CHECKING:
 #: The parity rollout's observation segments, in order; the GRU state is reset where "constant" begins.
 PARITY_SEGMENTS = ("random", "sinusoid", "constant", "large")
 
+#: The activations export's actors are built with.
+EXPORT_ACTIVATIONS = ("relu", "tanh", "elu")
+
 #: ONNX opset: 17 is the first with a LayerNormalization operator, which onnxruntime runs as one fused kernel.
 OPSET = 17
 
@@ -114,6 +117,10 @@ def check_compatible(contract: PolicyContract, ckpt: Checkpoint, spec_path: Path
         ContractError: Policy kind vs layout, observation size or action size disagree.
     """
     a = ckpt.spec
+    if contract.policy.activation not in EXPORT_ACTIVATIONS:
+        raise ContractError(f"{spec_path}: policy.activation = {contract.policy.activation!r}: export builds "
+                            f"{', '.join(EXPORT_ACTIVATIONS)}; a policy with another activation comes in through "
+                            "'masq-deploy import'")
     recurrent_layouts = ("mappo_rnn", "harl_rnn")
     if contract.multi_agent and a.layout not in recurrent_layouts:
         raise ContractError(f"{spec_path}: policy.kind = 'multi_agent' but {ckpt.path} holds a {a.layout} actor "

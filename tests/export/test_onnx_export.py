@@ -252,3 +252,13 @@ def test_package_imports_do_not_import_torch():
             "from masq_deploy.cli import build_parser; build_parser(); print('torch' in sys.modules)")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "False"
+
+
+def test_an_activation_export_cannot_build_is_refused_in_one_line(tmp_path):
+    spec = tmp_path / "spec.toml"
+    spec.write_text((MASQ / "spec.toml").read_text().replace('activation = "relu"', 'activation = "selu"'))
+    assert 'activation = "selu"' in spec.read_text()
+    with pytest.raises(ContractError) as info:
+        export_policy(MASQ / "actor.pt", spec, tmp_path / "p.onnx")
+    assert str(info.value) == (f"{spec}: policy.activation = 'selu': export builds relu, tanh, elu; a policy with "
+                               "another activation comes in through 'masq-deploy import'")
