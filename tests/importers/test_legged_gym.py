@@ -89,7 +89,7 @@ def test_lstm_with_cfg_dump(tmp_path: Path) -> None:
 def test_lstm_rebuilt_with_leaky_relu(tmp_path: Path) -> None:
     path = write_policy_lstm(tmp_path, activation=torch.nn.LeakyReLU, hidden=(32, 32))
     src = legged_gym.load(path, config=write_go2_yaml(tmp_path))
-    assert any("lrelu" in n for n in src.notes)
+    assert src.contract.policy.activation == "lrelu"  # rsl_rl's name, recorded as the graph has it
     assert rollout(src) <= 1.0
 
 
