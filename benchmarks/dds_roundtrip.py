@@ -24,18 +24,21 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
 
+from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet  # noqa: E402
+from cyclonedds.domain import DomainParticipant  # noqa: E402
+from cyclonedds.pub import DataWriter  # noqa: E402
+from cyclonedds.sub import DataReader  # noqa: E402
+from cyclonedds.topic import Topic  # noqa: E402
 from cyclonedds.util import duration  # noqa: E402
 from dds_helpers import free_domain, loopback_dds  # noqa: E402
 
+from masq_deploy.drivers.go2.codec import LowCmdBuffer, LowStateBuffer  # noqa: E402
+from masq_deploy.drivers.go2.dds_raw import take_raw, write_raw  # noqa: E402
+from masq_deploy.drivers.go2.msgs import LowCmd_, LowState_  # noqa: E402
+from masq_deploy.drivers.go2.rpc import READER_QOS, WRITER_QOS  # noqa: E402
+
 
 def _endpoints(domain: int, reader_type, writer_type, read_topic: str, write_topic: str):
-    from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet
-    from cyclonedds.domain import DomainParticipant
-    from cyclonedds.pub import DataWriter
-    from cyclonedds.sub import DataReader
-    from cyclonedds.topic import Topic
-
-    from masq_deploy.drivers.go2.rpc import READER_QOS, WRITER_QOS
 
     dp = DomainParticipant(domain)
     reader = DataReader(dp, Topic(dp, read_topic, reader_type), qos=READER_QOS)
@@ -48,8 +51,6 @@ def _endpoints(domain: int, reader_type, writer_type, read_topic: str, write_top
 
 def robot(domain: int, seconds: float, mode: str) -> None:
     """Publish LowState at 500 Hz and time the answers."""
-    from masq_deploy.drivers.go2.codec import LowCmdBuffer, LowStateBuffer, take_raw, write_raw
-    from masq_deploy.drivers.go2.msgs import LowCmd_, LowState_
 
     loopback_dds()
     dp, reader, writer, waitset = _endpoints(domain, LowCmd_, LowState_, "rt/lowcmd", "rt/lowstate")
@@ -98,8 +99,6 @@ def robot(domain: int, seconds: float, mode: str) -> None:
 
 def controller(domain: int, seconds: float, mode: str) -> dict:
     """Answer every LowState with a LowCmd; returns the per-message costs."""
-    from masq_deploy.drivers.go2.codec import LowCmdBuffer, LowStateBuffer, take_raw, write_raw
-    from masq_deploy.drivers.go2.msgs import LowCmd_, LowState_
 
     dp, reader, writer, waitset = _endpoints(domain, LowState_, LowCmd_, "rt/lowstate", "rt/lowcmd")
     rx, tx = LowStateBuffer(), LowCmdBuffer()
@@ -155,7 +154,6 @@ def main() -> int:
         ctrl = controller(domain, args.seconds, mode)
         out, _ = proc.communicate(timeout=args.seconds + 30)
         results[mode] = {"roundtrip": json.loads(out.strip().splitlines()[-1]), "controller": ctrl}
-    from masq_deploy.drivers.go2.codec import LowCmdBuffer, LowStateBuffer
 
     for mode, r in results.items():
         rt, c = r["roundtrip"], r["controller"]

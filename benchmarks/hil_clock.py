@@ -43,7 +43,7 @@ def one_run(clock: str, runs_dir: Path) -> dict:
     ticks = re.search(r"^ticks (\d+) at (\d+) Hz", text, re.M)
     latency = re.search(r"^command latency .*: median (\S+), p95 (\S+), max (\S+) ticks", text, re.M)
     events = [json.loads(line) for f in out_dir.glob("*/events.jsonl") for line in f.read_text().splitlines()]
-    moves = {ev.get("reason", "").split(":")[0] for ev in events if ev.get("kind") == "transition"}
+    moves = {f"{ev['from']} -> {ev['to']}" for ev in events if ev.get("kind") == "transition"}
     walked = {"PASSIVE -> STAND", "STAND -> POLICY", "POLICY -> SIT"} <= moves
     sim_s = int(ticks.group(1)) / int(ticks.group(2)) if ticks else 0.0
     clean = proc.returncode == 0 and ended is not None and ended.group(1) == "finished (mode PASSIVE)" and walked

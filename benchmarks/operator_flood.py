@@ -42,7 +42,14 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests" / "remote"))
 
+import zenoh  # noqa: E402
 from link_helpers import free_endpoint  # noqa: E402
+
+from masq_deploy.config import load_robot_config  # noqa: E402
+from masq_deploy.errors import MasqDeployError  # noqa: E402
+from masq_deploy.remote import messages as m  # noqa: E402
+from masq_deploy.remote.link_config import LinkConfig, RemoteLinkError, open_session  # noqa: E402
+from masq_deploy.remote.operator_link import OperatorLink, TelemetryListener  # noqa: E402
 
 #: The walking command (m/s, m/s, rad/s); the flood's twists repeat it.
 COMMAND = (0.3, 0.0, 0.0)
@@ -68,11 +75,6 @@ def cpu_times() -> tuple[int, int]:
 # ---- the flooder (a process of its own) ---------------------------------------------------------------
 def flood(endpoint: str, seconds: float) -> None:
     """Put cmd/mode and cmd/twist as fast as one Python thread can for ``seconds``; print what was sent."""
-    import zenoh
-
-    from masq_deploy.remote import messages as m
-    from masq_deploy.remote.config import LinkConfig, RemoteLinkError, open_session
-
     for attempt in range(20):  # scheduled idle on a busy host, its first connection may time out
         try:
             session = open_session(LinkConfig.for_operator(endpoint))
@@ -109,10 +111,6 @@ class Watch:
     """The benchmark's operator: telemetry (mode, roll and pitch) and the one e-stop."""
 
     def __init__(self, endpoint: str, timeout_s: float = 90.0) -> None:
-        from masq_deploy.errors import MasqDeployError
-        from masq_deploy.remote.config import LinkConfig
-        from masq_deploy.remote.operator import OperatorLink, TelemetryListener
-
         self.lock = threading.Lock()
         self.mode = None
         self.walking_tilt = 0.0
@@ -152,8 +150,6 @@ class Watch:
 
 def one_run(kind: str, args: argparse.Namespace, runs_dir: Path) -> dict:
     """A walking dry run, flooded or not, ended by one e-stop; what its run directory says."""
-    from masq_deploy.config import load_robot_config
-
     ep = free_endpoint()
     out = Path(tempfile.mkdtemp(dir=runs_dir))
     cmd = [sys.executable, "-m", "masq_deploy.cli", "dry-run", "--auto", "--clock", "wall", "--no-record",
@@ -290,8 +286,6 @@ def ratio(rows: list[dict], key: str) -> float:
 
 
 def summary(rows: list[dict]) -> list[str]:
-    from masq_deploy.config import load_robot_config
-
     flood = [r for r in rows if r["kind"] == "flood"]
     rate = round(statistics.median(r["flood"]["per_s"] for r in flood))
     p99r, maxr = ratio(rows, "p99_us"), ratio(rows, "max_ms")

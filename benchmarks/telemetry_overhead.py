@@ -37,7 +37,7 @@ from masq_deploy.runtime.loop import ControlLoop  # noqa: E402
 from masq_deploy.runtime.onnx_policy import OnnxPolicy  # noqa: E402
 from masq_deploy.runtime.operator import OperatorInput  # noqa: E402
 from masq_deploy.safety.supervisor import Mode, Supervisor  # noqa: E402
-from masq_deploy.telemetry.report import Recording  # noqa: E402
+from masq_deploy.telemetry.recording import Recording  # noqa: E402
 from masq_deploy.telemetry.rerun_sink import RerunSink  # noqa: E402
 from masq_deploy.telemetry.tap import TelemetryTap  # noqa: E402
 

@@ -1,6 +1,6 @@
 """Training speed of the reference student: one batch gradient against two shards side by side.
 
-Each case times optimizer steps of :func:`masq_deploy.reference.train.train_epoch` on the same synthetic batch
+Each case times optimizer steps of :func:`masq_deploy.training.student.train_epoch` on the same synthetic batch
 (16 episodes, four legs each, 50-step chunks, H = 128), one torch thread per shard:
 
 - ``whole``: the batch's gradient in one piece (``grad_shards=1``), the baseline.
@@ -21,7 +21,7 @@ import time
 
 import torch
 
-from masq_deploy.reference.train import ShardedGradient, build_student, shard_slices
+from masq_deploy.training.student import ShardedGradient, build_student, shard_slices
 
 
 def ms_per_step(shards: int, threads: bool, seconds: float, episodes: int = 16, hidden: int = 128) -> float:

@@ -318,6 +318,52 @@ class HeadingSection:
 
 
 @dataclasses.dataclass(kw_only=True, frozen=True)
+class EstimatorConfig:
+    """State estimator parameters (see :mod:`masq_deploy.runtime.estimator`).
+
+    Force thresholds are in the unit of ``RobotState.foot_force``: N in the MuJoCo fake; the real Go2 reports raw
+    sensor counts, so calibrate them per robot (standing load per foot is about a quarter of the robot's weight,
+    ~37 N)."""
+
+    #: Foot force above which a foot enters contact (N or sensor units).
+    contact_on_n: float = 20.0
+    #: Foot force below which a foot leaves contact (N or sensor units); below contact_on_n (hysteresis).
+    contact_off_n: float = 10.0
+    #: Time after touchdown during which a stance leg is not trusted at all (s): impact and slide.
+    touchdown_delay_s: float = 0.006
+    #: Time over which a stance leg's weight then ramps from 0 to 1 (s).
+    touchdown_ramp_s: float = 0.02
+    #: Std of one fully weighted stance leg's velocity reading (m/s): joint velocity noise, foot slip.
+    leg_vel_std: float = 0.1
+    #: Std of each accelerometer sample (m/s^2) at the update rate, including vibration and model error.
+    acc_noise_std: float = 1.0
+    #: Random-walk density of the accelerometer bias (m/s^2 per sqrt(s)).
+    acc_bias_walk: float = 0.02
+    #: Bound on the bias estimate (m/s^2), so a run of bad leg readings cannot teach the filter a large bias.
+    acc_bias_max: float = 0.5
+    #: Initial velocity std (m/s), so the first stance readings are taken nearly as they are.
+    init_vel_std: float = 1.0
+    #: Initial bias std (m/s^2).
+    init_bias_std: float = 0.1
+    #: IMU position in the trunk frame (m): the accelerometer measures that point, not the trunk origin.
+    imu_pos: tuple[float, float, float] = (-0.02557, 0.0, 0.04232)
+    #: Gravitational acceleration (m/s^2).
+    gravity: float = 9.81
+
+    def __post_init__(self) -> None:
+        check(
+            self.contact_off_n < self.contact_on_n,
+            "contact_off_n",
+            f"a value below contact_on_n ({self.contact_on_n}), got {self.contact_off_n}",
+        )
+        for name in ("touchdown_delay_s", "touchdown_ramp_s", "acc_bias_walk", "acc_bias_max", "init_bias_std"):
+            check(getattr(self, name) >= 0.0, name, f"a value >= 0, got {getattr(self, name)}")
+        for name in ("leg_vel_std", "acc_noise_std", "init_vel_std", "gravity"):
+            check(getattr(self, name) > 0.0, name, f"a value > 0, got {getattr(self, name)}")
+        check(len(self.imu_pos) == 3, "imu_pos", f"(x, y, z) in m, got {self.imu_pos}")
+
+
+@dataclasses.dataclass(kw_only=True, frozen=True)
 class RobotConfig:
     """A whole firmware config file."""
 
@@ -330,8 +376,8 @@ class RobotConfig:
     safety: SafetySection
     #: Heading hold; on with the defaults when the file has no [heading] table.
     heading: HeadingSection = dataclasses.field(default_factory=HeadingSection)
-    #: State estimator parameters (see :class:`masq_deploy.runtime.estimator.EstimatorConfig`).
-    estimator: dict = dataclasses.field(default_factory=dict)
+    #: State estimator parameters; the defaults when the file has no [estimator] table.
+    estimator: EstimatorConfig = dataclasses.field(default_factory=EstimatorConfig)
 
     def __post_init__(self) -> None:
         names = self.robot.joint_names
@@ -340,7 +386,6 @@ class RobotConfig:
             "joint_map.policy_joint_names",
             "the same 12 names as robot.joint_names",
         )
-        self.estimator_config()  # reject a bad [estimator] table at load time
         derived = [names.index(n) for n in self.joint_map.policy_joint_names]
         check(
             derived == list(self.joint_map.policy_to_sdk),
@@ -354,16 +399,6 @@ class RobotConfig:
             f"a value <= {MAX_TARGET_SPEED / hz:.6g} rad per tick ({MAX_TARGET_SPEED} rad/s, the fastest Go2 motor, "
             f"at rates.command_hz {hz}), got {step}",
         )
-
-    def estimator_config(self):  # noqa: ANN201 - the type lives in runtime.estimator, which imports this module
-        """The [estimator] table as a validated EstimatorConfig."""
-        from masq_deploy.runtime.estimator import EstimatorConfig
-
-        try:
-            return from_dict(EstimatorConfig, self.estimator, "", prefix="estimator.")
-        except ConfigError as exc:
-            # Raised inside RobotConfig's own validation, which names the file: drop the empty source.
-            raise ConfigError(str(exc).removeprefix(": ")) from None
 
     def with_heading_hold(self, hold: bool) -> RobotConfig:
         """This config with the heading hold switched on or off, everything else as it is."""
@@ -408,8 +443,8 @@ def _packaged() -> dict:
 
 
 def _effective(robot: RobotConfig) -> dict:
-    """Plain values, with the estimator's defaults filled in (a file may leave them out)."""
-    return {**robot.to_dict(), "estimator": to_dict(robot.estimator_config())}
+    """Plain values, defaults filled in (a file may leave them out)."""
+    return robot.to_dict()
 
 
 def departures(robot: RobotConfig) -> list[str]:

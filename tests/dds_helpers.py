@@ -9,6 +9,7 @@ from masq_deploy.config import CONFIG_DIR, load_robot_config
 from masq_deploy.drivers.go2.go2 import Go2Driver
 from masq_deploy.drivers.go2.transport import configure_cyclonedds
 from masq_deploy.drivers.mujoco_sim.process import SimProcess, claim_domain
+from masq_deploy.drivers.mujoco_sim.sim_summary import SimSummary
 from masq_deploy.drivers.mujoco_sim.simtime import SimClock, sim_time_driver
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -88,7 +89,7 @@ class FakeRobotProcess(SimProcess):
         self.start()
 
     @property
-    def stats(self) -> dict:
+    def stats(self) -> SimSummary | None:
         """The fake robot's summary (counters and stall record) once stopped."""
         return self.summary
 

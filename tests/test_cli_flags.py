@@ -122,6 +122,6 @@ def test_the_shared_types_refuse_what_they_should() -> None:
 
 def test_the_sim_help_names_every_fault_the_fake_robot_knows() -> None:
     from masq_deploy.cli.sim_cmd import FAULT_KINDS
-    from masq_deploy.drivers.mujoco_sim.server import ScheduledFault
+    from masq_deploy.drivers.mujoco_sim.fault_injection import ScheduledFault
 
     assert FAULT_KINDS.split(", ") == list(ScheduledFault.KINDS)

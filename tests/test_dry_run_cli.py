@@ -14,6 +14,8 @@ from pathlib import Path
 import pytest
 from dds_helpers import patient_config_file
 
+from masq_deploy.drivers.mujoco_sim.sim_summary import SimSummary
+
 REPO = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.slow
 
@@ -52,27 +54,33 @@ def _latency(out: str) -> tuple[str, re.Match]:
 
 
 def _transitions(run_dir: Path) -> list[str]:
-    return [
-        json.loads(line)["reason"].split(":")[0]
-        for line in (run_dir / "events.jsonl").read_text().splitlines()
-        if json.loads(line)["kind"] == "transition"
-    ]
+    events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
+    return [f"{e['from']} -> {e['to']}" for e in events if e["kind"] == "transition"]
 
 
 def _run_dir(out: str) -> Path:
     return Path(next(line.split(": ", 1)[1] for line in out.splitlines() if line.startswith("run directory:")))
 
 
-def _sim_summary(out: str) -> dict:
-    """The fake robot's summary line, as the dry run printed it."""
-    return json.loads(next(line for line in out.splitlines() if "sim: stopped" in line).split("stopped ", 1)[1])
+def _sim_summary(out: str) -> SimSummary:
+    """The fake robot's summary, as the dry run kept it in the run directory."""
+    return SimSummary.read(_run_dir(out) / "sim_summary.json")
+
+
+#: A console line about one limit or overrun event: detail the run directory keeps, not the console.
+DETAIL_LINE = re.compile(r"\b(rate_limit|joint_limit|torque_limit|overrun):")
+
+
+def _detail_on_console(proc: subprocess.CompletedProcess) -> list[str]:
+    return [line for line in (proc.stdout + proc.stderr).splitlines() if DETAIL_LINE.search(line)]
 
 
 def _walked(*flags: str, timeout: float) -> str:
     """Run ``masq-deploy dry-run --auto`` with ``flags``; assert that it stood, walked, sat and exited 0 with a
-    timing summary, and return what it printed."""
+    timing summary and no per-event detail on the console, and return what it printed."""
     proc = subprocess.run(_cli("dry-run", "--auto", *flags), capture_output=True, text=True, timeout=timeout, cwd=REPO)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert not _detail_on_console(proc), proc.stdout + proc.stderr
     out = proc.stdout
     assert "timing summary:" in out and "period error" in out and "overruns" in out
     assert "ended: finished (mode PASSIVE)" in out
@@ -97,6 +105,38 @@ def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_p
     assert timing["ticks"] == 5502, timing
     assert timing["period_error"]["max_us"] == 0.0, timing["period_error"]
     assert timing["states"] == {"used": 5502, "late": 0, "unseen": 0, "imu_skipped": 0}, timing["states"]
+    # The targets the limits held back were counted, and are in events.jsonl, not on the console (_walked).
+    counts = json.loads((run_dir / "summary.json").read_text())["events"]
+    assert counts.get("rate_limit", 0) > 0, counts
+    kinds = {json.loads(line)["kind"] for line in (run_dir / "events.jsonl").read_text().splitlines()}
+    assert "rate_limit" in kinds, kinds
+    assert "limits and overruns (each in events.jsonl): " in out
+
+
+def test_a_dry_run_prints_its_mode_changes_and_a_fault_but_no_detail(tmp_path: Path) -> None:
+    # A joint reads NaN 3 s in, while walking: the run damps and exits 1, and the console says so.
+    proc = subprocess.run(
+        _cli("dry-run", "--auto", "--duration", "8", "--runs", str(tmp_path), "--no-record",
+             "--sim-arg=--fault=3:nan_joint:4"),
+        capture_output=True, text=True, timeout=180, cwd=REPO,
+    )
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    err = proc.stderr.splitlines()
+    assert [line for line in err if line.startswith("mode ")] == [
+        "mode PASSIVE -> STAND: auto: stand up",
+        "mode STAND -> POLICY: auto: stood up",
+        "mode POLICY -> DAMPING: bad_state: q holds NaN or Inf",
+    ], proc.stderr
+    assert "WARNING masq_deploy.safety.supervisor: [DAMPING] bad_state: q holds NaN or Inf" in err, proc.stderr
+    assert not _detail_on_console(proc), proc.stdout + proc.stderr
+    assert "ended: damping: bad_state: q holds NaN or Inf (mode DAMPING)" in proc.stdout
+    run_dir = _run_dir(proc.stdout)
+    events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
+    assert {"kind": "bad_state", "reason": "q holds NaN or Inf"}.items() <= next(
+        e for e in events if e["kind"] == "bad_state").items()
+    # Every record at INFO and up is in run.log, the limits' detail too.
+    log = (run_dir / "run.log").read_text()
+    assert "rate_limit: target change limited per tick" in log and "bad_state: q holds NaN or Inf" in log
 
 
 @pytest.mark.realtime
@@ -153,7 +193,7 @@ def test_a_stalled_fake_robot_trips_the_watchdog_and_the_dry_run_names_the_cause
     assert 395.0 < held_ms < 450.0, note
     assert "check --latency" in note
     summary = _sim_summary(proc.stdout)
-    assert summary["fault_stall"] == 1 and summary["stalls_over_state_timeout"] >= 1
+    assert summary.fault_count("stall") == 1 and summary.stalls_over_state_timeout >= 1
 
 
 def test_on_sim_time_a_stalled_fake_robot_pauses_the_clock_and_the_dry_run_finishes(
@@ -163,8 +203,8 @@ def test_on_sim_time_a_stalled_fake_robot_pauses_the_clock_and_the_dry_run_finis
     # does not run the fake robot stops its time too, so the controller sees no silence at all.
     out = _walked("--policy", str(example_policy_path), "--duration", "10", "--runs", str(tmp_path),
                   "--no-record", "--sim-arg=--fault=6:stall:0.4", timeout=120)
-    assert _sim_summary(out)["fault_stall"] == 1
-    assert "state_timeout" not in out
+    assert _sim_summary(out).fault_count("stall") == 1
+    assert "state_timeout" not in json.loads((_run_dir(out) / "summary.json").read_text())["events"]
     # 2 s of STAND, 8 s walking and 1 s stopping: 9 s of POLICY, 450 policy steps, every one on its own tick.
     line, _ = _latency(out)
     assert line.endswith("median 0, p95 0, max 0 ticks over 450 policy steps"), line

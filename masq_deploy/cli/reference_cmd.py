@@ -7,7 +7,9 @@ import sys
 from pathlib import Path
 
 from masq_deploy.cli import argtypes, command
-from masq_deploy.config import REST_POSES
+from masq_deploy.config import REST_POSES, load_robot_config
+from masq_deploy.errors import ConfigError
+from masq_deploy.evaluation.scenarios import HIL_SCENARIOS, SCENARIOS, START_POSE
 from masq_deploy.runtime.clock import CLOCKS
 
 
@@ -38,7 +40,9 @@ _hidden = argtypes.whole_number(1, 4096)
          add_arguments=_add_train)
 def train(args: argparse.Namespace) -> int:
     """Plan from the budget, train, export, print the table."""
-    from masq_deploy.reference.train import TrainConfig, train_reference
+    # Imported when the verb runs: the trainer loads torch, and `masq-deploy --help` imports every verb's module.
+    from masq_deploy.training.distill import train_reference
+    from masq_deploy.training.recipe import TrainConfig
 
     overrides = {k: v for k, v in (("workers", args.workers), ("hidden", args.hidden),
                                    ("grad_shards", args.grad_shards)) if v is not None}
@@ -71,7 +75,7 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
                    help="run the fake robot on another Go2 MuJoCo model (joints matched by name, as 'masq-deploy "
                         "sim --model'; a file without a ground plane gets one at z = 0), in lockstep or over DDS "
                         "(default: the bundled model)")
-    p.add_argument("--start-pose", choices=REST_POSES, default="lying",
+    p.add_argument("--start-pose", choices=REST_POSES, default=START_POSE,
                    help="the fake robot's pose before STAND stands it up (default lying, as a robot is powered on)")
     p.add_argument("--no-heading-hold", action="store_true",
                    help="pass the scenario's yaw-rate command to the policy unchanged (default: the config's hold)")
@@ -92,12 +96,15 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
          add_arguments=_add_eval)
 def evaluate(args: argparse.Namespace) -> int:
     """Run the table (or each scenario ``--trials`` times), print it; exit 1 if any row (of any trial) fails."""
-    from masq_deploy.config import load_robot_config
-    from masq_deploy.errors import ConfigError
-    from masq_deploy.reference.evaluate import HIL_SCENARIOS, SCENARIOS
-    from masq_deploy.reference.hil import evaluate_hil, refuse_lockstep_latency
-    from masq_deploy.reference.scoring import evaluate_lockstep, model_note
+    # Imported when the verb runs: the rigs load mujoco and cyclonedds, and `masq-deploy --help` imports every
+    # verb's module.
+    from masq_deploy.evaluation.hil import evaluate_hil, refuse_lockstep_latency
+    from masq_deploy.evaluation.lockstep import evaluate_lockstep
+    from masq_deploy.evaluation.scoring import model_note
+    from masq_deploy.evaluation.sweep import sweep_hil, sweep_lockstep
     from masq_deploy.runtime.session import DEFAULT_POLICY
+    from masq_deploy.training.dagger import expert_policy
+    from masq_deploy.training.recipe import reference_contract
 
     table = {sc.name: sc for sc in SCENARIOS}
     names = args.scenario or [sc.name for sc in (HIL_SCENARIOS if args.hil else SCENARIOS)]
@@ -125,9 +132,6 @@ def evaluate(args: argparse.Namespace) -> int:
         if args.hil:
             raise ConfigError("--expert: lockstep only; the gait controller reads the loop's own state, and over "
                               "DDS the loop runs an ONNX file")
-        from masq_deploy.reference.dagger import expert_policy
-        from masq_deploy.reference.train import reference_contract
-
         policy = expert_policy(robot, reference_contract(robot))
     else:
         policy = args.policy or DEFAULT_POLICY
@@ -136,8 +140,6 @@ def evaluate(args: argparse.Namespace) -> int:
     if args.seed is not None and (args.trials is None or args.hil):
         raise ConfigError("--seed: only a lockstep sweep (--trials without --hil) draws robots")
     if args.trials is not None:
-        from masq_deploy.reference.sweep import sweep_hil, sweep_lockstep
-
         if args.hil:
             sweep = sweep_hil(policy, scenarios, trials=args.trials, progress=progress, robot_name=args.robot,
                               robot=robot, realtime=not args.no_rt, run_root=args.runs, start_pose=args.start_pose,

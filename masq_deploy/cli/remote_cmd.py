@@ -18,7 +18,9 @@ from pathlib import Path
 from typing import Any
 
 from masq_deploy.cli import command
-from masq_deploy.remote.config import add_tls_arguments, tls_from_args
+from masq_deploy.remote.tls import add_tls_arguments, tls_from_args
+from masq_deploy.runtime.keyboard import HELP, KeyboardThread, handle_key
+from masq_deploy.runtime.operator import OperatorInput
 
 #: Seconds to wait for the robot's liveliness token before saying it is not there.
 _ROBOT_WAIT_S = 5.0
@@ -92,9 +94,9 @@ def robot_link_from_args(args: argparse.Namespace, clock: Callable[[], float] = 
     """
     if not (args.zenoh_listen or args.zenoh_connect or args.require_operator):
         return None
-    from masq_deploy.remote.config import LinkConfig
+    # The link's modules load zenoh: imported by the verbs that open it, not by every start of the CLI.
+    from masq_deploy.remote.link_config import LinkConfig
     from masq_deploy.remote.robot import RobotLink
-    from masq_deploy.runtime.operator import OperatorInput
 
     cfg = LinkConfig.for_robot(
         listen=args.zenoh_listen,
@@ -151,8 +153,6 @@ class _StdinKeys:
         self._thread.start()
 
     def _run(self) -> None:
-        from masq_deploy.runtime.keyboard import handle_key
-
         try:
             while True:
                 key = sys.stdin.read(1)
@@ -185,10 +185,9 @@ def _status(robot_id: str, state: dict | None, alive: bool) -> str:
 @command("teleop", help="drive a robot from this computer over the zenoh link (keyboard)", add_arguments=_add_teleop)
 def teleop(args: argparse.Namespace) -> int:
     """Open the link, forward keys and stream the velocity until Ctrl-C (or the end of piped input)."""
-    from masq_deploy.remote.config import LinkConfig
-    from masq_deploy.remote.operator import OperatorLink, TelemetryListener, TeleopStreamer
-    from masq_deploy.runtime.keyboard import HELP, KeyboardThread
-    from masq_deploy.runtime.operator import OperatorInput
+    # Loads zenoh (see robot_link_from_args).
+    from masq_deploy.remote.link_config import LinkConfig
+    from masq_deploy.remote.operator_link import OperatorLink, TelemetryListener, TeleopStreamer
 
     cfg = LinkConfig.for_operator(args.remote, credentials=args.zenoh_credentials, tls=tls_from_args(args))
     link = OperatorLink(cfg, robot_id=args.robot_id, name=args.name).open()

@@ -6,6 +6,9 @@ import argparse
 from pathlib import Path
 
 from masq_deploy.cli import command
+from masq_deploy.telemetry.recording import RecordingError
+from masq_deploy.telemetry.report import write_report
+from masq_deploy.telemetry.rerun_sink import RECORDING_NAME
 
 
 def _add(p: argparse.ArgumentParser) -> None:
@@ -16,9 +19,6 @@ def _add(p: argparse.ArgumentParser) -> None:
 @command("report", help="write the gait report (report.png, report.txt) of a recorded run", add_arguments=_add)
 def report(args: argparse.Namespace) -> int:
     """Read the run's recording and run files, write the report, print its numbers."""
-    from masq_deploy.telemetry.report import RecordingError, write_report
-    from masq_deploy.telemetry.rerun_sink import RECORDING_NAME
-
     run_dir: Path = args.run_dir
     if not run_dir.is_dir():
         raise RecordingError(f"{run_dir}: not a run directory")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import logging
 import math
 import os
 import sys
@@ -16,7 +15,12 @@ from typing import Any
 
 from masq_deploy.cli import argtypes, command
 from masq_deploy.cli.remote_cmd import add_robot_link_arguments, robot_link_from_args
+from masq_deploy.config import load_robot_config
+from masq_deploy.errors import MasqDeployError
 from masq_deploy.runtime.clock import CLOCKS
+from masq_deploy.runtime.console import DETAIL_KINDS, end_status, use_console
+from masq_deploy.runtime.timing import LoopTiming
+from masq_deploy.telemetry.rerun_sink import GroundTruth, rerun_sink_factory
 
 
 def _velocity(text: str) -> tuple[float, float, float]:
@@ -67,7 +71,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
     p.add_argument("--no-rt", action="store_true", help="do not ask for real-time priority")
     p.add_argument("--cpu", type=argtypes.cpu, default=None, help="pin the control thread to this CPU")
-    p.add_argument("-v", "--verbose", action="store_true", help="log every event")
+    p.add_argument("-v", "--verbose", action="store_true", help="print every logged event (run.log has them all)")
     p.add_argument(
         "--view",
         nargs="?",
@@ -107,11 +111,9 @@ def _add_dry(p: argparse.ArgumentParser) -> None:
 
 def _options(args: argparse.Namespace, *, interface: str | None, domain: int | None, clock: str = "wall") -> Any:
     """The run's options from the flags (and the log level from -v)."""
-    from masq_deploy.runtime.session import RunOptions
+    from masq_deploy.runtime.session import RunOptions  # the run's modules load only when a run starts
 
-    logging.basicConfig(
-        level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
-    )
+    use_console(verbose=args.verbose)
     return RunOptions(
         robot=args.robot,
         policy=args.policy,
@@ -135,14 +137,13 @@ def _session(args: argparse.Namespace, opts: Any, checked: Any, *, truth: bool =
     """Run the session on inputs :func:`~masq_deploy.runtime.session.preflight` checked, and print how it ended.
 
     ``on_tick`` is called after every loop tick, after the zenoh link's own."""
-    from masq_deploy.runtime.session import run_session
-    from masq_deploy.telemetry.rerun_sink import GroundTruth, rerun_sink_factory
+    from masq_deploy.runtime.session import run_session  # the run's modules load only when a run starts
 
     domain, interface = opts.domain, opts.interface
     on_sim_time = {}
     link_clock = time.monotonic
     if opts.clock == "sim":
-        from masq_deploy.drivers.mujoco_sim.simtime import sim_time_driver
+        from masq_deploy.drivers.mujoco_sim.simtime import sim_time_driver  # cyclonedds and mujoco
 
         # Built here rather than in the session, so the zenoh link times its operators on the same clock.
         driver, clock = sim_time_driver(checked.robot, interface=interface, domain=domain)
@@ -158,17 +159,25 @@ def _session(args: argparse.Namespace, opts: Any, checked: Any, *, truth: bool =
                 else None
             sinks.insert(0, rerun_sink_factory(live=args.view, record=not args.no_record, ground_truth=gt))
         result = run_session(opts, sinks=sinks, checked=checked, **remote, **on_sim_time)
-    from masq_deploy.runtime.timing import LoopTiming
-
+    end_status()
     print(f"run directory: {result.run_dir}")
     print("timing summary:")
     print(LoopTiming.format_dict(result.timing))
-    events = ", ".join(f"{k} {v}" for k, v in sorted(result.counts.items())) or "none"
-    print(f"events: {events}")
+    print(f"events: {_event_counts(result.counts)}")
     print(f"ended: {result.reason} (mode {result.final_mode})")
     if link is not None:
         print(f"zenoh link: {link.stats()}")
     return result
+
+
+def _event_counts(counts: dict[str, int]) -> str:
+    """The supervisor's event counts, news first, then the detail that events.jsonl and run.log hold line by line."""
+    news = [f"{k} {v}" for k, v in sorted(counts.items()) if k not in DETAIL_KINDS]
+    detail = [f"{k} {v}" for k, v in sorted(counts.items()) if k in DETAIL_KINDS]
+    text = ", ".join(news) or "none"
+    if detail:
+        text += f"; limits and overruns (each in events.jsonl): {', '.join(detail)}"
+    return text
 
 
 def _both(first: Callable[[Any], None], second: Callable[[Any], None]) -> Callable[[Any], None]:
@@ -182,7 +191,7 @@ def _both(first: Callable[[Any], None], second: Callable[[Any], None]) -> Callab
 @command("run", help="run a policy on the robot over DDS", add_arguments=_add_run)
 def run(args: argparse.Namespace) -> int:
     """The robot."""
-    from masq_deploy.runtime.session import preflight
+    from masq_deploy.runtime.session import preflight  # the run's modules load only when a run starts
 
     opts = _options(args, interface=args.iface, domain=args.domain)
     # A bad config, policy or profile ends here, before the robot link or the zenoh link opens.
@@ -194,9 +203,9 @@ def run(args: argparse.Namespace) -> int:
 )
 def dry_run(args: argparse.Namespace) -> int:
     """Start ``masq-deploy sim`` as a separate process, run against it, and stop it on every exit path."""
-    from masq_deploy.drivers.mujoco_sim.latency import SentCommands
+    # The fake robot's modules (mujoco) and the run's load only when a dry run starts.
+    from masq_deploy.drivers.mujoco_sim.command_latency import SentCommands
     from masq_deploy.drivers.mujoco_sim.process import SimProcess, claim_domain
-    from masq_deploy.errors import MasqDeployError
     from masq_deploy.runtime.session import preflight
 
     domain, claim = (args.domain, None) if args.domain is not None else claim_domain()
@@ -225,6 +234,9 @@ def dry_run(args: argparse.Namespace) -> int:
         sim.stop()
         if sim.summary_line:
             print(sim.summary_line)
+        if result is not None and sim.summary is not None:
+            # Beside the run's own summary: what the fake robot counted, as a record a script can read.
+            sim.summary.write(result.run_dir / "sim_summary.json")
         try:
             latency = sent.latency(command_log, 1.0 / checked.robot.rates.command_hz)
         except MasqDeployError as exc:
@@ -244,8 +256,7 @@ def dry_run(args: argparse.Namespace) -> int:
 def _explain(args: argparse.Namespace, result: Any, summary: dict) -> None:
     """Say so when the host, holding up the fake robot or this loop, caused a state-watchdog trip (real time only:
     on the simulated clock a stall of either side stops time for both)."""
-    from masq_deploy.config import load_robot_config
-    from masq_deploy.drivers.mujoco_sim.server import host_stall_behind
+    from masq_deploy.drivers.mujoco_sim.sim_summary import host_stall_behind  # mujoco
 
     limit = load_robot_config(args.robot).safety.state_timeout_s
     found = host_stall_behind(result.fault, summary, limit)

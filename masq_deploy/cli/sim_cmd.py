@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import signal
 import sys
 from pathlib import Path
 
 from masq_deploy.cli import argtypes, command
-from masq_deploy.config import REST_POSES
-from masq_deploy.runtime.clock import CLOCKS, LOCKSTEP_ANSWER_TIMEOUT_S
+from masq_deploy.config import REST_POSES, load_robot_config
+from masq_deploy.errors import ConfigError
+from masq_deploy.runtime.clock import CLOCKS, LOCKSTEP_ANSWER_TIMEOUT_S, quiet_gc, set_realtime
 
 #: The fault kinds of ``--fault`` (the fake robot's ScheduledFault.KINDS; a test keeps the two the same), named here
 #: so that the help does not import the simulator.
@@ -82,6 +82,12 @@ def _add(p: argparse.ArgumentParser) -> None:
         metavar="FILE.npz",
         help="on exit, write the ground truth of every tick (simulator time, qpos, qvel), to compare two runs",
     )
+    p.add_argument(
+        "--summary",
+        default=None,
+        metavar="FILE.json",
+        help="on exit, write the counters and the stall record as JSON (the file appears whole or not at all)",
+    )
     p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
     p.add_argument("--quiet", action="store_true", help="print only the ready line and the summary")
     p.add_argument("--parent-pid", type=argtypes.pid, default=None, help="exit when this process is gone")
@@ -97,17 +103,17 @@ def _add(p: argparse.ArgumentParser) -> None:
 
 @command("sim", help="run the MuJoCo fake Go2 over DDS (the HIL peer)", add_arguments=_add)
 def run(args: argparse.Namespace) -> int:
-    """Serve until SIGINT/SIGTERM or --duration, then print the counters as JSON."""
-    from masq_deploy.config import load_robot_config
+    """Serve until SIGINT/SIGTERM or --duration, then print the counters as JSON (and write them to --summary)."""
+    # The simulator loads MuJoCo and CycloneDDS: only this verb needs them.
+    from masq_deploy.drivers.mujoco_sim.fault_injection import ScheduledFault
     from masq_deploy.drivers.mujoco_sim.physics import SimFaults
-    from masq_deploy.drivers.mujoco_sim.server import ScheduledFault, SimServer, save_trace
-    from masq_deploy.errors import ConfigError
+    from masq_deploy.drivers.mujoco_sim.server import SimServer, save_trace
 
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="sim: %(message)s")
     robot = load_robot_config(args.robot)
     if not args.answer_timeout > 0:
         raise ConfigError(f"--answer-timeout {args.answer_timeout!r}: expected a number of seconds > 0")
-    for flag, value in (("--command-log", args.command_log), ("--trace", args.trace)):
+    for flag, value in (("--command-log", args.command_log), ("--trace", args.trace), ("--summary", args.summary)):
         if value is not None and not Path(value).resolve().parent.is_dir():
             raise ConfigError(f"{flag} {value}: directory {Path(value).resolve().parent} does not exist")
     schedule = [ScheduledFault.parse(f) for f in args.fault]
@@ -150,8 +156,6 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _stop)
     if args.parent_pid is not None:
         server.watch_parent(args.parent_pid)
-    from masq_deploy.runtime.clock import quiet_gc, set_realtime
-
     if not args.no_rt:
         # Before DDS opens: CycloneDDS's threads inherit the priority of the thread that starts them.
         for w in set_realtime():
@@ -171,7 +175,8 @@ def run(args: argparse.Namespace) -> int:
             server.stats["command_log_entries"] = server.command_log.save(args.command_log, server.sim_ms)
         if args.trace is not None:
             server.stats["trace_ticks"] = save_trace(args.trace, server.trace)
-    summary = {**dict(sorted(server.stats.items())), **server.timing_report()}
-    print("masq-deploy sim: stopped " + json.dumps(summary), flush=True)
-    sys.stdout.flush()
+    summary = server.summary()
+    if args.summary is not None:
+        summary.write(args.summary)
+    print(summary.line(), flush=True)
     return 0

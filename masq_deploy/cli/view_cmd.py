@@ -14,6 +14,7 @@ from pathlib import Path
 
 from masq_deploy.cli import argtypes, command
 from masq_deploy.errors import ConfigError
+from masq_deploy.telemetry.rerun_sink import LOOPBACK, RECORDING_NAME, rerun_executable, viewer_env, web_viewer_url
 
 
 def _add(p: argparse.ArgumentParser) -> None:
@@ -25,8 +26,8 @@ def _add(p: argparse.ArgumentParser) -> None:
                    help="the viewer's gRPC port on 127.0.0.1 (default 9876)")
     p.add_argument("--remote", default=None, metavar="ENDPOINT",
                    help="view a robot's live telemetry over zenoh, e.g. tcp/192.168.123.18:7447")
-    try:  # the flags the zenoh link reads along with --remote
-        from masq_deploy.telemetry.zenoh_link import add_view_remote_arguments
+    try:  # the flags the zenoh link reads along with --remote; without zenoh installed, there is no --remote
+        from masq_deploy.remote.viewer import add_view_remote_arguments
     except ImportError:
         return
     add_view_remote_arguments(p)
@@ -38,8 +39,6 @@ def resolve_recording(target: Path) -> Path:
     Raises:
         ConfigError: nothing there, a directory without a recording, or a file that is not a rerun recording.
     """
-    from masq_deploy.telemetry.rerun_sink import RECORDING_NAME
-
     path = target / RECORDING_NAME if target.is_dir() else target
     if target.is_dir() and not path.is_file():
         raise ConfigError(f"{target}: no {RECORDING_NAME} in this directory")
@@ -56,8 +55,6 @@ def resolve_recording(target: Path) -> Path:
 
 def viewer_command(recording: Path, *, web: bool, web_port: int, grpc_port: int) -> list[str]:
     """The ``rerun`` command line that opens ``recording`` with every server on loopback."""
-    from masq_deploy.telemetry.rerun_sink import LOOPBACK, rerun_executable
-
     cmd = [rerun_executable(), str(recording), "--bind", LOOPBACK, "--port", str(grpc_port)]
     if web:
         cmd += ["--web-viewer", "--web-viewer-port", str(web_port)]
@@ -69,19 +66,15 @@ def viewer_command(recording: Path, *, web: bool, web_port: int, grpc_port: int)
 def view(args: argparse.Namespace) -> int:
     """Start the viewer on the recording and wait for it to exit."""
     if args.remote:
-        from masq_deploy.telemetry import zenoh_link
+        from masq_deploy.remote.viewer import view_remote  # zenoh, an optional dependency
 
-        return zenoh_link.view_remote(args)
+        return view_remote(args)
     if args.target is None:
         raise ConfigError("give a run directory or an .rrd file (or --remote ENDPOINT)")
     recording = resolve_recording(args.target)
-    from masq_deploy.telemetry.rerun_sink import LOOPBACK, viewer_env
-
     cmd = viewer_command(recording, web=args.web, web_port=args.web_port, grpc_port=args.grpc_port)
     if args.web:
         grpc = f"rerun+http://{LOOPBACK}:{args.grpc_port}/proxy"
-        from masq_deploy.telemetry.rerun_sink import web_viewer_url
-
         print(f"web viewer: {web_viewer_url(args.web_port, grpc)}  (Ctrl-C to stop)", flush=True)
     try:
         proc = subprocess.Popen(cmd, env=viewer_env())

@@ -12,16 +12,10 @@ One zenoh session serves three roles:
   :meth:`RobotLink.on_tick` records an ``operator_left`` event, and with ``require_operator`` a robot in
   POLICY sits down.
 
-A flood cannot reach the control loop. Samples wait in zenoh's own small ring buffers, one per key, which
-drop the oldest without running any Python. Each key has a token bucket, judged before a sample is even
-taken: a key over its rate leaves its reader asleep until the next token, so a flood costs this process the
-GIL for its rate's worth of messages and no more; what the ring shed meanwhile is counted as
-``rate_limited`` from the gap in the sender's numbering. A payload over the limit is refused by its length
-before it is copied. What is refused is counted per reason (:data:`messages.REASONS`) and logged once. While
-the loop ticks, a reader does its work (decoding, checking, handing on) just after a tick ends, when the control
-thread sleeps until its next deadline, which keeps that work away from the moment the control thread wakes and
-needs the GIL; an e-stop is handled at once. Zenoh's own threads (its network I/O) run at ``nice`` 10 on Linux,
-so the receiving end of a flood yields the CPU to the rest of the robot's process.
+A flood cannot reach the control loop: the commands come in through a
+:class:`~masq_deploy.remote.command_intake.CommandIntake` (token buckets, replay guards, refusals counted). Zenoh's
+own threads (its network I/O) run at ``nice`` 10 on Linux, so the receiving end of a flood yields the CPU to the
+rest of the robot's process.
 
 A twist not refreshed within the operator timeout is taken back to zero, with or without ``--auto``. A remote
 ``reset`` is refused unless the robot was started with ``allow_remote_reset`` (``--allow-remote-reset``): a
@@ -42,8 +36,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import zenoh
+
 from masq_deploy.remote import messages as m
-from masq_deploy.remote.config import LinkConfig, RemoteLinkError, open_session
+from masq_deploy.remote.command_intake import MOTION, RATES, CommandIntake
+from masq_deploy.remote.link_config import LinkConfig, RemoteLinkError, open_session
 from masq_deploy.runtime.operator import OperatorInput
 from masq_deploy.safety.limits import roll_pitch
 from masq_deploy.safety.supervisor import Mode
@@ -59,59 +56,6 @@ def _rpy(quat: Any) -> tuple[float, float, float]:
     roll, pitch = roll_pitch(quat)
     w, x, y, z = (float(v) for v in quat)
     return roll, pitch, math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-#: Commands that move the robot or change what it does; refused while no operator is there.
-_MOTION = ("cmd/twist", "cmd/gait", "cmd/mode")
-
-#: Per command key: (messages per second, burst) of its token bucket. A teleop streams twists at up to 100 Hz.
-RATES: dict[str, tuple[float, float]] = {
-    "cmd/twist": (200.0, 40.0),
-    "cmd/gait": (10.0, 5.0),
-    "cmd/mode": (10.0, 5.0),
-    "cmd/estop": (50.0, 20.0),
-}
-#: Samples zenoh keeps waiting per command key; beyond, it drops the oldest, without Python. A burst of twists
-#: (a link that stalled, then delivered what it held) fits; a flood is shed here.
-_RING = {"cmd/estop": 16, "cmd/mode": 8, "cmd/gait": 4, "cmd/twist": 16}
-#: Longest wait for a reader thread to end at shutdown (s).
-_JOIN_S = 2.0
-#: While the loop ticks, a reader starts on a command only this soon after a tick ended (s), when the control
-#: thread is asleep until its next deadline; later, it waits for the next tick's end. Its work then keeps clear of
-#: the moment the control thread wakes and needs the GIL.
-_SLACK_S = 0.0005
-#: The loop counts as ticking while its last tick ended less than this long ago (s).
-_TICKING_S = 0.05
-
-
-class TokenBucket:
-    """``rate`` tokens per second, at most ``burst`` saved up; one per message. Used by one thread.
-
-    Wall-clock time: it protects this computer, whatever clock the loop runs on.
-    """
-
-    def __init__(self, rate: float, burst: float, clock: Callable[[], float] = time.monotonic) -> None:
-        self.rate, self.burst, self.clock = rate, burst, clock
-        self.tokens = burst
-        self._t = clock()
-
-    def _refill(self) -> None:
-        now = self.clock()
-        self.tokens = min(self.burst, self.tokens + (now - self._t) * self.rate)
-        self._t = now
-
-    def wait_s(self) -> float:
-        """Seconds until a token is there (0 when one is)."""
-        self._refill()
-        return 0.0 if self.tokens >= 1.0 else (1.0 - self.tokens) / self.rate
-
-    def take(self) -> bool:
-        """Spend a token; False when there is none."""
-        self._refill()
-        if self.tokens < 1.0:
-            return False
-        self.tokens -= 1.0
-        return True
 
 
 class RobotLink:
@@ -133,7 +77,7 @@ class RobotLink:
         twist_timeout_s: A twist not refreshed for this long (s, on ``clock``) is taken back to zero; the robot
             config's operator timeout replaces it (:meth:`sink`).
         rates: Token buckets per command key, ``(per second, burst)``; :data:`RATES` when None.
-        nice: Niceness of zenoh's own threads (Linux; see :func:`~masq_deploy.remote.config.open_session`): the
+        nice: Niceness of zenoh's own threads (Linux; see :func:`~masq_deploy.remote.link_config.open_session`): the
             receiving end of a flood then yields the CPU to the rest of the robot's process. 0 to leave them be.
     """
 
@@ -161,36 +105,28 @@ class RobotLink:
         self.clock = clock
         self.state_period = 1.0 / state_hz
         self.limits = limits or m.VelocityLimits()
-        self.gaits = frozenset(gaits)
         self.duplicate_check_s = duplicate_check_s
-        self.allow_remote_reset = allow_remote_reset
         self.twist_timeout_s = twist_timeout_s
         self.nice = nice
-        rates = RATES if rates is None else rates
-        # One reader thread per command key; each bucket and guard is used by its key's reader only.
-        self._buckets = {suffix: TokenBucket(*rates[suffix]) for suffix in _RING}
-        self._guards = {suffix: m.ReplayGuard() for suffix in _RING}
-        #: Commands never taken, from the gaps in the senders' numbering, when the key was not over its rate
-        #: (lost on the way, or shed by a buffer); gaps while it was are counted as ``rate_limited``.
-        self.missed = 0
-        # Session id -> the last cmd/mode seq its latest e-stop came after: written by the e-stop reader only (one
-        # assignment), read by the commands reader.
-        self._estop_marks: collections.OrderedDict[str, int] = collections.OrderedDict()
-        #: Accepted commands per key suffix; dropped messages per reason (:data:`messages.REASONS`).
-        self.received: collections.Counter[str] = collections.Counter()
-        self.dropped: collections.Counter[str] = collections.Counter()
-        #: Telemetry messages sent, per key suffix.
-        self.published: collections.Counter[str] = collections.Counter()
         # Protects the counters, the operator set and the gate among this link's threads (the readers, zenoh's
         # liveliness callbacks, the telemetry thread). The control thread never takes it: on_tick reads the
         # deque and the twist time below, whose updates are single atomic steps.
         self._lock = threading.Lock()
+        self.intake = CommandIntake(
+            self.keys,
+            self._lock,
+            self._gates,
+            self._apply,
+            gaits=frozenset(gaits),
+            allow_remote_reset=allow_remote_reset,
+            rates=RATES if rates is None else rates,
+        )
+        #: Telemetry messages sent, per key suffix.
+        self.published: collections.Counter[str] = collections.Counter()
         self._operators: set[str] = set()
         self._gated = require_operator
         self._pending: collections.deque[str] = collections.deque(maxlen=32)
         self._twist_at: float | None = None  # when the last twist was applied (clock); None once taken back
-        self._tick_end: float | None = None  # time.monotonic() at the end of the loop's last tick
-        self._tick_period: float | None = None  # the loop's tick period (s), once the robot config is known
         #: Twists taken back to zero because none came within ``twist_timeout_s``.
         self.stale_twists = 0
         #: When the last e-stop was handed to the operator input (clock), or None.
@@ -200,7 +136,26 @@ class RobotLink:
         self._session: Any = None
         self._pubs: dict[str, Any] = {}
         self._handles: list[Any] = []
-        self._readers: list[tuple[Any, threading.Thread]] = []
+
+    @property
+    def received(self) -> collections.Counter[str]:
+        """Accepted commands per key suffix."""
+        return self.intake.received
+
+    @property
+    def dropped(self) -> collections.Counter[str]:
+        """Dropped messages per reason (:data:`messages.REASONS`)."""
+        return self.intake.dropped
+
+    @property
+    def allow_remote_reset(self) -> bool:
+        """Whether ``cmd/mode reset`` is taken (it clears a latched fault)."""
+        return self.intake.allow_remote_reset
+
+    @property
+    def missed(self) -> int:
+        """Commands never taken, from the gaps in the senders' numbering (see :class:`CommandIntake`)."""
+        return self.intake.missed
 
     # ---- lifecycle --------------------------------------------------------------------------------
     def open(self) -> RobotLink:
@@ -210,8 +165,6 @@ class RobotLink:
             RemoteLinkError: zenoh could not open the session, or a robot with this id is already on the
                 network (two robots obeying the same commands).
         """
-        import zenoh
-
         self._session = s = open_session(self.link, nice=self.nice)
         others = threading.Event()
         try:
@@ -247,8 +200,7 @@ class RobotLink:
                     f"(or this robot's previous run, for up to {self.link.lease_s:.0f} s after it ended); "
                     "give each robot its own --robot-id"
                 )
-            for suffix in _RING:  # the e-stop's first
-                self._start_reader(s, suffix)
+            self.intake.start(s)
             self._handles.append(s.liveliness().declare_token(self.keys.robot_token))
         except BaseException:
             self.shutdown()
@@ -264,13 +216,7 @@ class RobotLink:
 
     def shutdown(self) -> None:
         """Stop the readers and close the session (operators see the robot's token go). Safe to call twice."""
-        readers, self._readers = self._readers, []
-        for sub, _thread in readers:
-            sub.undeclare()  # its ring closes: the reader's recv raises and it ends
-        for _sub, thread in readers:
-            thread.join(timeout=_JOIN_S)
-            if thread.is_alive():
-                log.warning("zenoh link: reader %s still running after %.0f s", thread.name, _JOIN_S)
+        self.intake.stop()
         s, self._session = self._session, None
         self._handles, self._pubs = [], {}
         if s is not None and not s.is_closed():
@@ -286,9 +232,9 @@ class RobotLink:
             self.twist_timeout_s = float(timeout)
         hz = getattr(getattr(robot, "rates", None), "command_hz", None)
         if isinstance(hz, int | float) and hz > 0:
-            self._tick_period = 1.0 / hz
+            self.intake.tick_period = 1.0 / hz
         if contract is not None:
-            self.gaits = frozenset(contract.gait.table)
+            self.intake.gaits = frozenset(contract.gait.table)
             self.limits = m.VelocityLimits.from_contract(contract, self.limits)
         return self
 
@@ -354,121 +300,10 @@ class RobotLink:
                 "operator_input": self.operator.stats(),
             }
 
-    # ---- commands (the link's reader threads) -----------------------------------------------------
-    def _drop(self, reason: str, suffix: str, detail: str = "", n: int = 1) -> None:
-        with self._lock:
-            first = self.dropped[reason] == 0
-            self.dropped[reason] += n
-        if first:  # later ones are only counted, so a flood cannot flood the log
-            log.warning(
-                "zenoh %s dropped (%s%s); further drops for this reason are only counted",
-                suffix,
-                reason,
-                f": {detail}" if detail else "",
-            )
-
-    def _start_reader(self, session: Any, suffix: str) -> None:
-        import zenoh
-
-        sub = session.declare_subscriber(self.keys.key(suffix), zenoh.handlers.RingChannel(_RING[suffix]))
-        thread = threading.Thread(
-            target=self._serve, args=(sub.handler, suffix), name=f"zenoh-{suffix}", daemon=True
-        )
-        self._readers.append((sub, thread))
-        thread.start()
-
-    def _serve(self, handler: Any, suffix: str) -> None:
-        """One key's reader: take samples from zenoh's ring until it closes (:meth:`shutdown`).
-
-        It takes a sample only with a token of the key's bucket in hand, and sleeps until the next token when
-        there is none: a key over its rate costs no Python at all, zenoh's ring sheds the excess (counted from
-        the gap in the numbering of the next command taken).
-        """
-        import zenoh
-
-        bucket = self._buckets[suffix]
-        over = False  # the key went over its rate since the last command taken
-        while True:
-            wait = bucket.wait_s()
-            if wait > 0.0:
-                over = True
-                time.sleep(wait)
-                continue
-            try:
-                sample = handler.recv()  # waits without the GIL
-            except zenoh.ZError:
-                return  # the subscriber was undeclared
-            bucket.take()
-            if suffix != "cmd/estop":  # an e-stop goes at once
-                self._after_a_tick()
-            try:
-                self._take(sample, suffix, over)
-            except Exception:  # a bug here must not end the link: the e-stop still has to come through
-                log.exception("zenoh link: a %s could not be handled", suffix)
-            over = False
-
-    def _after_a_tick(self) -> None:
-        """Wait, while the loop ticks, for the quiet moment after a tick (at most one period)."""
-        end, period = self._tick_end, self._tick_period
-        if end is None or period is None:
-            return
-        since = time.monotonic() - end
-        if since <= _SLACK_S or since > _TICKING_S:
-            return
-        time.sleep(max(0.0, period - since) + 0.0001)
-
-    def _take(self, sample: Any, suffix: str, over: bool) -> None:
-        import zenoh
-
-        if sample.kind != zenoh.SampleKind.PUT:
-            self._drop("delete", suffix)
-            return
-        size = len(sample.payload)  # before the payload becomes a Python object
-        if size > m.MAX_PAYLOAD["cmd"]:
-            self._drop("too_large", suffix, f"{size} bytes")
-            return
-        try:
-            msg = m.decode_command(suffix, sample.payload.to_bytes(), gaits=self.gaits)
-            gap = self._guards[suffix].check(suffix, msg)
-        except m.InvalidMessageError as exc:
-            self._drop(exc.reason, suffix, str(exc))
-            return
-        if gap:
-            if over:
-                self._drop("rate_limited", suffix, f"{suffix} over {self._buckets[suffix].rate:g}/s", n=gap)
-            else:
-                with self._lock:
-                    self.missed += gap
-        if suffix == "cmd/estop":
-            self._mark_estop(msg)
-        elif suffix == "cmd/mode" and msg["seq"] <= self._estop_marks.get(msg["sid"], 0):
-            self._drop("estopped", suffix, f"session {msg['sid']} sent it before an e-stop that came first")
-            return
-        if suffix == "cmd/mode" and msg["action"] == "reset" and not self.allow_remote_reset:
-            self._drop(
-                "remote_reset",
-                suffix,
-                "a latched fault is reset at the robot (keyboard, wireless remote) unless it runs with "
-                "--allow-remote-reset",
-            )
-            return
-        # Judged and applied under the lock, so a twist cannot slip in after the last operator's token
-        # went and the velocity was zeroed.
-        with self._lock:
-            gated = suffix in _MOTION and self._gated and not self._operators
-            if not gated:
-                self.received[suffix] += 1
-                self._apply(suffix, msg)
-        if gated:
-            self._drop("no_operator", suffix)
-
-    def _mark_estop(self, msg: dict) -> None:
-        marks, sid = self._estop_marks, msg["sid"]
-        mark = max(marks.get(sid, 0), int(msg.get("mode_seq", 0)))
-        marks[sid] = mark
-        marks.move_to_end(sid)
-        while len(marks) > m.MAX_SESSIONS:
-            marks.popitem(last=False)
+    # ---- commands (the intake's reader threads, under the lock) -----------------------------------
+    def _gates(self, suffix: str) -> bool:
+        """Whether a command on ``suffix`` is refused now: a motion command while no operator is there."""
+        return suffix in MOTION and self._gated and not self._operators
 
     def _apply(self, suffix: str, msg: dict) -> None:
         op = self.operator
@@ -487,8 +322,6 @@ class RobotLink:
 
     # ---- operators' liveliness (zenoh threads) ----------------------------------------------------
     def _on_operator(self, sample: Any) -> None:
-        import zenoh
-
         name = self.keys.suffix(str(sample.key_expr)).removeprefix("operator/")
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
@@ -519,7 +352,7 @@ class RobotLink:
         Pass as ``on_tick`` to ``run_session``; it runs on the control thread after every tick, where the
         supervisor may be touched. It takes no lock; nothing to do costs two clock reads and a deque check.
         """
-        self._tick_end = time.monotonic()
+        self.intake.tick_end = time.monotonic()
         t = self._twist_at
         if t is not None and self.clock() - t > self.twist_timeout_s:
             self._twist_at = None

@@ -8,6 +8,7 @@ viewer.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import subprocess
 import threading
@@ -16,8 +17,11 @@ from pathlib import Path
 from typing import Any
 
 from masq_deploy.errors import MasqDeployError
-from masq_deploy.remote.config import LinkConfig, add_tls_arguments, open_session, tls_from_args
-from masq_deploy.remote.operator import TelemetryListener
+from masq_deploy.remote.link_config import LinkConfig, open_session
+from masq_deploy.remote.operator_link import TelemetryListener
+from masq_deploy.remote.tls import add_tls_arguments, tls_from_args
+from masq_deploy.telemetry import paths
+from masq_deploy.telemetry.rerun_sink import LOOPBACK, grpc_url, rerun_executable, viewer_env
 
 log = logging.getLogger(__name__)
 
@@ -38,9 +42,7 @@ class RerunFeed:
     """
 
     def __init__(self, rec: Any) -> None:
-        import rerun as rr
-
-        from masq_deploy.telemetry import paths
+        import rerun as rr  # rerun loads only where a remote view is opened
 
         self.rr, self.paths, self.rec = rr, paths, rec
         self._t0: float | None = None
@@ -62,7 +64,7 @@ class RerunFeed:
         ):
             rec.log(entity, rr.SeriesLines(names=names), static=True)
         try:
-            from masq_deploy.telemetry import blueprint
+            from masq_deploy.telemetry import blueprint  # imports rerun
 
             rec.send_blueprint(blueprint.build(LEGS, period_s=0.02))
         except Exception:  # the layout is a convenience; the data matters
@@ -110,8 +112,6 @@ class RerunFeed:
 
     def summary(self, msg: dict) -> None:
         """The ``telemetry/summary`` at the end of the run."""
-        import json
-
         with self._lock:
             self.rec.log(self.paths.TIMING_SUMMARY, self.rr.TextLog(json.dumps(msg["summary"], indent=1)[:20000]))
 
@@ -152,8 +152,6 @@ def _spawn_viewer(rec: Any, grpc_port: int) -> subprocess.Popen:
     Raises:
         MasqDeployError: The viewer did not start, or exited at once (no display).
     """
-    from masq_deploy.telemetry.rerun_sink import LOOPBACK, grpc_url, rerun_executable, viewer_env
-
     try:
         proc = subprocess.Popen(
             [rerun_executable(), "--bind", LOOPBACK, "--port", str(grpc_port)],
@@ -184,7 +182,7 @@ def view_remote(args: argparse.Namespace) -> int:
     or Ctrl-C) and ``grpc_port`` (the viewer's port on 127.0.0.1, default 9876); see
     :func:`add_view_remote_arguments`.
     """
-    import rerun as rr
+    import rerun as rr  # rerun loads only where a remote view is opened
 
     robot_id = getattr(args, "robot_id", None) or "go2"
     creds = getattr(args, "zenoh_credentials", None)

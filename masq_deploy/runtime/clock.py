@@ -6,6 +6,7 @@ Deadlines are absolute (t0 + k * period), so a late tick never shifts the ones a
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import os
 import time
@@ -82,8 +83,6 @@ def quiet_gc() -> None:
     What the set-up allocated (modules, models, buffers) is never garbage; freezing it keeps the periodic
     collections that a long run still triggers short, so none of them stalls a 2 ms tick.
     """
-    import gc
-
     gc.collect()
     gc.freeze()
 

@@ -21,57 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Protocol
 
 import numpy as np
 
-from masq_deploy.config import RobotConfig
-from masq_deploy.config_schema import check
+from masq_deploy.config import EstimatorConfig, RobotConfig
 from masq_deploy.drivers.base import RobotState
 from masq_deploy.runtime.kinematics import Go2Kinematics, LegGeometry
-
-
-@dataclasses.dataclass(kw_only=True)
-class EstimatorConfig:
-    """Estimator parameters. Force thresholds are in the unit of ``RobotState.foot_force``: N in the MuJoCo
-    fake; the real Go2 reports raw sensor counts, so calibrate them per robot (standing load per foot is about a
-    quarter of the robot's weight, ~37 N)."""
-
-    #: Foot force above which a foot enters contact (N or sensor units).
-    contact_on_n: float = 20.0
-    #: Foot force below which a foot leaves contact (N or sensor units); below contact_on_n (hysteresis).
-    contact_off_n: float = 10.0
-    #: Time after touchdown during which a stance leg is not trusted at all (s): impact and slide.
-    touchdown_delay_s: float = 0.006
-    #: Time over which a stance leg's weight then ramps from 0 to 1 (s).
-    touchdown_ramp_s: float = 0.02
-    #: Std of one fully weighted stance leg's velocity reading (m/s): joint velocity noise, foot slip.
-    leg_vel_std: float = 0.1
-    #: Std of each accelerometer sample (m/s^2) at the update rate, including vibration and model error.
-    acc_noise_std: float = 1.0
-    #: Random-walk density of the accelerometer bias (m/s^2 per sqrt(s)).
-    acc_bias_walk: float = 0.02
-    #: Bound on the bias estimate (m/s^2), so a run of bad leg readings cannot teach the filter a large bias.
-    acc_bias_max: float = 0.5
-    #: Initial velocity std (m/s), so the first stance readings are taken nearly as they are.
-    init_vel_std: float = 1.0
-    #: Initial bias std (m/s^2).
-    init_bias_std: float = 0.1
-    #: IMU position in the trunk frame (m): the accelerometer measures that point, not the trunk origin.
-    imu_pos: tuple[float, float, float] = (-0.02557, 0.0, 0.04232)
-    #: Gravitational acceleration (m/s^2).
-    gravity: float = 9.81
-
-    def __post_init__(self) -> None:
-        check(
-            self.contact_off_n < self.contact_on_n,
-            "contact_off_n",
-            f"a value below contact_on_n ({self.contact_on_n}), got {self.contact_off_n}",
-        )
-        for name in ("touchdown_delay_s", "touchdown_ramp_s", "acc_bias_walk", "acc_bias_max", "init_bias_std"):
-            check(getattr(self, name) >= 0.0, name, f"a value >= 0, got {getattr(self, name)}")
-        for name in ("leg_vel_std", "acc_noise_std", "init_vel_std", "gravity"):
-            check(getattr(self, name) > 0.0, name, f"a value > 0, got {getattr(self, name)}")
-        check(len(self.imu_pos) == 3, "imu_pos", f"(x, y, z) in m, got {self.imu_pos}")
 
 
 @dataclasses.dataclass
@@ -101,6 +57,19 @@ class BodyEstimate:
     leg_lin_vel: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
     acc_bias: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
     lin_vel_std: float = 0.0
+
+
+class Estimator(Protocol):
+    """What the control loop needs of a state estimator (:class:`StateEstimator`, or a test's stand-in)."""
+
+    #: Updates made, updates after a missed sample, samples never seen, states skipped for a non-finite IMU.
+    updates: int
+    late: int
+    unseen: int
+    skipped: int
+
+    def update(self, state: RobotState) -> BodyEstimate:
+        """The estimate after one new state."""
 
 
 def projected_gravity(quat: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:

@@ -16,8 +16,10 @@ import contextlib
 import os
 import select
 import sys
+import termios
 import threading
 import time
+import tty
 from collections.abc import Callable
 
 from masq_deploy.runtime.operator import OperatorInput
@@ -75,9 +77,6 @@ class KeyboardThread:
         self._thread.start()
 
     def _run(self) -> None:
-        import termios
-        import tty
-
         fd = sys.stdin.fileno()
         old = termios.tcgetattr(fd)
         try:

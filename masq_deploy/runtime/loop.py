@@ -10,22 +10,37 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Protocol
 
 import numpy as np
 
 from masq_deploy.config import RobotConfig
-from masq_deploy.drivers.base import Driver, RobotState
+from masq_deploy.contract import PolicyContract
+from masq_deploy.drivers.base import Driver, JointCommand, RobotState
 from masq_deploy.errors import DriverError
 from masq_deploy.runtime.clock import Clock, MonotonicClock
+from masq_deploy.runtime.estimator import BodyEstimate, Estimator
 from masq_deploy.runtime.gait import Commands, GaitClock
 from masq_deploy.runtime.heading import HeadingHold, gaits_unknown, observes_yaw_command
 from masq_deploy.runtime.observation import ActionDecoder, ObservationBuilder, ObsInputs
 from masq_deploy.runtime.operator import OperatorInput, RemoteMapper
 from masq_deploy.runtime.timing import LoopTiming
 from masq_deploy.safety.supervisor import Mode, Supervisor
+from masq_deploy.telemetry.tap import TickRecord
 
 log = logging.getLogger(__name__)
+
+
+class Policy(Protocol):
+    """What the loop runs (:class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy`, or a test's stand-in)."""
+
+    contract: PolicyContract
+
+    def reset(self) -> None:
+        """Forget the hidden state: the next step starts a new episode."""
+
+    def step(self, obs: np.ndarray) -> np.ndarray:
+        """Actions (num_agents, act_dim) for observations (num_agents, obs_dim)."""
 
 
 class ControlLoop:
@@ -35,12 +50,13 @@ class ControlLoop:
         driver: A configured and activated driver.
         robot: The robot config.
         supervisor: The safety state machine (its policy gains should come from the contract).
-        estimator: ``update(state) -> estimate`` with projected_gravity, base_ang_vel, base_lin_vel.
-        policy: An OnnxPolicy (``contract``, ``reset()``, ``step(obs)``), or None to only stand and sit.
+        estimator: Turns each new state into what the policy observes of the trunk.
+        policy: The policy, or None to only stand and sit.
         operator: Operator input shared with input threads.
         clock: Time source; a :class:`MonotonicClock` when None. Deadlines, watchdogs, the gait clock and telemetry
             run on it (a simulated clock in lockstep); each section's compute cost is measured on the wall clock.
-        telemetry: Called with a dict per tick; must not block (a bounded queue's put_nowait).
+        telemetry: Called with a :class:`~masq_deploy.telemetry.tap.TickRecord` per tick (the same object, refilled
+            each tick); must not block.
         use_remote: Decode the Go2's wireless remote from LowState into operator input.
         on_tick: Called after each tick with the loop (for the autopilot and tests).
         halt_s: After :meth:`soft_stop` in POLICY, how long the policy walks at zero velocity before SIT (s).
@@ -51,12 +67,12 @@ class ControlLoop:
         driver: Driver,
         robot: RobotConfig,
         supervisor: Supervisor,
-        estimator: Any,
+        estimator: Estimator,
         *,
-        policy: Any = None,
+        policy: Policy | None = None,
         operator: OperatorInput | None = None,
         clock: Clock | None = None,
-        telemetry: Callable[[dict], None] | None = None,
+        telemetry: Callable[[TickRecord], None] | None = None,
         use_remote: bool = False,
         on_tick: Callable[[ControlLoop], None] | None = None,
         halt_s: float = 1.0,
@@ -73,7 +89,7 @@ class ControlLoop:
         self.tick_count = 0
         self.stop_event = threading.Event()
         self.state: RobotState | None = None
-        self.estimate: Any = None
+        self.estimate: BodyEstimate | None = None
         self.q_policy: np.ndarray | None = None
         #: Policy steps that produced targets, over the whole run.
         self.policy_steps = 0
@@ -105,6 +121,7 @@ class ControlLoop:
         self._halt_t0: float | None = None
         self._sit_asked = False
         self._prev_start: float | None = None
+        self._record = TickRecord()
 
     # ---- policy -----------------------------------------------------------------------------------
     def _enter_policy(self, tick: int) -> None:
@@ -241,7 +258,7 @@ class ControlLoop:
         tm.section("write", t5 - t4)
 
         if self.telemetry is not None:
-            self.telemetry(self._record(start, sent))
+            self.telemetry(self._fill_record(start, sent))
         if self.on_tick is not None:
             self.on_tick(self)
         end = wall()
@@ -292,20 +309,15 @@ class ControlLoop:
             )
         self.operator_lost = lost
 
-    def _record(self, now: float, sent: Any) -> dict:
-        rec = {
-            "t": now,
-            "tick": self.tick_count,
-            "mode": self.sup.mode.value,
-            "state": self.state,
-            "estimate": self.estimate,
-            "cmd": sent,
-        }
+    def _fill_record(self, now: float, sent: JointCommand) -> TickRecord:
+        rec = self._record
+        rec.t, rec.tick, rec.mode = now, self.tick_count, self.sup.mode.value
+        rec.state, rec.estimate, rec.cmd = self.state, self.estimate, sent
         if self.policy is not None:
-            rec["velocity"] = self.commands.velocity()
-            rec["gait"] = self.gait.gait
-            rec["expected_stance"] = self.gait.expected_stance()
-            rec["phases"] = self.gait.phases()
+            rec.velocity = self.commands.velocity()
+            rec.gait = self.gait.gait
+            rec.expected_stance = self.gait.expected_stance()
+            rec.phases = self.gait.phases()
         return rec
 
     # ---- the loop ---------------------------------------------------------------------------------

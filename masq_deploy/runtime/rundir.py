@@ -67,7 +67,7 @@ class RunDir:
         self._writer.offer(ev)
 
     def _write_event(self, ev: SafetyEvent) -> None:
-        line = json.dumps({"t": round(ev.t, 6), "kind": ev.kind, "reason": ev.reason, "mode": ev.mode.value})
+        line = json.dumps({**ev.to_dict(), "t": round(ev.t, 6)})
         data = memoryview((line + "\n").encode("utf-8"))
         while data:
             n = self._events.write(data)

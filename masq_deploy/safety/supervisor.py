@@ -12,8 +12,9 @@ Modes::
 Every tick, whatever the mode: a non-finite or stale state (joints, gyro, accelerometer, or a quaternion whose
 norm is not 1) latches DAMPING. In STAND, POLICY and SIT,
 tilt past the limit or a joint faster than its limit latches DAMPING, and targets are clamped to the
-joint limits, rate-limited and torque-limited. Every transition and every event carries a timestamp
-and a reason, is counted, and goes to the ``on_event`` callback (the log and telemetry).
+joint limits, rate-limited and torque-limited. Every event carries a timestamp and a reason (a transition also
+its :class:`Transition`: from, to, why), is counted, and goes to the ``on_event`` callback (the run directory and
+telemetry). The log gets faults and refusals as warnings, the limits' and overruns' detail at INFO.
 
 Operator requests and e-stops may come from any thread; they are queued and applied at the start of the
 next tick, so an e-stop reaches the motors on the next tick. An e-stop drops every request queued with it.
@@ -32,6 +33,7 @@ import numpy as np
 
 from masq_deploy.config import RobotConfig
 from masq_deploy.drivers.base import JointCommand, RobotState
+from masq_deploy.runtime.console import DETAIL_KINDS, PROGRESS, PROGRESS_KINDS
 from masq_deploy.safety.limits import TargetLimiter, roll_pitch
 
 log = logging.getLogger(__name__)
@@ -61,6 +63,18 @@ _TARGET = {"stand": Mode.STAND, "policy": Mode.POLICY, "sit": Mode.SIT, "damping
 _EVENT_LOG_PERIOD = 1.0
 
 
+@dataclasses.dataclass(frozen=True, slots=True)
+class Transition:
+    """A change of mode: from ``frm`` to ``to``, because of ``why``."""
+
+    frm: Mode
+    to: Mode
+    why: str
+
+    def __str__(self) -> str:
+        return f"{self.frm.value} -> {self.to.value}: {self.why}"
+
+
 @dataclasses.dataclass(frozen=True)
 class SafetyEvent:
     """Something the supervisor did and why.
@@ -68,16 +82,27 @@ class SafetyEvent:
     Attributes:
         t: Time (s, the loop's monotonic clock).
         kind: A short name, e.g. ``transition``, ``tilt``, ``joint_limit``.
-        reason: A human-readable reason.
+        reason: A human-readable reason (for a transition, ``"FROM -> TO: why"``).
         mode: The mode after the event.
+        tick_late_s: How late the tick that raised it started against its deadline (s): a loop the host held up
+            shows here.
+        transition: The change of mode, for a ``transition`` event; None for every other kind.
     """
 
     t: float
     kind: str
     reason: str
     mode: Mode
-    #: How late the tick that raised it started against its deadline (s): a loop the host held up shows here.
     tick_late_s: float = 0.0
+    transition: Transition | None = None
+
+    def to_dict(self) -> dict[str, object]:
+        """The event as ``events.jsonl`` and telemetry write it: t, kind, reason, mode, and for a transition its
+        from, to and why."""
+        out: dict[str, object] = {"t": self.t, "kind": self.kind, "reason": self.reason, "mode": self.mode.value}
+        if (move := self.transition) is not None:
+            out["from"], out["to"], out["why"] = move.frm.value, move.to.value, move.why
+        return out
 
 
 def _smooth(alpha: float) -> float:
@@ -163,16 +188,20 @@ class Supervisor:
         self._requests.append(("estop", reason))
 
     # ---- events -----------------------------------------------------------------------------------
-    def _event(self, kind: str, reason: str, *, throttle: bool = False) -> None:
+    def _event(self, kind: str, reason: str, *, throttle: bool = False, transition: Transition | None = None) -> None:
         self.counts[kind] += 1
         if throttle:
             last = self._last_logged.get(kind)
             if last is not None and self._now - last < _EVENT_LOG_PERIOD:
                 return
             self._last_logged[kind] = self._now
-        ev = SafetyEvent(self._now, kind, reason, self.mode, self._tick_late)
+        ev = SafetyEvent(self._now, kind, reason, self.mode, self._tick_late, transition)
         self.events.append(ev)
-        log.log(logging.INFO if kind == "transition" else logging.WARNING, "[%s] %s: %s", self.mode.value, kind, reason)
+        if kind in PROGRESS_KINDS:
+            log.info("mode %s" if kind == "transition" else "%s", reason, extra=PROGRESS)
+        else:
+            log.log(logging.INFO if kind in DETAIL_KINDS else logging.WARNING, "[%s] %s: %s", self.mode.value, kind,
+                    reason)
         if self.on_event is not None:
             self.on_event(ev)
 
@@ -191,7 +220,8 @@ class Supervisor:
             self.policy_epoch += 1
         self._q_prev[:] = q
         self._have_prev = True
-        self._event("transition", f"{old.value} -> {mode.value}: {reason}")
+        move = Transition(old, mode, reason)
+        self._event("transition", str(move), transition=move)
 
     def fault(self, kind: str, reason: str, q: np.ndarray) -> None:
         """Latch DAMPING because of a fault (also callable by the loop, e.g. for a failed policy step)."""

@@ -15,11 +15,14 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from masq_deploy.runtime.kinematics import Go2Kinematics
+from masq_deploy.runtime.timing import LoopTiming
 from masq_deploy.telemetry import paths
+from masq_deploy.telemetry.batches import ScalarRows, SceneFrames, rerun_module
 from masq_deploy.telemetry.rerun_sink import (
     _HEADER,
     APP_ID,
@@ -34,9 +37,6 @@ from masq_deploy.telemetry.rerun_sink import (
     viewer_env,
 )
 
-if TYPE_CHECKING:
-    pass
-
 log = logging.getLogger(__name__)
 
 #: Rolling window of the contact agreement (s).
@@ -47,197 +47,11 @@ AGREEMENT_HZ = 50.0
 FORCE_ARROW_SCALE = 0.004
 
 
-def _rr() -> Any:
-    """rerun, imported in the writer process only: the run process never loads it."""
-    import rerun
-
-    return rerun
-
-
 def _bp() -> Any:
     """The blueprint module (it imports rerun), for the writer process only."""
     from masq_deploy.telemetry import blueprint
 
     return blueprint
-
-
-class _Rows:
-    """Rows of scalar entities that share a rate: preallocated, filled per tick, sent as one record batch.
-
-    Args:
-        entities: ``(path, columns)`` pairs: each entity's series are the columns ``columns`` of a row.
-        width: Numbers per row.
-        capacity: Rows per batch; a full buffer is sent at once.
-    """
-
-    def __init__(self, entities: list[tuple[str, slice]], width: int, capacity: int) -> None:
-        import pyarrow as pa
-
-        self.entities = entities
-        self.capacity = max(1, capacity)
-        self.t = np.zeros(self.capacity)
-        self.tick = np.zeros(self.capacity, dtype=np.int64)
-        self.data = np.zeros((self.capacity, width))
-        self.n = 0
-
-        def field(name: str, typ: Any, meta: dict[str, str]) -> Any:
-            return pa.field(name, typ, metadata={k.encode(): v.encode() for k, v in meta.items()})
-
-        fields = [
-            field(paths.TIME, pa.duration("ns"), {"rerun:kind": "index", "rerun:index_name": paths.TIME}),
-            field(paths.TICK, pa.int64(), {"rerun:kind": "index", "rerun:index_name": paths.TICK}),
-        ]
-        for path, _ in entities:
-            fields.append(
-                field(
-                    f"/{path}:Scalars:scalars",
-                    pa.list_(pa.float64()),
-                    {
-                        "rerun:entity_path": f"/{path}",
-                        "rerun:archetype": "rerun.archetypes.Scalars",
-                        "rerun:component": "Scalars:scalars",
-                        "rerun:component_type": "rerun.components.Scalar",
-                        "rerun:kind": "data",
-                    },
-                )
-            )
-        self._schema = pa.schema(fields)
-        self._pa = pa
-
-    def row(self, t: float, tick: int) -> np.ndarray:
-        """The next row to fill, stamped ``t`` (s since the first tick) and ``tick``."""
-        i = self.n
-        self.t[i] = t
-        self.tick[i] = tick
-        self.n += 1
-        return self.data[i]
-
-    @property
-    def full(self) -> bool:
-        """No room for another row."""
-        return self.n >= self.capacity
-
-    def send(self, rec: Any) -> None:
-        """Send the rows so far, every entity in one record batch, and start over."""
-        n, self.n = self.n, 0
-        if n == 0:
-            return
-        pa = self._pa
-        # Copies throughout: arrow wraps numpy memory without copying, rerun encodes it later on its own thread,
-        # and these buffers are refilled right away.
-        arrays = [
-            pa.array(np.round(self.t[:n] * 1e9).astype(np.int64), type=pa.duration("ns")),
-            pa.array(self.tick[:n].copy()),
-        ]
-        for _, cols in self.entities:
-            block = self.data[:n, cols].copy()
-            width = block.shape[1]
-            offsets = pa.array(np.arange(0, n * width + 1, width, dtype=np.int32))
-            arrays.append(pa.ListArray.from_arrays(offsets, pa.array(block.ravel())))
-        _rr().send_record_batch(pa.RecordBatch.from_arrays(arrays, schema=self._schema), recording=rec)
-
-
-class _Scene:
-    """The 3D scene (trunk pose, leg strips, feet, force arrows) at one rate."""
-
-    def __init__(self, capacity: int) -> None:
-        self.capacity = c = max(1, capacity)
-        self.t = np.zeros(c)
-        self.tick = np.zeros(c, dtype=np.int64)
-        self.translation = np.zeros((c, 3))
-        self.quat = np.zeros((c, 4))
-        self.strips = np.zeros((c, 4, 4, 3), dtype=np.float32)
-        self.colors = np.zeros((c, 4, 4), dtype=np.uint8)
-        self.arrows = np.zeros((c, 4, 3), dtype=np.float32)
-        self.n = 0
-
-    @property
-    def full(self) -> bool:
-        return self.n >= self.capacity
-
-    def send(self, rec: Any) -> None:
-        n, self.n = self.n, 0
-        if n == 0:
-            return
-        rr = _rr()
-        # Copies: the buffers are refilled while rerun may still hold what it was given (see _Rows.send).
-        t, tick = self.t[:n].copy(), self.tick[:n].copy()
-        idx = [rr.TimeColumn(paths.TIME, duration=t), rr.TimeColumn(paths.TICK, sequence=tick)]
-        per_row = [4] * n
-        strips = self.strips[:n].copy()
-        feet = strips[:, :, 3].reshape(n * 4, 3)
-        rec.send_columns(
-            paths.SCENE_TRUNK,
-            indexes=idx,
-            columns=rr.Transform3D.columns(translation=self.translation[:n].copy(), quaternion=self.quat[:n].copy()),
-        )
-        rec.send_columns(
-            paths.SCENE_LEGS,
-            indexes=idx,
-            columns=rr.LineStrips3D.columns(strips=strips.reshape(n * 4, 4, 3)).partition(per_row),
-        )
-        rec.send_columns(
-            paths.SCENE_FEET,
-            indexes=idx,
-            columns=rr.Points3D.columns(positions=feet, colors=self.colors[:n].reshape(n * 4, 4).copy()).partition(
-                per_row
-            ),
-        )
-        rec.send_columns(
-            paths.SCENE_FOOT_FORCES,
-            indexes=idx,
-            columns=rr.Arrows3D.columns(vectors=self.arrows[:n].reshape(n * 4, 3).copy(), origins=feet).partition(
-                per_row
-            ),
-        )
-
-
-class _TruthReader:
-    """A reader of the fake robot's rt/sportmodestate on a participant of its own.
-
-    The samples carry the fake robot's clock. On simulated time that is the loop's clock too (``same_clock``);
-    in real time they are placed on the loop's clock (``time.monotonic``, which all processes of the machine share)
-    by the smallest arrival-minus-stamp offset seen so far: the clock offset plus the smallest delivery latency.
-    """
-
-    def __init__(self, topic: str, domain: int, interface: str, *, same_clock: bool = False) -> None:
-        from cyclonedds.domain import DomainParticipant
-        from cyclonedds.sub import DataReader
-        from cyclonedds.topic import Topic
-
-        from masq_deploy.drivers.go2.codec import SportModeStateBuffer
-        from masq_deploy.drivers.go2.msgs import SportModeState_
-        from masq_deploy.drivers.go2.rpc import READER_QOS
-        from masq_deploy.drivers.go2.transport import configure_cyclonedds
-
-        configure_cyclonedds(interface)
-        self._dp = DomainParticipant(domain)
-        self._reader = DataReader(self._dp, Topic(self._dp, topic, SportModeState_), qos=READER_QOS)
-        self._buf = SportModeStateBuffer()
-        self._offset = 0.0 if same_clock else float("inf")
-        self._same_clock = same_clock
-
-    def poll(self) -> list[tuple[float, np.ndarray, np.ndarray, np.ndarray]]:
-        """Samples since the last call: ``(loop time, position (3,), world velocity (3,), quat wxyz (4,))``."""
-        from masq_deploy.drivers.go2.codec import take_raw
-
-        out = []
-        now = time.monotonic()
-        for raw in take_raw(self._reader, max_samples=32):
-            try:
-                b = self._buf.update(raw)
-            except ValueError:
-                continue
-            stamp = b.stamp_sec + 1e-9 * b.stamp_nanosec
-            if not self._same_clock:
-                self._offset = min(self._offset, now - stamp)
-            out.append((stamp + self._offset, b.position.copy(), b.velocity.copy(), b.quaternion.copy()))
-        return out
-
-    def close(self) -> None:
-        """Drop the participant (which deletes its reader)."""
-        self._reader = None
-        self._dp = None
 
 
 class Recorder:
@@ -248,9 +62,7 @@ class Recorder:
     """
 
     def __init__(self, spec: dict) -> None:
-        from masq_deploy.runtime.kinematics import Go2Kinematics
-
-        rr = _rr()
+        rr = rerun_module()
         self.spec = spec
         self.run_dir = Path(spec["run_dir"])
         self.legs = list(spec["legs"])
@@ -275,11 +87,12 @@ class Recorder:
         if self.live is not None and self.live.kind != "grpc":
             self._start_viewer()
         gt = spec.get("ground_truth")
-        self._truth = (
-            _TruthReader(spec["sportstate_topic"], gt["domain"], gt["interface"], same_clock=gt["same_clock"])
-            if gt
-            else None
-        )
+        self._truth: Any = None
+        if gt:
+            from masq_deploy.telemetry.truth_reader import TruthReader  # cyclonedds: only a dry run reads the truth
+
+            self._truth = TruthReader(spec["sportstate_topic"], gt["domain"], gt["interface"],
+                                      same_clock=gt["same_clock"])
         self._build_rows(hz)
         self._log_static()
 
@@ -313,7 +126,7 @@ class Recorder:
                 (paths.contact_expected(leg), slice(8 + i, 9 + i)),
             ]
         fast.append((paths.TIMING_PERIOD_ERROR, slice(12, 13)))
-        self._fast = _Rows(fast, 13, cap(hz))
+        self._fast = ScalarRows(fast, 13, cap(hz))
         # Joint-rate row: q | q_des | tau_est | tau_cmd (12 each) | rpy | gyro | gravity | velocity | cmd | phases
         slow: list[tuple[str, slice]] = []
         for i, leg in enumerate(self.legs):
@@ -328,14 +141,14 @@ class Recorder:
             (paths.COMMAND_YAW_RATE, slice(62, 63)),
         ]
         slow += [(paths.phase(leg), slice(63 + i, 64 + i)) for i, leg in enumerate(self.legs)]
-        self._slow = _Rows(slow, 67, cap(hz / self.joint_every))
-        self._agree = _Rows(
+        self._slow = ScalarRows(slow, 67, cap(hz / self.joint_every))
+        self._agree = ScalarRows(
             [(paths.contact_agreement(leg), slice(i, i + 1)) for i, leg in enumerate(self.legs)], 4, cap(AGREEMENT_HZ)
         )
-        self._true = _Rows(
+        self._true = ScalarRows(
             [(paths.BODY_POSITION_TRUE, slice(0, 3)), (paths.BODY_VELOCITY_TRUE, slice(3, 6))], 6, cap(200.0)
         )
-        self._scene = _Scene(cap(hz / self.scene_every))
+        self._scene = SceneFrames(cap(hz / self.scene_every))
 
     def _log_static(self) -> None:
         lines = list(self.spec["description"]) + [
@@ -368,7 +181,7 @@ class Recorder:
     # ---- ticks ------------------------------------------------------------------------------------
     def handle(self, snap: _Packed) -> None:
         """One tick: fill the row buffers; send what is due; flush the file when due."""
-        rr = _rr()
+        rr = rerun_module()
         if self._origin is None:
             self._origin = snap.t
             self._anchor = snap.t - snap.tick * self.period
@@ -500,7 +313,7 @@ class Recorder:
         self.rec.set_time(paths.TICK, sequence=max(tick, 0))
 
     def _log_mode(self, snap: _Packed, t: float) -> None:
-        rr = _rr()
+        rr = rerun_module()
         self._mode = (snap.mode, snap.gait)
         self._at(t, snap.tick)
         text = snap.mode + (f" (gait {snap.gait})" if snap.gait else "")
@@ -517,7 +330,7 @@ class Recorder:
             self._log_event(ev)
 
     def _log_event(self, ev: dict) -> None:
-        rr = _rr()
+        rr = rerun_module()
         kind = ev["kind"]
         if kind in FAULT_KINDS:
             level = rr.TextLogLevel.ERROR
@@ -556,9 +369,7 @@ class Recorder:
                     self._viewer.kill()
 
     def _log_summary(self, summary: dict | None) -> None:
-        from masq_deploy.runtime.timing import LoopTiming
-
-        rr = _rr()
+        rr = rerun_module()
         self._at(self._last_t, self._last_tick)
         if summary is None:
             doc = "# loop timing\n\nnone: the run process ended without a summary (it was killed or crashed)\n"

@@ -40,6 +40,7 @@ from masq_deploy.errors import ConfigError
 if TYPE_CHECKING:
     from masq_deploy.config import RobotConfig
     from masq_deploy.contract import PolicyContract
+    from masq_deploy.safety.supervisor import SafetyEvent
     from masq_deploy.telemetry.tap import TickSnapshot
 
 log = logging.getLogger(__name__)
@@ -303,11 +304,10 @@ class RerunSink:
         if self._n == TICKS_PER_FRAME:
             self._send_ticks()
 
-    def event(self, ev: Any) -> None:
+    def event(self, ev: SafetyEvent) -> None:
         """One supervisor event (it keeps its place among the ticks)."""
         self._send_ticks()
-        mode = getattr(ev.mode, "value", ev.mode)
-        self._send(b"E", json.dumps({"t": ev.t, "kind": ev.kind, "reason": ev.reason, "mode": str(mode)}).encode())
+        self._send(b"E", json.dumps(ev.to_dict()).encode())
         self.counts["events"] += 1
 
     def close(self, summary: dict) -> None:

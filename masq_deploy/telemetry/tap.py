@@ -12,11 +12,48 @@ import logging
 import threading
 import time
 from collections import deque
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from masq_deploy.drivers.base import JointCommand, RobotState
+    from masq_deploy.runtime.estimator import BodyEstimate
+    from masq_deploy.safety.supervisor import SafetyEvent
+
 log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(slots=True)
+class TickRecord:
+    """One control tick as the loop hands it over.
+
+    The loop keeps one record and refills it every tick, and its fields are the loop's own objects, overwritten by
+    the next tick: a consumer copies what it keeps (as :meth:`TelemetryTap.offer` does).
+
+    Attributes:
+        t: Loop time (s).
+        tick: Tick index since the loop started.
+        mode: Supervisor mode name.
+        state: The state this tick read.
+        estimate: The estimator's latest output (None before the first state).
+        cmd: The command sent.
+        velocity: The velocity command vx, vy, wz given to the policy ((0, 0, 0) with no policy).
+        gait: Gait name ("" with no policy).
+        expected_stance: (4,) bool, the gait schedule's stance, policy leg order (None with no policy).
+        phases: (4,) leg phases of the gait clock (cycles), policy leg order (None with no policy).
+    """
+
+    t: float = 0.0
+    tick: int = 0
+    mode: str = ""
+    state: RobotState | None = None
+    estimate: BodyEstimate | None = None
+    cmd: JointCommand | None = None
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gait: str = ""
+    expected_stance: np.ndarray | None = None
+    phases: np.ndarray | None = None
 
 
 @dataclasses.dataclass
@@ -70,8 +107,8 @@ class Sink(Protocol):
     def handle(self, snap: TickSnapshot) -> None:
         """One tick."""
 
-    def event(self, ev: Any) -> None:
-        """One supervisor event (:class:`~masq_deploy.safety.supervisor.SafetyEvent`)."""
+    def event(self, ev: SafetyEvent) -> None:
+        """One supervisor event."""
 
     def close(self, summary: dict) -> None:
         """The run is over; ``summary`` is the loop's timing summary plus the tap's counters."""
@@ -111,18 +148,18 @@ class TelemetryTap:
         self._thread.start()
 
     # ---- control thread ---------------------------------------------------------------------------
-    def offer(self, rec: dict) -> None:
-        """Copy one tick (the loop's record dict) into a free slot; never blocks."""
+    def offer(self, rec: TickRecord) -> None:
+        """Copy one tick into a free slot; never blocks."""
         self.offered += 1
-        if (rec["tick"] % self.every) != 0:
+        if (rec.tick % self.every) != 0:
             return
         try:
             s = self._free.popleft()
         except IndexError:
             self.dropped += 1
             return
-        st, est, cmd = rec["state"], rec["estimate"], rec["cmd"]
-        s.t, s.tick, s.mode = rec["t"], rec["tick"], rec["mode"]
+        st, est, cmd = rec.state, rec.estimate, rec.cmd
+        s.t, s.tick, s.mode = rec.t, rec.tick, rec.mode
         s.q[:], s.dq[:], s.tau_est[:] = st.q, st.dq, st.tau_est
         s.q_des[:], s.kp[:], s.kd[:] = cmd.q, cmd.kp, cmd.kd
         s.q_des[cmd.kp <= 0.0] = np.nan  # no stiffness: the target means nothing (a damping command's NO_POSITION)
@@ -133,18 +170,18 @@ class TelemetryTap:
         if est is not None:
             s.lin_vel[:], s.projected_gravity[:] = est.base_lin_vel, est.projected_gravity
             s.contact[:] = est.contacts
-        stance = rec.get("expected_stance")
+        stance = rec.expected_stance
         if stance is not None and self._leg_map is not None:
             s.expected_stance[self._leg_map] = stance
-            s.phases[self._leg_map] = rec["phases"]
+            s.phases[self._leg_map] = rec.phases
         else:
             s.expected_stance[:] = 0.0
-        s.commands[:] = rec.get("velocity", (0.0, 0.0, 0.0))
-        s.gait = rec.get("gait", "")
+        s.commands[:] = rec.velocity
+        s.gait = rec.gait
         self._ready.append(s)
         self._wake.set()
 
-    def event(self, ev: Any) -> None:
+    def event(self, ev: SafetyEvent) -> None:
         """Hand over one supervisor event; beyond :data:`EVENTS_PENDING_MAX` not yet handled, dropped and counted."""
         # Two counters, each written by one thread only, so no lock: offered here, handled on the telemetry thread.
         if self.events_offered - self.events_handled >= EVENTS_PENDING_MAX:

@@ -14,7 +14,7 @@ from dds_helpers import FakeRobotProcess, free_domain, loopback_dds, sim_time_go
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.base import JointCommand
 from masq_deploy.drivers.go2.go2 import Go2Driver
-from masq_deploy.drivers.mujoco_sim.latency import (
+from masq_deploy.drivers.mujoco_sim.command_latency import (
     CommandLog,
     LoggedCommands,
     SentCommands,
@@ -130,7 +130,7 @@ def test_commands_sent_over_dds_are_found_in_the_fake_robots_log(tmp_path) -> No
             clock.sleep_until(clock.now())
         stats = robot.stop()
     log = load_command_log(path)
-    assert stats["command_log_entries"] == len(log.crc) and not log.full
+    assert stats.command_log_entries == len(log.crc) and not log.full
     # Once per run of identical frames: a thousand writes of a hundred targets, between the driver's own damping
     # commands on activate and deactivate, are 102 entries, and every target is there.
     assert log.crc.tolist() == [first, *dict.fromkeys(crcs), last]
@@ -176,11 +176,11 @@ def test_the_ticks_that_catch_up_on_a_stall_act_on_the_frames_written_during_it(
                 due = max(due, time.monotonic()) + 0.002
                 time.sleep(max(0.0, due - time.monotonic()))
         stats = robot.stop()
-    (kind, fired, sim_t), = stats["faults_fired"]
+    (kind, fired, sim_t), = stats.faults_fired
     assert kind == "stall"
     log = load_command_log(path)
     # Caught up, not skipped: no tick was 100 ms late.
-    assert stats["resyncs"] == 0, stats
+    assert stats.resyncs == 0, stats
     # Written while the fake robot slept, a tick's margin at each end: 27 frames at 2 ms, less the 10 of a 20 ms
     # hold of the writer, and what its sleeps overshoot on a busy host.
     during = [(t, crc) for t, crc in sent if fired + 0.003 < t < fired + stall_s - 0.003]
@@ -198,7 +198,7 @@ def test_the_ticks_that_catch_up_on_a_stall_act_on_the_frames_written_during_it(
     written_ms = np.array([(t - fired) * 1e3 for t, _ in acted])
     acted_ms = log.applied_ms[at] - round(sim_t * 1e3)
     assert np.all(acted_ms >= written_ms - 3.0), list(zip(written_ms.round(1), acted_ms, strict=True))
-    assert stats["lowcmd_held_ticks"] > 0, stats
+    assert stats.lowcmd_held_ticks > 0, stats
 
 
 def test_a_command_log_in_a_missing_directory_is_refused_in_one_line(tmp_path) -> None:

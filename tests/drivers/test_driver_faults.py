@@ -16,13 +16,20 @@ import time
 
 import numpy as np
 import pytest
+from cyclonedds.domain import DomainParticipant
+from cyclonedds.pub import DataWriter
+from cyclonedds.topic import Topic
 from dds_helpers import REPO_ROOT, FakeRobotProcess, free_domain, loopback_dds, sim_time_go2
 from fakes import FakeTransport, lowstate
 
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.base import JointCommand
+from masq_deploy.drivers.go2.codec import LowCmdBuffer
+from masq_deploy.drivers.go2.dds_raw import write_raw
 from masq_deploy.drivers.go2.go2 import STALE_TICK_FRAMES, Go2Driver, tick_advances
-from masq_deploy.drivers.mujoco_sim.server import ScheduledFault
+from masq_deploy.drivers.go2.msgs import LowCmd_
+from masq_deploy.drivers.go2.transport import DdsTransport
+from masq_deploy.drivers.mujoco_sim.fault_injection import ScheduledFault
 from masq_deploy.runtime.session import RunOptions, run_session
 
 ROBOT = load_robot_config("go2")
@@ -179,7 +186,8 @@ _INTRUDER = textwrap.dedent(
     from cyclonedds.domain import DomainParticipant
     from cyclonedds.pub import DataWriter
     from cyclonedds.topic import Topic
-    from masq_deploy.drivers.go2.codec import LowCmdBuffer, write_raw
+    from masq_deploy.drivers.go2.codec import LowCmdBuffer
+    from masq_deploy.drivers.go2.dds_raw import write_raw
     from masq_deploy.drivers.go2.msgs import LowCmd_
     dp = DomainParticipant(int(sys.argv[1]))
     writer = DataWriter(dp, Topic(dp, "rt/lowcmd", LowCmd_))
@@ -197,14 +205,6 @@ _INTRUDER = textwrap.dedent(
 
 @pytest.mark.slow
 def test_the_transport_sees_only_other_participants_commands_and_names_their_process() -> None:
-    from cyclonedds.domain import DomainParticipant
-    from cyclonedds.pub import DataWriter
-    from cyclonedds.topic import Topic
-
-    from masq_deploy.drivers.go2.codec import LowCmdBuffer, write_raw
-    from masq_deploy.drivers.go2.msgs import LowCmd_
-    from masq_deploy.drivers.go2.transport import DdsTransport
-
     loopback_dds()
     domain = free_domain()
     transport = DdsTransport(interface="lo", domain=domain)
@@ -291,7 +291,7 @@ def test_a_frozen_tick_on_the_fake_robot_is_reported_within_ten_frames() -> None
                 _answer(drv, clock, hold)
                 seen.append((round(clock.now() * 1e3), drv.read().tick, drv.fault()))
         stats = robot.stop()
-    assert stats["fault_freeze_tick"] == 1, stats
+    assert stats.fault_count("freeze_tick") == 1, stats
     now_ms = np.array([n for n, _, _ in seen])
     first = next(i for i, (_, _, f) in enumerate(seen) if f is not None)
     # Fine up to the fault at 1 s; the state of 1002 ms is the first that carries the frozen 1000, and the tenth

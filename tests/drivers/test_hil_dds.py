@@ -8,11 +8,18 @@ import time
 
 import numpy as np
 import pytest
+from cyclonedds.pub import DataWriter
+from cyclonedds.sub import DataReader
+from cyclonedds.topic import Topic
 from dds_helpers import FakeRobotProcess, free_domain, loopback_dds, sim_time_go2
 
 from masq_deploy.config import load_robot_config
-from masq_deploy.drivers.go2.codec import LowCmdBuffer, LowStateBuffer, SportModeStateBuffer, take_raw, write_raw
+from masq_deploy.drivers.go2.codec import LowCmdBuffer, LowStateBuffer, SportModeStateBuffer
+from masq_deploy.drivers.go2.dds_raw import take_raw, write_raw
 from masq_deploy.drivers.go2.go2 import Go2Driver
+from masq_deploy.drivers.go2.msgs import LowState_, SportModeState_
+from masq_deploy.drivers.go2.rpc import READER_QOS, WRITER_QOS
+from masq_deploy.drivers.mujoco_sim.command_latency import load_command_log
 from masq_deploy.errors import ConfigError, DriverError, DriverTimeoutError
 from masq_deploy.safety import Mode, Supervisor
 
@@ -21,12 +28,6 @@ pytestmark = pytest.mark.slow
 
 
 def _sport_reader(drv: Go2Driver):
-    from cyclonedds.sub import DataReader
-    from cyclonedds.topic import Topic
-
-    from masq_deploy.drivers.go2.msgs import SportModeState_
-    from masq_deploy.drivers.go2.rpc import READER_QOS
-
     dp = drv.transport._dp
     return DataReader(dp, Topic(dp, ROBOT.dds.sportstate_topic, SportModeState_), qos=READER_QOS)
 
@@ -80,8 +81,8 @@ def test_driver_releases_sport_mode_stands_the_robot_and_holds_it() -> None:
     # that let the fake robot step; it applied each. The driver's three damping frames on deactivation come after,
     # each answering an instant of its own: applied too.
     assert sent == 2501
-    assert stats["lowcmd_valid"] == stats["lowcmd_applied"] == sent + 3, (sent, stats)
-    assert stats.get("lowcmd_bad_crc", 0) == 0 and stats.get("lowcmd_bad_frame", 0) == 0, stats
+    assert stats.lowcmd_valid == stats.lowcmd_applied == sent + 3, (sent, stats)
+    assert stats.lowcmd_bad_crc == 0 and stats.lowcmd_bad_frame == 0, stats
 
 
 def test_a_fake_robot_started_standing_and_left_passive_keeps_publishing_as_it_collapses() -> None:
@@ -104,18 +105,11 @@ def test_a_fake_robot_started_standing_and_left_passive_keeps_publishing_as_it_c
     assert not robot.failed, robot.stderr
     # 2 s of simulated time, a fresh state (tick = simulator ms) on every one of its 1000 ticks.
     assert all(tick == now_ms for tick, now_ms in ticks) and ticks[-1][1] - ticks[0][1] == 1998, ticks[::100]
-    assert stats["lowstate_sent"] >= 1000 and stats["lowcmd_ignored_sport_mode"] >= 1000, stats
+    assert stats.lowstate_sent >= 1000 and stats.lowcmd_ignored_sport_mode >= 1000, stats
     assert np.isfinite(forces).all()
 
 
 def test_bad_crc_lowcmd_is_ignored_by_the_fake_robot_and_bad_lowstate_dropped_by_the_driver(tmp_path) -> None:
-    from cyclonedds.pub import DataWriter
-    from cyclonedds.topic import Topic
-
-    from masq_deploy.drivers.go2.msgs import LowState_
-    from masq_deploy.drivers.go2.rpc import WRITER_QOS
-    from masq_deploy.drivers.mujoco_sim.latency import load_command_log
-
     loopback_dds()
     domain = free_domain()
     path = tmp_path / "commands.npz"
@@ -158,7 +152,7 @@ def test_bad_crc_lowcmd_is_ignored_by_the_fake_robot_and_bad_lowstate_dropped_by
         stats = robot.stop()
     # The test's writer is on the driver's own participant: every corrupt state reached the driver, and was dropped.
     assert crc_errors == 20
-    assert stats["lowcmd_bad_crc"] == 20, stats
+    assert stats.lowcmd_bad_crc == 20, stats
     # Only the driver's own two commands ever reached the motors: no bad-CRC command was followed.
     assert load_command_log(path).crc.tolist() == [first, last]
 

@@ -10,8 +10,11 @@ import pytest
 from dds_helpers import FakeRobotProcess, free_domain, loopback_dds, sim_time_go2
 
 from masq_deploy.config import load_robot_config
+from masq_deploy.drivers.base import JointCommand
 from masq_deploy.drivers.go2.go2 import Go2Driver
-from masq_deploy.drivers.mujoco_sim.server import ScheduledFault, SimServer, host_stall_behind, stall_behind
+from masq_deploy.drivers.mujoco_sim.fault_injection import ScheduledFault
+from masq_deploy.drivers.mujoco_sim.server import SimServer
+from masq_deploy.drivers.mujoco_sim.sim_summary import SimSummary, Stall, host_stall_behind, stall_behind
 from masq_deploy.drivers.mujoco_sim.simtime import SimClock
 from masq_deploy.errors import ConfigError
 from masq_deploy.safety.supervisor import Mode, SafetyEvent
@@ -85,14 +88,12 @@ def test_drop_rate_and_latency_reach_the_driver() -> None:
     made = (ticks[-1] - ticks[0]) / 2 + 1
     assert 950 <= made <= 975, (ticks[0], ticks[-1])
     assert 0.35 < valid / made < 0.65, (valid, made)
-    assert 0.35 < stats["lowstate_dropped"] / stats["ticks"] < 0.65, stats
+    assert 0.35 < stats.lowstate_dropped / stats.ticks < 0.65, stats
     assert np.all(np.diff(ticks) % 2 == 0) and np.diff(ticks).max() >= 4
 
 
 @pytest.mark.slow
 def test_dead_motor_fault_stops_that_joint_responding() -> None:
-    from masq_deploy.drivers.base import JointCommand
-
     loopback_dds()
     domain = free_domain()
     with FakeRobotProcess(domain, duration=120, extra=["--no-sport-mode", "--fault", "0:dead_motor:1"]):
@@ -129,8 +130,8 @@ def test_on_sim_time_a_stall_of_the_fake_robot_is_no_silence() -> None:
             drv.activate()
             seen = _answer_for(drv, clock, 1250)  # 2.5 s of simulated time
         stats = robot.stop()
-    (kind, _, sim_t), = stats["faults_fired"]
-    assert kind == "stall" and stats["fault_stall"] == 1, stats
+    (kind, _, sim_t), = stats.faults_fired
+    assert kind == "stall" and stats.fault_count("stall") == 1, stats
     now_ms = np.array([round(now * 1e3) for now, _, _ in seen])
     ticks = np.array([t for _, t, _ in seen])
     # A fresh state on every tick, each of its own instant, 2 ms apart, through the stall as before and after it.
@@ -140,7 +141,7 @@ def test_on_sim_time_a_stall_of_the_fake_robot_is_no_silence() -> None:
     at = int(np.flatnonzero(ticks == round(sim_t * 1e3) + 2)[0])
     assert wall[at] - wall[at - 1] >= stall_s, (wall[at] - wall[at - 1], sim_t)
     # Lockstep keeps no stall record: what the host did is not the robot's doing.
-    assert stats["stalls"] == [] and stats["stall_max_ms"] == 0.0 and "held up" not in robot.stderr
+    assert stats.stalls == () and stats.stall_max_ms == 0.0 and "held up" not in robot.stderr
 
 
 def test_the_real_time_stall_record_keeps_each_stall_at_its_largest_lag(caplog: pytest.LogCaptureFixture) -> None:
@@ -155,15 +156,20 @@ def test_the_real_time_stall_record_keeps_each_stall_at_its_largest_lag(caplog: 
     assert not stalled
     assert [[round(t, 6), round(lag, 6)] for t, lag in server.stalls] == [[9.988, 0.012], [29.96, 0.04]]
     assert server.stats["stalls"] == 2 and server.stats["stalls_over_state_timeout"] == 1 and 0.04 > limit
-    report = server.timing_report()
-    assert report["stall_max_ms"] == 40.0 and report["stalls"] == [[9.988, 12.0], [29.96, 40.0]]
+    report = server.summary()
+    assert report.stall_max_ms == 40.0 and report.stalls == (Stall(9.988, 12.0), Stall(29.96, 40.0))
+    assert report.other == {}  # the count of stalls is the record's length
     assert [r.getMessage() for r in caplog.records] == [
         "the fake robot was held up 40.0 ms (longer than the 20 ms state watchdog): the host did not run it on time"]
     server.close()
 
 
+def _stalls(*stalls: tuple[float, float]) -> SimSummary:
+    return SimSummary(stalls=tuple(Stall(*s) for s in stalls))
+
+
 def test_stall_behind_finds_only_a_stall_that_covers_the_watchdog_window() -> None:
-    summary = {"stalls": [[100.0, 8.0], [200.0, 30.0], [300.0, 6.0]]}
+    summary = _stalls((100.0, 8.0), (200.0, 30.0), (300.0, 6.0))
     # Tripped 21 ms into the 30 ms stall: that stall covers the 20 ms window before the trip.
     assert stall_behind(summary, 200.021, 0.020) == (200.0, 30.0)
     # A trip long after any stall, or before one began, has another cause.
@@ -172,16 +178,29 @@ def test_stall_behind_finds_only_a_stall_that_covers_the_watchdog_window() -> No
     # A short stall explains nothing, inside the window or not: the rest of the silence had another cause.
     assert stall_behind(summary, 300.030, 0.020) is None
     assert stall_behind(summary, 300.021, 0.020) is None
-    assert stall_behind({"stalls": [[400.0, 15.0]]}, 400.021, 0.020) == (400.0, 15.0)
-    assert stall_behind({}, 1.0, 0.020) is None
+    assert stall_behind(_stalls((400.0, 15.0)), 400.021, 0.020) == (400.0, 15.0)
+    assert stall_behind(SimSummary(), 1.0, 0.020) is None
 
 
 def test_host_stall_behind_names_the_side_the_host_held_up() -> None:
     trip = SafetyEvent(t=200.021, kind="state_timeout", reason="no fresh LowState", mode=Mode.DAMPING)
-    assert host_stall_behind(trip, {"stalls": [[200.0, 30.0]]}, 0.020) == ("the fake robot", 30.0)
+    assert host_stall_behind(trip, _stalls((200.0, 30.0)), 0.020) == ("the fake robot", 30.0)
     late = dataclasses.replace(trip, tick_late_s=0.018)
-    assert host_stall_behind(late, {"stalls": []}, 0.020) == ("the control loop", pytest.approx(18.0))
-    assert host_stall_behind(dataclasses.replace(trip, tick_late_s=0.004), {}, 0.020) is None
+    assert host_stall_behind(late, SimSummary(), 0.020) == ("the control loop", pytest.approx(18.0))
+    assert host_stall_behind(dataclasses.replace(trip, tick_late_s=0.004), None, 0.020) is None
     tilt = SafetyEvent(t=200.021, kind="tilt", reason="pitch", mode=Mode.DAMPING, tick_late_s=0.05)
-    assert host_stall_behind(tilt, {"stalls": [[200.0, 30.0]]}, 0.020) is None
-    assert host_stall_behind(None, {}, 0.020) is None
+    assert host_stall_behind(tilt, _stalls((200.0, 30.0)), 0.020) is None
+    assert host_stall_behind(None, None, 0.020) is None
+
+
+def test_the_summary_file_reads_back_as_the_record_it_was_written_from(tmp_path) -> None:
+    counters = {"ticks": 500, "lowcmd_valid": 498, "resyncs": 0, "fault_stall": 1, "stalls": 1}
+    summary = SimSummary.from_counters(counters, stall_max_ms=30.0, stalls=[Stall(200.0, 30.0)],
+                                       faults_fired=[("stall", 200.0, 1.0)], answer_timeouts_ms=[])
+    path = tmp_path / "summary.json"
+    summary.write(path)
+    assert SimSummary.read(path) == summary and list(tmp_path.iterdir()) == [path]
+    assert summary.ticks == 500 and summary.lowcmd_bad_crc == 0 and summary.fault_count("stall") == 1
+    # Counters the record does not name are kept; the loop's count of stalls is the record's length.
+    assert summary.other == {"fault_stall": 1} and summary.stalls == (Stall(200.0, 30.0),)
+    assert summary.line().startswith("masq-deploy sim: stopped {") and '"resyncs"' not in summary.line()

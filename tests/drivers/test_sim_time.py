@@ -18,7 +18,7 @@ from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
 
 from masq_deploy.drivers.go2.codec import FrameError, LowCmdBuffer, LowStateBuffer
 from masq_deploy.drivers.go2.transport import DdsTransport
-from masq_deploy.drivers.mujoco_sim.latency import SentCommands
+from masq_deploy.drivers.mujoco_sim.command_latency import SentCommands
 from masq_deploy.drivers.mujoco_sim.process import DOMAINS, claim_domain
 from masq_deploy.drivers.mujoco_sim.simtime import (
     CLOCK_TOPIC,
@@ -90,7 +90,7 @@ def test_two_sim_time_runs_with_one_seed_are_the_same_run_over_dds(tmp_path) -> 
     ticks = res_a.timing["ticks"]
     # Lockstep held all the way: no tick the controller was there for went ahead without its answer.
     for stats in (stats_a, stats_b):
-        assert all(ms >= 2 * ticks for ms in stats["answer_timeouts_ms"]), stats["answer_timeouts_ms"]
+        assert all(ms >= 2 * ticks for ms in stats.answer_timeouts_ms), stats.answer_timeouts_ms
     # After the controller has gone, the fake robot steps on each answer timeout until it is stopped: how many such
     # ticks there are depends on the wall clock, so the comparison ends where the controller's ticks end.
     assert len(tr_a["t"]) >= ticks and len(tr_b["t"]) >= ticks
@@ -102,8 +102,8 @@ def test_two_sim_time_runs_with_one_seed_are_the_same_run_over_dds(tmp_path) -> 
     assert np.array_equal(cmd_a["applied_ms"][:n], cmd_b["applied_ms"][:n])
     # It walked: the trunk went forward (qpos[0] is the free joint's x).
     assert tr_a["qpos"][ticks - 1, 0] - tr_a["qpos"][0, 0] > 0.5
-    assert stats_a["fault_push"] == 1 and stats_a["lowstate_dropped"] > 0
-    assert stats_a["lowstate_dropped"] == stats_b["lowstate_dropped"]
+    assert stats_a.fault_count("push") == 1 and stats_a.lowstate_dropped > 0
+    assert stats_a.lowstate_dropped == stats_b.lowstate_dropped
     # Every policy step's targets reached the motors. (Their latency counts from the state a step was computed
     # from, so with states dropped it is that state's age; the dry-run tests assert 0 on a clean link.)
     lat = sent_a.latency(log_a, 0.002)
@@ -139,7 +139,7 @@ def test_a_controller_that_stops_answering_still_sees_sim_time_pass(tmp_path) ->
         t.close()
         stats = robot.stop()
     assert 0.010 <= moved <= 0.060, moved
-    assert stats["answer_timeouts"] >= 5
+    assert stats.answer_timeouts >= 5
 
 
 @pytest.mark.slow

@@ -17,7 +17,7 @@ from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.base import NO_POSITION, JointCommand
 from masq_deploy.drivers.go2.go2 import WATCHDOG_CHECK_S, Go2Driver
 from masq_deploy.drivers.go2.transport import DdsTransport
-from masq_deploy.drivers.mujoco_sim.latency import load_command_log
+from masq_deploy.drivers.mujoco_sim.command_latency import load_command_log
 from masq_deploy.drivers.mujoco_sim.simtime import SimTimeTransport
 from masq_deploy.errors import DriverError
 
@@ -213,4 +213,4 @@ def test_a_hung_control_thread_is_damped_by_the_driver_over_dds(tmp_path) -> Non
     assert 0 < gap_ms < 500, gap_ms
     # Nothing stiff after it: the command written after the hang went out as damping (the same frame).
     assert not stiff_set & set(crcs[last_stiff + 1:]) and after == drv.watchdog_crc
-    assert stats.get("lowcmd_bad_crc", 0) == 0, stats
+    assert stats.lowcmd_bad_crc == 0, stats

@@ -50,7 +50,7 @@ def _dry_run(policy: Path, runs: Path, duration: str = "4") -> tuple[str, dict]:
     run_dir = Path(next(line.split(": ", 1)[1] for line in proc.stdout.splitlines()
                         if line.startswith("run directory:")))
     events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
-    assert [e["reason"].split(":")[0] for e in events if e["kind"] == "transition"] == STEPPED, events
+    assert [f"{e['from']} -> {e['to']}" for e in events if e["kind"] == "transition"] == STEPPED, events
     assert "ended: finished (mode PASSIVE)" in proc.stdout
     return proc.stdout, json.loads((run_dir / "summary.json").read_text())
 

@@ -31,9 +31,10 @@ from cyclonedds.topic import Topic
 from dds_helpers import REPO_ROOT, FakeRobotProcess, free_domain, loopback_dds
 
 from masq_deploy.config import load_robot_config
-from masq_deploy.drivers.go2 import codec, msgs
-from masq_deploy.drivers.go2.codec import LowCmdBuffer, LowStateBuffer, SportModeStateBuffer, take_raw, write_raw
+from masq_deploy.drivers.go2 import cdr_layout, msgs
+from masq_deploy.drivers.go2.codec import LowCmdBuffer, LowStateBuffer, SportModeStateBuffer
 from masq_deploy.drivers.go2.dds_config import cyclonedds_xml
+from masq_deploy.drivers.go2.dds_raw import take_raw, write_raw
 from masq_deploy.drivers.go2.go2 import Go2Driver
 from masq_deploy.drivers.go2.msgs import LowCmd_, LowState_, SportModeState_
 from masq_deploy.drivers.go2.rpc import READER_QOS, WRITER_QOS
@@ -227,7 +228,7 @@ def test_lowcmd_from_our_fast_path_reaches_the_010_peer_intact_with_the_same_crc
     assert {e["sn"][0] % 2 for e in got} == {0, 1}, "both kinds of sample should have been received"
     for e in got:
         c_bytes, crc = sent[e["sn"][0]]
-        ours = np.frombuffer(c_bytes, dtype=codec.LOWCMD_C_DTYPE)[0]
+        ours = np.frombuffer(c_bytes, dtype=cdr_layout.LOWCMD_C_DTYPE)[0]
         assert e["encap"] == "00010000" and e["ser_size"] == 812, "not the plain little-endian CDR (XCDR1) frame"
         assert e["crc_c"] == crc == e["crc"], f"the 0.10.x peer's CRC {e['crc_c']:#x} differs from ours {crc:#x}"
         assert e["head"] == ours["head"].tolist() and e["level_flag"] == int(ours["level_flag"])
@@ -335,12 +336,12 @@ def test_sdk_style_010_controller_releases_sport_mode_and_stands_the_fake_robot(
     assert done["lowcmd_matched"] >= 1 and done["lowstate_matched"] >= 1, done
     assert done["lowcmd_data_representation"][0] == 0, "the 0.10.x writer should write XCDR1 by default"
 
-    assert stats.get("lowcmd_bad_crc", 0) == 0 and stats.get("lowcmd_bad_frame", 0) == 0, stats
+    assert stats.lowcmd_bad_crc == 0 and stats.lowcmd_bad_frame == 0, stats
     # Delivery is counted, not how many ticks acted: a fake robot the host held up acts on the newest frame of
     # each tick, so on a busy host fewer ticks apply more frames each. The stand below shows they acted.
-    assert stats.get("lowcmd_received", 0) >= done["lowcmd_sent"] // 2, stats
-    assert stats["lowcmd_valid"] == stats["lowcmd_received"] and stats.get("lowcmd_applied", 0) > 0, stats
-    assert stats.get("lowcmd_ignored_sport_mode", 0) == 0, "commands arrived before the release"
+    assert stats.lowcmd_received >= done["lowcmd_sent"] // 2, stats
+    assert stats.lowcmd_valid == stats.lowcmd_received and stats.lowcmd_applied > 0, stats
+    assert stats.lowcmd_ignored_sport_mode == 0, "commands arrived before the release"
 
     h = np.array(heights)
     assert len(h) > 100, f"too few rt/sportmodestate samples: {len(h)}"
@@ -380,8 +381,8 @@ def test_type_names_sizes_and_type_information_equal_the_010_peer(peer_exe: Path
     assert peer.finish(10) == 0, peer.stderr
     assert peer.done()["dds_version"].startswith("0.10.")
     theirs = {e["type"]: e for e in peer.events if "type" in e}
-    sizes = {"LowCmd_": codec.LOWCMD_C_DTYPE.itemsize, "LowState_": codec.LOWSTATE_C_DTYPE.itemsize,
-             "SportModeState_": codec.SPORTMODESTATE_C_DTYPE.itemsize}
+    sizes = {"LowCmd_": cdr_layout.LOWCMD_C_DTYPE.itemsize, "LowState_": cdr_layout.LOWSTATE_C_DTYPE.itemsize,
+             "SportModeState_": cdr_layout.SPORTMODESTATE_C_DTYPE.itemsize}
     for name in _WIRE_TYPES:
         cls = getattr(msgs, name)
         entry = theirs.get(cls.__idl_typename__)

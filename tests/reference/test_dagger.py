@@ -11,29 +11,26 @@ torch = pytest.importorskip("torch")
 
 from masq_deploy.config import load_robot_config  # noqa: E402
 from masq_deploy.contract import MASQ_DEFAULT_OBS, load_policy_spec  # noqa: E402
+from masq_deploy.evaluation.hil import evaluate_hil  # noqa: E402
+from masq_deploy.evaluation.lockstep import evaluate_lockstep  # noqa: E402
+from masq_deploy.evaluation.randomization import Randomization  # noqa: E402
+from masq_deploy.evaluation.scenarios import Scenario, fell  # noqa: E402
 from masq_deploy.export.checkpoint import load_checkpoint  # noqa: E402
-from masq_deploy.reference.dagger import (  # noqa: E402
-    CommandRanges,
-    EpisodeSpec,
-    Randomization,
-    mirror_episode,
-    run_episode,
-    sample_episode,
-)
-from masq_deploy.reference.evaluate import Scenario, fell  # noqa: E402
-from masq_deploy.reference.gait_controller import GaitController, GaitControllerConfig  # noqa: E402
-from masq_deploy.reference.scoring import evaluate_lockstep  # noqa: E402
-from masq_deploy.reference.train import (  # noqa: E402
-    ShardedGradient,
-    TrainConfig,
-    _sequence_loss,
-    build_student,
-    reference_contract,
-    shard_slices,
-    train_reference,
-)
 from masq_deploy.runtime.onnx_policy import OnnxPolicy  # noqa: E402
 from masq_deploy.runtime.session import DEFAULT_POLICY  # noqa: E402
+from masq_deploy.training.dagger import run_episode  # noqa: E402
+from masq_deploy.training.distill import train_reference  # noqa: E402
+from masq_deploy.training.episodes import CommandRanges, EpisodeSpec, sample_episode  # noqa: E402
+from masq_deploy.training.gait_controller import GaitController  # noqa: E402
+from masq_deploy.training.gait_controller_config import GaitControllerConfig  # noqa: E402
+from masq_deploy.training.recipe import TrainConfig, reference_contract  # noqa: E402
+from masq_deploy.training.student import (  # noqa: E402
+    ShardedGradient,
+    _sequence_loss,
+    build_student,
+    mirror_episode,
+    shard_slices,
+)
 
 ROBOT = load_robot_config("go2")
 H = 16
@@ -406,8 +403,6 @@ def test_the_lockstep_table_stands_the_robot_up_from_lying_as_a_session_does() -
 
 @pytest.mark.slow
 def test_shipped_default_policy_walks_over_dds_measured_from_the_fake_robots_ground_truth() -> None:
-    from masq_deploy.reference.hil import evaluate_hil
-
     walk = Scenario(name="trot_4s", gait="trot", command=(0.5, 0.0, 0.0), duration_s=4.0,
                     metrics=("forward_info",))
     # On the fake robot's simulated clock (evaluate_hil's default), with the Go2's own config and 20 ms watchdog.

@@ -1,4 +1,4 @@
-"""The expert gait controller: its foot plan, its action form, and a short lockstep walk on real MuJoCo physics."""
+"""The expert gait controller: its foot plan, its action form, and lockstep walks in the deployed loop on MuJoCo."""
 
 from __future__ import annotations
 
@@ -9,10 +9,18 @@ import pytest
 
 from masq_deploy.config import RobotConfig, load_robot_config
 from masq_deploy.contract import ActionSection, PolicyContract
-from masq_deploy.reference.evaluate import LockstepEvaluator, Scenario, fell
-from masq_deploy.reference.gait_controller import GaitController, GaitControllerConfig, classify_gait
+from masq_deploy.drivers.base import JointCommand
+from masq_deploy.drivers.mujoco_sim.physics import Go2Sim
+from masq_deploy.evaluation.lockstep import run_lockstep_scenario
+from masq_deploy.evaluation.rig import DelayedSimDriver
+from masq_deploy.evaluation.scenarios import Scenario, Trace, fell, score_scenario
 from masq_deploy.runtime.gait import GaitClock
 from masq_deploy.runtime.observation import ActionDecoder
+from masq_deploy.training.dagger import DaggerAgent, run_episode
+from masq_deploy.training.episodes import EpisodeSpec
+from masq_deploy.training.gait_controller import GaitController, classify_gait
+from masq_deploy.training.gait_controller_config import GaitControllerConfig
+from masq_deploy.training.recipe import reference_contract
 
 LEVEL = np.array([0.0, 0.0, -1.0])
 ZERO3 = np.zeros(3)
@@ -26,6 +34,35 @@ def robot() -> RobotConfig:
 @pytest.fixture(scope="module")
 def contract() -> PolicyContract:
     return PolicyContract()
+
+
+@pytest.fixture(scope="module")
+def deployed(robot: RobotConfig) -> PolicyContract:
+    """The contract the expert is deployed with: its own gains, the trained command ranges."""
+    return reference_contract(robot)
+
+
+class _Stand:
+    """A policy that holds the default pose: every action zero."""
+
+    def __init__(self, contract: PolicyContract) -> None:
+        self.contract = contract
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, obs: np.ndarray) -> np.ndarray:
+        return np.zeros((4, 3), np.float32)
+
+
+def walk(robot: RobotConfig, contract: PolicyContract, scenario: Scenario,
+         config: GaitControllerConfig | None = None) -> tuple[Trace, DaggerAgent]:
+    """The expert in the policy slot of the lockstep rig for one scenario; its trace, and the agent with each
+    policy step's observation and label."""
+    agent = DaggerAgent(contract, GaitController(robot, contract, config))
+    trace, _, _ = run_lockstep_scenario(agent, scenario, robot=robot)
+    assert trace is not None
+    return trace, agent
 
 
 def plain_config(**changes: object) -> GaitControllerConfig:
@@ -187,36 +224,31 @@ def test_gait_overrides_reject_the_motor_gains() -> None:
         GaitControllerConfig(gait_overrides={"trot": {"kp": 20.0}})
 
 
-def test_lockstep_trot_walks_forward_without_falling(robot: RobotConfig, contract: PolicyContract) -> None:
-    evaluator = LockstepEvaluator(robot, contract)
-    ctl = GaitController(robot, contract)
-    seen: list[dict] = []
+def test_lockstep_trot_walks_forward_without_falling(robot: RobotConfig, deployed: PolicyContract) -> None:
     scenario = Scenario(name="trot_3s", gait="trot", command=(0.5, 0.0, 0.0), duration_s=3.0,
                         metrics=("min_height", "max_tilt", "schedule"))
-    trace = evaluator.run(ctl, scenario, recorder=seen.append)
+    trace, agent = walk(robot, deployed, scenario)
     forward = trace.base_pos[-1, 0] - trace.base_pos[0, 0]
     assert forward >= 1.0
     assert not fell(trace)
-    rows = {r.metric: r for r in evaluator.score(trace, scenario)}
+    rows = {r.metric: r for r in score_scenario(trace, scenario)}
     assert rows["schedule"].passed, rows["schedule"]
-    # The controller saw only the deployable observation, and the estimate it walked on tracked the truth.
-    assert set(seen[0]) == {"q", "dq", "projected_gravity", "base_ang_vel", "base_lin_vel", "command", "phases",
-                            "duration", "frequency", "time", "q_des"}
+    # The expert labelled every policy step from the loop's own inputs, and the estimate it walked on tracked
+    # the truth.
+    assert len(agent.labels) == 150 and agent.obs[0].shape == (4, 35)
     walking = trace.time > 1.0
     assert np.abs(trace.est_lin_vel[walking, 0] - trace.true_lin_vel[walking, 0]).mean() < 0.05
 
 
-def test_standing_still_scores_no_drift_and_a_failed_walk(robot: RobotConfig, contract: PolicyContract) -> None:
-    evaluator = LockstepEvaluator(robot, contract)
-    default = np.asarray(robot.joints.default_pos, dtype=np.float64)
+def test_standing_still_scores_no_drift_and_a_failed_walk(robot: RobotConfig, deployed: PolicyContract) -> None:
     scenario = Scenario(name="stand", gait="trot", command=(0.5, 0.0, 0.0), duration_s=1.0,
                         metrics=("drift", "forward_4m", "max_tilt"))
-    trace = evaluator.run(lambda **_: default, scenario)
-    rows = {r.metric: r for r in evaluator.score(trace, scenario)}
+    trace, _, _ = run_lockstep_scenario(_Stand(deployed), scenario, robot=robot)
+    rows = {r.metric: r for r in score_scenario(trace, scenario)}
     assert rows["drift"].passed and rows["max_tilt"].passed
     assert not rows["forward_4m"].passed
     with pytest.raises(ValueError, match="unknown metric"):
-        evaluator.score(trace, dataclasses.replace(scenario, metrics=("nope",)))
+        score_scenario(trace, dataclasses.replace(scenario, metrics=("nope",)))
 
 
 #: The expert's hardest envelope points (gait, command, largest tilt allowed in rad), a few seconds each in
@@ -232,12 +264,10 @@ _ENVELOPE = [
 
 
 @pytest.mark.parametrize(("gait", "command", "max_tilt"), _ENVELOPE, ids=[f"{g}-{c}" for g, c, _ in _ENVELOPE])
-def test_lockstep_expert_envelope(robot: RobotConfig, contract: PolicyContract, gait: str,
+def test_lockstep_expert_envelope(robot: RobotConfig, deployed: PolicyContract, gait: str,
                                   command: tuple[float, float, float], max_tilt: float) -> None:
-    evaluator = LockstepEvaluator(robot, contract)
-    ctl = GaitController(robot, contract)
     scenario = Scenario(name=f"{gait}_{command}", gait=gait, command=command, duration_s=4.0)
-    trace = evaluator.run(ctl, scenario)
+    trace, _ = walk(robot, deployed, scenario)
     assert not fell(trace)
     assert float(np.abs(trace.rpy[:, :2]).max()) < max_tilt
     if command[2]:
@@ -252,38 +282,46 @@ def _unbounded() -> GaitControllerConfig:
     return GaitControllerConfig(gait_overrides=overrides)
 
 
-def test_a_scenarios_latency_puts_the_motors_behind(robot: RobotConfig, contract: PolicyContract) -> None:
-    # At 0.8 m/s the expert without its stance bound trots on time but falls with the motors 3 ticks (6 ms)
-    # behind: its latency limit at the edge of the range, which trot_0.8_lag puts in the table.
-    evaluator = LockstepEvaluator(robot, contract)
-    on_time = Scenario(name="trot", gait="trot", command=(0.8, 0.0, 0.0), duration_s=5.0)
-    late = dataclasses.replace(on_time, delay_ticks=3)
-    assert not fell(evaluator.run(GaitController(robot, contract, _unbounded()), on_time))
-    assert fell(evaluator.run(GaitController(robot, contract, _unbounded()), late))
+def test_a_scenarios_latency_puts_the_motors_behind(robot: RobotConfig) -> None:
+    # trot_0.8_lag's 3 ticks (6 ms): each tick the motors take up the command sent 3 ticks before, and until the
+    # first of them arrives they hold the one they had.
+    sim = Go2Sim(robot)
+    sim.reset("standing")
+    applied: list[float] = []
+    set_command = sim.set_command
+    sim.set_command = lambda q, *rest: (applied.append(float(q[0])), set_command(q, *rest))
+    driver = DelayedSimDriver(robot, sim, clock=lambda: sim.time, delay_ticks=3)
+    driver.configure()
+    driver.activate()
+    held = len(applied)
+    default = np.asarray(robot.joints.default_pos, dtype=np.float64)
+    for k in range(6):
+        driver.write(JointCommand(q=default + 0.01 * k, kp=np.full(12, 20.0), kd=np.full(12, 0.5)))
+    driver.shutdown()
+    sent = [float(default[0]) + 0.01 * k for k in range(3)]
+    assert len(set(applied[held:held + 3])) == 1 and applied[held:held + 3] != sent[:1] * 3
+    np.testing.assert_allclose(applied[held + 3:held + 6], sent)
 
 
 def test_a_stance_bound_from_a_speed_on_carries_the_fast_trot_through_latency(
-        robot: RobotConfig, contract: PolicyContract) -> None:
-    evaluator = LockstepEvaluator(robot, contract)
+        robot: RobotConfig, deployed: PolicyContract) -> None:
     gated = GaitControllerConfig()  # the trot's override: bounded at 0.06 m from 0.5 m/s on
     assert gated.gait_overrides["trot"] == {"stance_lead_max": 0.06, "stance_lead_min_vx": 0.5}
     late = Scenario(name="trot_0.8_lag", gait="trot", command=(0.8, 0.0, 0.0), duration_s=5.0, delay_ticks=3)
-    assert not fell(evaluator.run(GaitController(robot, contract, gated), late))
+    assert not fell(walk(robot, deployed, late, gated)[0])
+    # Without the bound the plan runs out past the legs' reach and the trot falls (on the deployed loop, within
+    # 3 s, on time as well).
+    assert fell(walk(robot, deployed, late, _unbounded())[0])
     # Below the speed the plan is the unbounded one, step for step.
     slow = Scenario(name="trot_0.3", gait="trot", command=(0.3, 0.0, 0.0), duration_s=2.0)
-    runs = []
-    for cfg in (gated, _unbounded()):
-        seen: list[dict] = []
-        evaluator.run(GaitController(robot, contract, cfg), slow, recorder=seen.append)
-        runs.append(np.stack([s["q_des"] for s in seen]))
+    runs = [np.stack(walk(robot, deployed, slow, cfg)[1].labels) for cfg in (gated, _unbounded())]
     assert np.array_equal(runs[0], runs[1])
 
 
 def test_a_stance_plan_held_near_the_measured_foot_walks_one_metre_per_second(
-        robot: RobotConfig, contract: PolicyContract) -> None:
-    evaluator = LockstepEvaluator(robot, contract)
+        robot: RobotConfig, deployed: PolicyContract) -> None:
     scenario = Scenario(name="trot_1.0", gait="trot", command=(1.0, 0.0, 0.0), duration_s=10.0)
-    capped = evaluator.run(GaitController(robot, contract, GaitControllerConfig(stance_lead_max=0.06)), scenario)
+    capped, _ = walk(robot, deployed, scenario, GaitControllerConfig(stance_lead_max=0.06))
     assert not fell(capped) and float(np.abs(capped.rpy[:, :2]).max()) < 0.4
     speed = (capped.base_pos[-1, 0] - capped.base_pos[0, 0]) / scenario.duration_s
     assert speed > 0.8, f"{speed:.2f} m/s for 1.0 commanded"
@@ -313,9 +351,6 @@ def test_stance_forces_carry_the_weight_and_push_level() -> None:
 
 
 def test_the_bound_follows_a_forward_command_slowly_enough_to_start_from_lying(robot: RobotConfig) -> None:
-    from masq_deploy.reference.dagger import EpisodeSpec, run_episode
-    from masq_deploy.reference.train import reference_contract
-
     # From lying, STAND leaves the feet narrower than the default pose. Following a step to 0.3 m/s at the
     # trot's 1.5 m/s^2, the bound's first strides threw it over within 2 s; at its own 0.5 m/s^2 it walks on.
     default = GaitControllerConfig()

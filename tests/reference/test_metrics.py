@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from masq_deploy.reference.evaluate import HIL_SCENARIOS, METRICS, SCENARIOS, Scenario, Trace
-from masq_deploy.reference.hil import evaluate_hil
+from masq_deploy.evaluation.hil import _clip, evaluate_hil
+from masq_deploy.evaluation.scenarios import HIL_SCENARIOS, METRICS, SCENARIOS, Scenario, Trace
 
 
 def _trace(path: np.ndarray, yaw0: float = 0.0, height: float = 0.3) -> Trace:
@@ -20,7 +20,7 @@ def _trace(path: np.ndarray, yaw0: float = 0.0, height: float = 0.3) -> Trace:
     pos = np.column_stack([path, np.full(n, height)])
     z3, z4 = np.zeros((n, 3)), np.zeros((n, 4), dtype=bool)
     return Trace(time=np.linspace(0.0, 10.0, n), base_pos=pos, rpy=rpy, est_lin_vel=z3, true_lin_vel=z3,
-                 contact=z4, expected_stance=z4, foot_pos=np.zeros((n, 4, 3)), wall_s=0.0)
+                 contact=z4, expected_stance=z4, wall_s=0.0)
 
 
 def _line(d_world: tuple[float, float], n: int = 101) -> np.ndarray:
@@ -70,8 +70,6 @@ def test_the_hil_table_leaves_out_the_lockstep_latency_scenarios() -> None:
 
 
 def test_a_sessions_reason_stays_whole_in_the_hil_table_unless_it_is_long() -> None:
-    from masq_deploy.reference.hil import _clip
-
     trip = ("damping: state_timeout: no fresh LowState for 21.2 ms (limit 20 ms); "
             "this tick started 18.4 ms late")
     assert _clip(trip) == trip  # how late the loop's own tick was is the part that tells a host stall apart

@@ -10,13 +10,14 @@ import pytest
 
 from masq_deploy.cli import main
 from masq_deploy.config import load_robot_config
-from masq_deploy.reference.dagger import DaggerAgent, Randomization, RigDraw, draw_rig, expert_policy
-from masq_deploy.reference.evaluate import SCENARIOS, Push, Scenario, Trace, fall_time, fell, is_down
-from masq_deploy.reference.gait_controller import GaitController
-from masq_deploy.reference.scoring import evaluate_lockstep
-from masq_deploy.reference.sweep import sweep_hil, sweep_lockstep
-from masq_deploy.reference.train import reference_contract
+from masq_deploy.evaluation.lockstep import evaluate_lockstep
+from masq_deploy.evaluation.randomization import Randomization, RigDraw, draw_rig
+from masq_deploy.evaluation.scenarios import SCENARIOS, Push, Scenario, Trace, fall_time, fell, is_down
+from masq_deploy.evaluation.sweep import sweep_hil, sweep_lockstep
 from masq_deploy.runtime.session import DEFAULT_POLICY
+from masq_deploy.training.dagger import DaggerAgent, expert_policy
+from masq_deploy.training.gait_controller import GaitController
+from masq_deploy.training.recipe import reference_contract
 
 ROBOT = load_robot_config("go2")
 
@@ -45,7 +46,7 @@ def _trace(tilt: list[float], height: list[float]) -> Trace:
     pos[:, 2] = height
     z3, z4 = np.zeros((n, 3)), np.zeros((n, 4), bool)
     return Trace(time=np.arange(n) * 0.01, base_pos=pos, rpy=rpy, est_lin_vel=z3, true_lin_vel=z3, contact=z4,
-                 expected_stance=z4, foot_pos=np.zeros((n, 4, 3)), wall_s=0.0)
+                 expected_stance=z4, wall_s=0.0)
 
 
 def test_fall_time_is_the_first_sample_at_or_past_either_limit() -> None:

@@ -10,8 +10,8 @@ import json
 import sys
 import threading
 
-from masq_deploy.remote.config import LinkConfig, open_session
-from masq_deploy.remote.operator import TelemetryListener
+from masq_deploy.remote.link_config import LinkConfig, open_session
+from masq_deploy.remote.operator_link import TelemetryListener
 
 
 def main() -> int:

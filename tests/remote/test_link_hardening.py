@@ -17,6 +17,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+import zenoh
 from link_helpers import free_endpoint
 
 from masq_deploy.cli import main
@@ -24,9 +25,12 @@ from masq_deploy.cli.remote_cmd import add_robot_link_arguments, robot_link_from
 from masq_deploy.config import load_robot_config
 from masq_deploy.errors import ConfigError
 from masq_deploy.remote import messages as m
-from masq_deploy.remote.config import LinkConfig, RemoteLinkError, TlsFiles, open_session, read_grants
-from masq_deploy.remote.operator import OperatorLink
-from masq_deploy.remote.robot import RATES, RobotLink
+from masq_deploy.remote.command_intake import RATES
+from masq_deploy.remote.grants import read_grants
+from masq_deploy.remote.link_config import LinkConfig, RemoteLinkError, open_session
+from masq_deploy.remote.operator_link import OperatorLink
+from masq_deploy.remote.robot import RobotLink
+from masq_deploy.remote.tls import TlsFiles
 from masq_deploy.runtime.clock import FakeClock
 from masq_deploy.runtime.operator import MAX_PENDING, MAX_PER_TICK, OperatorInput
 from masq_deploy.safety.supervisor import Supervisor
@@ -90,8 +94,6 @@ def _settled(robot: RobotLink, timeout: float = 20.0) -> bool:
 
 # ---- floods -------------------------------------------------------------------------------------------
 def test_a_flood_of_30000_mode_messages_is_bounded_counted_and_capped_per_tick(closing) -> None:
-    import zenoh
-
     ep = free_endpoint()
     robot = _robot(closing, ep)
     raw = _raw(closing, ep)
@@ -178,7 +180,7 @@ def test_a_remote_reset_is_refused_unless_the_robot_allows_it(closing, caplog) -
     robot = _robot(closing, ep, operator=_patient())
     op = _operator(closing, ep, name="pilot")
     assert wait_until(lambda: robot.operators == {"pilot"}, 5.0)
-    with caplog.at_level("WARNING", logger="masq_deploy.remote.robot"):
+    with caplog.at_level("WARNING", logger="masq_deploy.remote.command_intake"):
         for _ in range(3):
             op.send_mode("reset")
         op.send_mode("stand")
@@ -256,7 +258,7 @@ def test_a_twist_not_refreshed_drops_to_zero_even_without_a_streaming_input(clos
 
 _NICE_PROBE = """
 import os, sys, time
-from masq_deploy.remote.config import LinkConfig
+from masq_deploy.remote.link_config import LinkConfig
 from masq_deploy.remote.robot import RobotLink
 robot = RobotLink(LinkConfig.for_robot(listen=[sys.argv[1]])).open()
 print("ready", flush=True)

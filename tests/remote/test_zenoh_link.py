@@ -20,8 +20,8 @@ from link_helpers import free_endpoint
 from masq_deploy.cli import main
 from masq_deploy.errors import ConfigError
 from masq_deploy.remote import messages as m
-from masq_deploy.remote.config import LinkConfig, RemoteLinkError, open_session
-from masq_deploy.remote.operator import OperatorLink, TelemetryListener, TeleopStreamer
+from masq_deploy.remote.link_config import LinkConfig, RemoteLinkError, open_session
+from masq_deploy.remote.operator_link import OperatorLink, TelemetryListener, TeleopStreamer
 from masq_deploy.remote.robot import RobotLink
 from masq_deploy.runtime.keyboard import handle_key
 from masq_deploy.runtime.operator import OperatorInput
@@ -479,7 +479,7 @@ def test_teleop_cli_streams_keys_from_stdin(closing) -> None:
 def test_view_remote_records_the_robots_telemetry(closing, tmp_path: Path, capsys) -> None:
     import argparse
 
-    from masq_deploy.telemetry.zenoh_link import view_remote
+    from masq_deploy.remote.viewer import view_remote
 
     ep = free_endpoint()
     robot = _robot(closing, ep, robot_id="viewed")

@@ -19,13 +19,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from masq_deploy.config import load_robot_config
+from masq_deploy.config import EstimatorConfig, load_robot_config
 from masq_deploy.drivers.base import RobotState
 from masq_deploy.drivers.mujoco_sim import Go2Sim, SimFaults
 from masq_deploy.runtime.estimator import (
     MAX_SPAN,
     BodyEstimate,
-    EstimatorConfig,
     StateEstimator,
     projected_gravity,
 )

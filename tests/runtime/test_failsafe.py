@@ -91,7 +91,7 @@ def test_a_stop_from_stand_sits_at_once(tmp_path) -> None:
 
     result = _run(tmp_path, auto=False, duration=None, on_tick=on_tick, operator=_standing_operator())
     assert result.final_mode == "PASSIVE" and result.counts.get("stopping", 0) == 0
-    assert [e["reason"].split(":")[0] for e in _events(result.run_dir) if e["kind"] == "transition"][-2:] == [
+    assert [f"{e['from']} -> {e['to']}" for e in _events(result.run_dir) if e["kind"] == "transition"][-2:] == [
         "STAND -> SIT",
         "SIT -> PASSIVE",
     ]

@@ -80,7 +80,7 @@ def test_outside_its_gaits_the_hold_rests_and_starts_afresh_on_the_way_back() ->
 def _yaw_after_a_spin(hold: bool) -> tuple[float, float]:
     """Trot at 0.3 m/s in the deployed loop on the lockstep fake robot; 2 s in, a 12 N m yaw couple acts for
     0.2 s. Returns the heading change (rad) just after the couple and 5 s later."""
-    from masq_deploy.reference.dagger import LockstepRig, quiet_supervisor
+    from masq_deploy.evaluation.rig import LockstepRig, quiet_supervisor
     from masq_deploy.runtime.onnx_policy import OnnxPolicy
     from masq_deploy.runtime.session import DEFAULT_POLICY
 

@@ -55,7 +55,7 @@ def _hil(tmp_path, policy_path, *, sim_args=(), duration=8.0, **kw):
 def _fired(stats: dict, kind: str) -> float | None:
     """The simulator time (s) at which the fake robot fired its first ``kind`` fault, from its summary: the loop's
     clock on simulated time."""
-    return next((sim_t for k, _, sim_t in stats.get("faults_fired", []) if k == kind), None)
+    return next((sim_t for k, _, sim_t in stats.faults_fired if k == kind), None)
 
 
 def test_state_stream_stop_damps_on_the_first_tick_past_the_watchdogs_limit(tmp_path, example_policy_path) -> None:
@@ -68,8 +68,8 @@ def test_state_stream_stop_damps_on_the_first_tick_past_the_watchdogs_limit(tmp_
     # (state_age > 20 ms); ages are whole 2 ms ticks, and the one that reads exactly 20 ms is computed from two
     # simulator times in float, 0.020000000000000462 s after 4.5 s: that tick is past the limit, and it trips.
     fired = _fired(stats, "stop_state")
-    assert fired is not None, stats["faults_fired"]
-    assert fired == pytest.approx(4.5, abs=1e-9), stats["faults_fired"]
+    assert fired is not None, stats.faults_fired
+    assert fired == pytest.approx(4.5, abs=1e-9), stats.faults_fired
     silence_s = round(limit_s / TICK_S) * TICK_S
     assert result.fault.t - fired == pytest.approx(silence_s, abs=1e-6), (result.fault, fired)
     assert result.fault.tick_late_s == pytest.approx(0.0, abs=1e-9), result.fault
@@ -77,7 +77,7 @@ def test_state_stream_stop_damps_on_the_first_tick_past_the_watchdogs_limit(tmp_
     # The reason gives the silence to 0.1 ms, and no tick of a simulated clock starts late.
     assert ev["reason"] == f"no fresh LowState for {silence_s * 1e3:.1f} ms (limit {limit_s * 1e3:.0f} ms)", ev
     assert ev["reason"] == result.fault.reason
-    assert stats["lowstate_withheld"] > 0
+    assert stats.lowstate_withheld > 0
 
 
 def test_push_past_the_tilt_limit_damps(tmp_path, example_policy_path) -> None:
@@ -124,7 +124,7 @@ def test_nan_action_damps_on_that_tick_over_dds(tmp_path, example_policy_path) -
     # microseconds).
     assert ev["t"] == pytest.approx(seen["t"], abs=1e-6), (seen, ev)
     assert seen["t"] - seen["before"] == pytest.approx(TICK_S, abs=1e-9), seen
-    assert stats.get("lowcmd_bad_crc", 0) == 0
+    assert stats.lowcmd_bad_crc == 0
 
 
 def test_estop_damps_on_the_next_tick_over_dds(tmp_path, example_policy_path) -> None:
@@ -211,5 +211,6 @@ def test_joint_out_of_limits_at_startup_is_refused(tmp_path, example_policy_path
     assert code == 1
     assert "startup check: joint FR_hip_joint reads" in err and "outside its limits" in err
     # Refused before the first command: the fake robot took no LowCmd, so its simulated clock never started.
-    summary = json.loads(next(line for line in out.splitlines() if "sim: stopped" in line).split("stopped ", 1)[1])
-    assert summary.get("ticks", 0) == 0 and summary.get("lowcmd_received", 0) == 0, summary
+    # The fake robot's exit line names only the counters that moved.
+    line = next(line for line in out.splitlines() if "sim: stopped" in line)
+    assert '"ticks"' not in line and '"lowcmd_received"' not in line, line

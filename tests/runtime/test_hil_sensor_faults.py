@@ -44,7 +44,7 @@ def test_a_broken_sensor_damps_on_its_first_state_and_the_damping_reaches_the_mo
         stats = robot.stop()
     assert result.final_mode == "DAMPING" and result.fault.kind == "bad_state", result.fault
     assert why in result.fault.reason
-    fired = next(sim_t for kind, _, sim_t in stats["faults_fired"] if fault.split(":")[1] == kind)
+    fired = next(sim_t for kind, _, sim_t in stats.faults_fired if fault.split(":")[1] == kind)
     # The state of the fault's instant is the one the loop reads on that instant's tick.
     assert result.fault.t == pytest.approx(fired, abs=TICK_S + 1e-6), (result.fault.t, fired)
     # Every frame from the fault on holds no stiffness and carries nothing measured, so the driver sent each one.

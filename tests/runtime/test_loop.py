@@ -56,7 +56,7 @@ def _run(policy, tmp_path, *, duration=5.0, operator=None, on_tick=None, auto=Tr
 
 def _transitions(run_dir) -> list[str]:
     events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
-    return [e["reason"].split(":")[0] for e in events if e["kind"] == "transition"]
+    return [f"{e['from']} -> {e['to']}" for e in events if e["kind"] == "transition"]
 
 
 def test_auto_run_stands_enters_policy_sits_and_exits_clean(example_policy_path, tmp_path) -> None:

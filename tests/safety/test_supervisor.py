@@ -65,7 +65,8 @@ def test_stand_interpolates_from_measured_pose_to_default() -> None:
     rig.tick(int(ROBOT.safety.stand_duration_s / DT) + 5)
     assert np.allclose(rig.state.q, ROBOT.joints.default_pos)
     assert rig.sup.mode is Mode.STAND
-    assert [e.reason.split(":")[0] for e in rig.events if e.kind == "transition"] == ["PASSIVE -> STAND"]
+    moves = [(e.transition.frm, e.transition.to) for e in rig.events if e.kind == "transition"]
+    assert moves == [(Mode.PASSIVE, Mode.STAND)]
 
 
 def test_stand_from_joints_resting_past_the_clamp_starts_inside_it_without_clamping() -> None:

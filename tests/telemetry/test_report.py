@@ -14,7 +14,9 @@ from masq_deploy.runtime.clock import FakeClock
 from masq_deploy.runtime.onnx_policy import OnnxPolicy
 from masq_deploy.runtime.session import RunOptions, run_session
 from masq_deploy.safety.supervisor import Mode, SafetyEvent
-from masq_deploy.telemetry.report import Recording, analyze, write_report
+from masq_deploy.telemetry.analysis import analyze
+from masq_deploy.telemetry.recording import Recording
+from masq_deploy.telemetry.report import write_report
 from masq_deploy.telemetry.rerun_sink import RerunSink, rerun_sink_factory
 from masq_deploy.telemetry.tap import TickSnapshot
 

@@ -23,7 +23,8 @@ from masq_deploy.runtime.onnx_policy import OnnxPolicy
 from masq_deploy.runtime.session import RunOptions, run_session
 from masq_deploy.telemetry import paths
 from masq_deploy.telemetry.blueprint import leg_points
-from masq_deploy.telemetry.report import Recording, write_report
+from masq_deploy.telemetry.recording import Recording
+from masq_deploy.telemetry.report import write_report
 from masq_deploy.telemetry.rerun_sink import TICKS_PER_FRAME, GroundTruth, LiveView, RerunSink, rerun_sink_factory
 
 ROBOT = load_robot_config("go2")
@@ -132,8 +133,8 @@ def test_events_and_modes_reach_the_text_logs(lockstep_run) -> None:
     logged = [r for r in rec.texts[paths.EVENTS] if r.text.startswith("transition: ")]
     want = [e.reason for e in _transitions(cap.events)]
     assert [r.text.split(": ", 1)[1].rsplit(" [", 1)[0] for r in logged] == want
-    assert [r.text.split(": ", 1)[1].split(":")[0] for r in logged] == [
-        "PASSIVE -> STAND", "STAND -> POLICY", "POLICY -> SIT", "SIT -> PASSIVE"]
+    assert [(e.transition.frm.value, e.transition.to.value) for e in _transitions(cap.events)] == [
+        ("PASSIVE", "STAND"), ("STAND", "POLICY"), ("POLICY", "SIT"), ("SIT", "PASSIVE")]
     assert all(r.level == "INFO" for r in logged)
     clamps = [r for r in rec.texts[paths.EVENTS] if r.text.startswith("joint_limit")]
     assert clamps and all(r.level == "WARN" for r in clamps)
@@ -374,9 +375,12 @@ def test_hil_dry_run_records_over_dds_with_ground_truth(tmp_path, example_policy
     assert in_run[0] == pytest.approx(0.0, abs=1e-6) and len(in_run) == int(duration / 0.01 + 1e-6) + 1, (
         true_vel.t[[0, -1]], duration)
     assert 0.15 < np.median(true_pos.values[:, 2]) < 0.45  # the trunk height while standing and walking
-    transitions = [r.text.split(": ")[1] for r in rec.texts[paths.EVENTS] if r.text.startswith("transition")]
-    assert [t.split(":")[0] for t in transitions] == [
-        "PASSIVE -> STAND", "STAND -> POLICY", "POLICY -> SIT", "SIT -> PASSIVE"]
+    logged = [r.text for r in rec.texts[paths.EVENTS] if r.text.startswith("transition")]
+    events = [json.loads(line) for line in (result.run_dir / "events.jsonl").read_text().splitlines()]
+    moves = [e for e in events if e["kind"] == "transition"]
+    assert [(e["from"], e["to"]) for e in moves] == [
+        ("PASSIVE", "STAND"), ("STAND", "POLICY"), ("POLICY", "SIT"), ("SIT", "PASSIVE")]
+    assert logged == [f"transition: {e['reason']} [{e['mode']}]" for e in moves]
     # the report prefers the truth for the distance
     png, txt, a = write_report(result.run_dir)
     assert a.has_truth and a.distance_source.startswith("true position")

@@ -1,22 +1,12 @@
-"""Fast, allocation-free LowCmd / LowState / SportModeState codec over numpy structured dtypes.
+"""Fast, allocation-free LowCmd / LowState / SportModeState buffers: encode to and decode from CDR bytes.
 
 cyclonedds-python's generic serializer costs ~0.4-0.6 ms per LowCmd or LowState: a 500 Hz loop cannot afford
-it. Here each frame lives in a preallocated numpy record with the natural-alignment C layout
-(``*_C_DTYPE``), which is what the CRC runs over and gives every per-motor field a uniform stride, so
-``buf.q`` is a plain (20,) float32 view. Encoding fills the CRC and copies the C record into the CDR bytes
-with three slice copies; decoding is the reverse. Both layouts are derived from the dataclasses in
-:mod:`masq_deploy.drivers.go2.msgs`, so they cannot drift from the wire types.
+it. Here each frame lives in a preallocated numpy record in its C layout (:mod:`~masq_deploy.drivers.go2.cdr_layout`),
+so ``buf.q`` is a plain (20,) float32 view. Encoding fills the CRC and copies the C record into the CDR bytes
+with three slice copies; decoding is the reverse. XCDR2 frames (header ``00 07``, a length word in front of each
+array of structs) are refused with a :class:`FrameError` rather than misread.
 
-The serialized sample (what ``msg.serialize()`` returns and what a DataWriter puts on the wire) is the 4-byte
-encapsulation header ``00 01 00 00`` (plain CDR, little-endian) followed by the CDR payload. CDR aligns each
-primitive to its own size but, unlike C, does not pad a nested struct to its alignment, so the first motor's
-``mode`` byte sits in what is padding in C and every later field is 4 bytes earlier than in the C struct. Only
-plain CDR (XCDR1) is accepted: it is what cyclonedds-python and the robot's CycloneDDS 0.10.x write for these
-final types. XCDR2 (header ``00 07``) lays the same sample out differently (a length word in front of each
-array of structs), so such frames are refused with a :class:`FrameError` rather than misread.
-
-Raw DDS I/O: :func:`write_raw` hands pre-encoded bytes to a cyclonedds-python ``DataWriter`` and
-:func:`take_raw` takes serialized samples from a ``DataReader``, skipping the generic (de)serializer::
+The frames travel through :mod:`~masq_deploy.drivers.go2.dds_raw`, which skips the generic (de)serializer::
 
     writer = DataWriter(participant, Topic(participant, "rt/lowcmd", LowCmd_))
     cmd = LowCmdBuffer()
@@ -33,199 +23,34 @@ Buffers and views are not thread-safe: give each thread its own.
 
 from __future__ import annotations
 
-import dataclasses
-import typing
-from dataclasses import dataclass
 from typing import Any, ClassVar
 
-import cyclonedds.idl.types as idl_types
 import numpy as np
-from cyclonedds._clayer import ddspy_take, ddspy_write, ddspy_write_ts
-from cyclonedds.core import DDSException, InstanceState, SampleState, ViewState
 from cyclonedds.idl import IdlStruct
 
 from masq_deploy.drivers.base import NO_POSITION
+from masq_deploy.drivers.go2.cdr_layout import (
+    CDR_LE,
+    ENCAPSULATION_SIZE,
+    LOWCMD_LAYOUT,
+    LOWSTATE_LAYOUT,
+    SPORTMODESTATE_LAYOUT,
+    XCDR2_LE,
+    FrameLayout,
+    idl_fields,
+)
 from masq_deploy.drivers.go2.crc import WordCrc
-from masq_deploy.drivers.go2.msgs import LowCmd_, LowState_, SportModeState_
+from masq_deploy.drivers.go2.msgs import LowCmd_, LowState_
 from masq_deploy.errors import MasqDeployError
-
-ENCAPSULATION_SIZE = 4
-"""Bytes of the RTPS encapsulation header in front of every serialized sample."""
-_CDR_LE = 0x01  # second header byte of plain little-endian CDR; the first is 0x00
-_XCDR2_LE = 0x07  # second header byte of little-endian XCDR2 for final types
 
 POS_STOP_F = NO_POSITION
 """Position target that tells a motor to ignore its position loop (Unitree's ``PosStopF``)."""
 VEL_STOP_F = 16000.0
 """Velocity target that tells a motor to ignore its velocity loop (Unitree's ``VelStopF``)."""
 
-_PRIMITIVES = {
-    "byte": "u1",
-    "uint8": "u1",
-    "int8": "i1",
-    "int16": "<i2",
-    "uint16": "<u2",
-    "int32": "<i4",
-    "uint32": "<u4",
-    "float32": "<f4",
-}
-# 8-byte primitives are left out on purpose: their CDR alignment depends on the stream's maximum alignment,
-# and the fixed-layout types have none.
-
 
 class FrameError(MasqDeployError, ValueError):
     """A serialized frame has the wrong length or encapsulation header; the message says what was expected."""
-
-
-# --------------------------------------------------------------------------------------------------
-# Layout derivation
-
-
-@dataclass(frozen=True)
-class _Leaf:
-    """One primitive field (or primitive array) at its offsets in both layouts."""
-
-    path: str
-    dtype: np.dtype
-    count: int
-    c_offset: int
-    cdr_offset: int
-
-    @property
-    def nbytes(self) -> int:
-        return self.dtype.itemsize * self.count
-
-
-def _kind(hint: Any) -> tuple[str, Any, int]:
-    """Classify a field's type hint as ``("prim", numpy code, n)`` or ``("struct", class, n)``.
-
-    ``n`` is 0 for a scalar, else the array length.
-    """
-    if isinstance(hint, type) and issubclass(hint, IdlStruct):
-        return "struct", hint, 0
-    args = typing.get_args(hint)
-    if len(args) == 2 and isinstance(args[1], str) and args[1] in _PRIMITIVES:
-        return "prim", _PRIMITIVES[args[1]], 0
-    if len(args) == 2 and isinstance(args[1], idl_types.array):
-        sub = _kind(args[1].subtype)
-        if sub[2] != 0:
-            raise TypeError(f"nested arrays are not supported: {hint}")
-        return sub[0], sub[1], args[1].length
-    raise TypeError(f"type {hint} has no fixed-size layout (only octet/integer/float32 scalars, arrays, structs)")
-
-
-def _fields(cls: type[IdlStruct]) -> list[tuple[str, tuple[str, Any, int]]]:
-    hints = typing.get_type_hints(cls, include_extras=True)
-    return [(f.name, _kind(hints[f.name])) for f in dataclasses.fields(cls)]
-
-
-def _c_dtype(cls: type[IdlStruct]) -> np.dtype:
-    """Little-endian C struct layout of ``cls`` with natural alignment and trailing padding."""
-    spec = []
-    for name, (kind, sub, n) in _fields(cls):
-        base = _c_dtype(sub) if kind == "struct" else np.dtype(sub)
-        spec.append((name, base, (n,)) if n else (name, base))
-    return np.dtype(spec, align=True)
-
-
-def _leaves(cls: type[IdlStruct], c_dtype: np.dtype, c_base: int, cdr_pos: int, prefix: str) -> tuple[list, int]:
-    """Walk ``cls`` in declaration order, returning its leaves and the CDR position after it."""
-    out = []
-    for name, (kind, sub, n) in _fields(cls):
-        c_off = c_base + c_dtype.fields[name][1]
-        if kind == "struct":
-            sub_dtype = c_dtype.fields[name][0].base
-            for k in range(max(n, 1)):
-                path = f"{prefix}{name}[{k}]." if n else f"{prefix}{name}."
-                sub_leaves, cdr_pos = _leaves(sub, sub_dtype, c_off + k * sub_dtype.itemsize, cdr_pos, path)
-                out.extend(sub_leaves)
-        else:
-            dt = np.dtype(sub)
-            cdr_pos += -cdr_pos % dt.itemsize
-            out.append(_Leaf(prefix + name, dt, max(n, 1), c_off, cdr_pos))
-            cdr_pos += dt.itemsize * max(n, 1)
-    return out, cdr_pos
-
-
-class FrameLayout:
-    """Both byte layouts of one fixed-size wire type and the copy plan between them.
-
-    Args:
-        name: Human name used in error messages, e.g. ``"LowState"``.
-        idl_type: The IdlStruct class from :mod:`~masq_deploy.drivers.go2.msgs`.
-    """
-
-    def __init__(self, name: str, idl_type: type[IdlStruct]) -> None:
-        self.name = name
-        """Name used in error messages."""
-        self.idl_type = idl_type
-        """The generic wire type."""
-        self.c_dtype = _c_dtype(idl_type)
-        """Natural-alignment little-endian C struct; the CRC runs over its uint32 words."""
-        leaves, payload_end = _leaves(idl_type, self.c_dtype, 0, 0, "")
-        self.leaves: tuple[_Leaf, ...] = tuple(leaves)
-        """Every primitive field with its C offset and CDR payload offset."""
-        payload = payload_end + (-payload_end % 4)
-        self.frame_size = ENCAPSULATION_SIZE + payload
-        """Bytes of a serialized sample, encapsulation header included."""
-        self.cdr_dtype = np.dtype(
-            {
-                "names": ["encapsulation"] + [leaf.path for leaf in leaves],
-                "formats": [("u1", (4,))]
-                + [(leaf.dtype, (leaf.count,)) if leaf.count > 1 else leaf.dtype for leaf in leaves],
-                "offsets": [0] + [ENCAPSULATION_SIZE + leaf.cdr_offset for leaf in leaves],
-                "itemsize": self.frame_size,
-            }
-        )
-        """The serialized sample (header first) with one flat field per primitive, named by path."""
-        if self.c_dtype.itemsize % 4:
-            raise TypeError(f"{name}: C struct size {self.c_dtype.itemsize} is not a whole number of words")
-
-        # Merge leaves into runs where the gap since the previous leaf is the same in both layouts: the pad
-        # bytes in between are then copied too, and the mask below clears them on the C side.
-        runs: list[list[int]] = []
-        for leaf in leaves:
-            if runs:
-                c0, d0, n = runs[-1]
-                if leaf.c_offset - (c0 + n) == leaf.cdr_offset - (d0 + n) >= 0:
-                    runs[-1][2] = leaf.c_offset + leaf.nbytes - c0
-                    continue
-            runs.append([leaf.c_offset, leaf.cdr_offset, leaf.nbytes])
-        self.runs: tuple[tuple[int, int, int], ...] = tuple((c0, ENCAPSULATION_SIZE + d0, n) for c0, d0, n in runs)
-        """Copy plan: ``(c_offset, frame_offset, length)`` byte runs."""
-
-        mask = np.zeros(self.c_dtype.itemsize, dtype=np.uint8)
-        for leaf in leaves:
-            mask[leaf.c_offset : leaf.c_offset + leaf.nbytes] = 0xFF
-        self.pad_mask = mask.view("<u4")
-        """uint32 words with every C padding byte zero: the robot's CRC assumes zeroed padding."""
-        self.pad_mask.flags.writeable = False
-
-        names = self.c_dtype.names
-        self.has_crc = names[-1] == "crc" and self.c_dtype.fields["crc"][1] == self.c_dtype.itemsize - 4
-        """Whether the last C word is a CRC over all the words before it."""
-
-
-LOWCMD_LAYOUT = FrameLayout("LowCmd", LowCmd_)
-LOWSTATE_LAYOUT = FrameLayout("LowState", LowState_)
-SPORTMODESTATE_LAYOUT = FrameLayout("SportModeState", SportModeState_)
-
-LOWCMD_C_DTYPE: np.dtype = LOWCMD_LAYOUT.c_dtype
-"""LowCmd as the 812-byte little-endian C struct the CRC covers."""
-LOWSTATE_C_DTYPE: np.dtype = LOWSTATE_LAYOUT.c_dtype
-"""LowState as the 1180-byte little-endian C struct the CRC covers."""
-SPORTMODESTATE_C_DTYPE: np.dtype = SPORTMODESTATE_LAYOUT.c_dtype
-"""SportModeState as a little-endian C struct."""
-LOWCMD_CDR_DTYPE: np.dtype = LOWCMD_LAYOUT.cdr_dtype
-"""A serialized LowCmd sample (812 bytes: header, then CDR), flat fields named like ``"motor_cmd[3].q"``."""
-LOWSTATE_CDR_DTYPE: np.dtype = LOWSTATE_LAYOUT.cdr_dtype
-"""A serialized LowState sample (1180 bytes: header, then CDR), flat fields named like ``"motor_state[0].q"``."""
-SPORTMODESTATE_CDR_DTYPE: np.dtype = SPORTMODESTATE_LAYOUT.cdr_dtype
-"""A serialized SportModeState sample (header, then CDR)."""
-
-
-# --------------------------------------------------------------------------------------------------
-# Frame buffers
 
 
 class _Scalar:
@@ -263,7 +88,7 @@ class _Frame:
         self._c_words = self._record.view("<u4")
         self._mask = lay.pad_mask
         self._frame = np.zeros(lay.frame_size, dtype=np.uint8)
-        self._frame[1] = _CDR_LE
+        self._frame[1] = CDR_LE
         self._frame_ro = memoryview(self._frame).toreadonly()
         # Slice copies between memoryviews cost about half of the same copies between numpy arrays.
         self._frame_mv = memoryview(self._frame)
@@ -298,7 +123,7 @@ class _Frame:
         """Decode a serialized sample into the record; the views see the new values.
 
         Args:
-            data: The full serialized sample, encapsulation header included, e.g. from :func:`take_raw`.
+            data: The full serialized sample, encapsulation header included, e.g. from ``dds_raw.take_raw``.
 
         Returns:
             ``self``.
@@ -312,9 +137,9 @@ class _Frame:
         if src.format != "B" or src.ndim != 1:
             src = src.cast("B")
         n = len(src)
-        if n >= ENCAPSULATION_SIZE and (src[0] != 0 or src[1] != _CDR_LE):
+        if n >= ENCAPSULATION_SIZE and (src[0] != 0 or src[1] != CDR_LE):
             got = f"{src[0]:02x} {src[1]:02x}"
-            if src[0] == 0 and src[1] == _XCDR2_LE:
+            if src[0] == 0 and src[1] == XCDR2_LE:
                 raise FrameError(
                     f"{lay.name} frame: expected plain CDR (header 00 01), got XCDR2 (00 07); "
                     "make the writer use the XCDR1 data representation"
@@ -368,7 +193,7 @@ class _Frame:
 def _to_record(msg: IdlStruct, dtype: np.dtype) -> tuple:
     """A generic sample as a nested tuple that numpy assigns to a record of ``dtype``."""
     values = []
-    for name, (kind, _sub, n) in _fields(type(msg)):
+    for name, (kind, _sub, n) in idl_fields(type(msg)):
         v = getattr(msg, name)
         if kind == "struct":
             sub_dtype = dtype.fields[name][0].base
@@ -382,7 +207,7 @@ def _to_record(msg: IdlStruct, dtype: np.dtype) -> tuple:
 def _from_record(cls: type[IdlStruct], rec: np.ndarray) -> IdlStruct:
     """The generic sample of type ``cls`` held in a C record."""
     kwargs = {}
-    for name, (kind, sub, n) in _fields(cls):
+    for name, (kind, sub, n) in idl_fields(cls):
         v = rec[name]
         if kind == "struct":
             kwargs[name] = [_from_record(sub, x) for x in v] if n else _from_record(sub, v)
@@ -554,59 +379,6 @@ def encode_lowstate(msg: LowState_) -> bytes:
 def encode_lowcmd(msg: LowCmd_) -> bytes:
     """Serialize a generic LowCmd with its CRC filled in (slow path, for tests and tools)."""
     return bytes(LowCmdBuffer.from_idl(msg).encode())
-
-
-# --------------------------------------------------------------------------------------------------
-# Raw DDS I/O
-
-_ANY_STATE = SampleState.Any | ViewState.Any | InstanceState.Any
-
-
-def write_raw(writer: Any, frame: bytes | bytearray | memoryview, timestamp_ns: int | None = None) -> None:
-    """Publish an already serialized sample through a cyclonedds-python ``DataWriter``.
-
-    ``DataWriter.write`` serializes its argument and hands the bytes to the C layer; this does only the
-    second step. The frame must be a whole serialized sample of the writer's topic type, header included,
-    with a length that is a multiple of 4 (true for every frame this module produces).
-
-    Args:
-        writer: A ``cyclonedds.pub.DataWriter``.
-        frame: Serialized sample, e.g. ``LowCmdBuffer.encode()``.
-        timestamp_ns: The sample's DDS source timestamp (ns); the writer's clock of day when None.
-
-    Raises:
-        cyclonedds.core.DDSException: the C layer refused the write.
-    """
-    ret = ddspy_write(writer._ref, frame) if timestamp_ns is None else ddspy_write_ts(writer._ref, frame, timestamp_ns)
-    if ret < 0:
-        raise DDSException(ret, f"while writing a raw sample on {writer!r}")
-
-
-def take_raw(reader: Any, max_samples: int = 16) -> list[bytes]:
-    """Take serialized samples from a cyclonedds-python ``DataReader`` without deserializing them.
-
-    Samples without data (dispose or unregister notifications) are dropped.
-
-    Args:
-        reader: A ``cyclonedds.sub.DataReader``.
-        max_samples: Most samples to take in one call.
-
-    Returns:
-        The samples' bytes, header included, oldest first; empty if none is waiting.
-
-    Raises:
-        cyclonedds.core.DDSException: the C layer refused the take.
-    """
-    return [data for data, _ in take_raw_stamped(reader, max_samples)]
-
-
-def take_raw_stamped(reader: Any, max_samples: int = 16) -> list[tuple[bytes, int]]:
-    """:func:`take_raw`, each sample with its source timestamp: when the writer wrote it, in ns since the Unix epoch
-    on the writer's clock (its ``CLOCK_REALTIME``)."""
-    ret = ddspy_take(reader._ref, _ANY_STATE, max_samples)
-    if isinstance(ret, int):
-        raise DDSException(ret, f"while taking raw samples from {reader!r}")
-    return [(data, info.source_timestamp) for data, info in ret if info.valid_data]
 
 
 class FrameFilter:

@@ -13,9 +13,18 @@ import uuid
 from typing import Protocol
 
 from cyclonedds._clayer import ddspy_take
-from cyclonedds.core import DDSException, InstanceState, SampleState, ViewState
+from cyclonedds.builtin import BuiltinDataReader, BuiltinTopicDcpsParticipant
+from cyclonedds.core import DDSException, InstanceState, Qos, SampleState, ViewState
+from cyclonedds.domain import DomainParticipant
+from cyclonedds.pub import DataWriter
+from cyclonedds.qos import Policy
+from cyclonedds.sub import DataReader
+from cyclonedds.topic import Topic
 
 from masq_deploy.drivers.go2.dds_config import cyclonedds_xml
+from masq_deploy.drivers.go2.dds_raw import take_raw, write_raw
+from masq_deploy.drivers.go2.msgs import LowCmd_, LowState_
+from masq_deploy.drivers.go2.rpc import READER_QOS, WRITER_QOS, MotionSwitcherClient
 
 #: Samples of other processes' LowCmd kept between two takes (the reader's history depth).
 _FOREIGN_KEPT = 64
@@ -121,37 +130,22 @@ class DdsTransport:
     def open(self) -> None:
         """Create the participant and endpoints (the interface is checked first)."""
         configure_cyclonedds(self.interface)
-        from cyclonedds.domain import DomainParticipant
-        from cyclonedds.pub import DataWriter
-        from cyclonedds.sub import DataReader
-        from cyclonedds.topic import Topic
-
-        from masq_deploy.drivers.go2.msgs import LowCmd_, LowState_
-        from masq_deploy.drivers.go2.rpc import READER_QOS, WRITER_QOS
-
         self._dp = DomainParticipant(self.domain)
         self._state_reader = DataReader(self._dp, Topic(self._dp, self.lowstate_topic, LowState_), qos=READER_QOS)
         cmd_topic = Topic(self._dp, self.lowcmd_topic, LowCmd_)
         self._cmd_writer = DataWriter(self._dp, cmd_topic, qos=WRITER_QOS)
         # A reader of our own command topic (blind to this participant's samples) reveals other
         # processes that also command the motors.
-        from cyclonedds.core import Qos
-        from cyclonedds.qos import Policy
-
         blind = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(_FOREIGN_KEPT),
                     Policy.IgnoreLocal.Participant)
         self._cmd_reader = DataReader(self._dp, cmd_topic, qos=blind)
 
     def take_lowstate(self) -> list[bytes]:
         """Raw LowState frames since the last call."""
-        from masq_deploy.drivers.go2.codec import take_raw
-
         return take_raw(self._state_reader, 32)
 
     def write_lowcmd(self, frame: memoryview | bytes) -> None:
         """Publish one raw LowCmd frame."""
-        from masq_deploy.drivers.go2.codec import write_raw
-
         write_raw(self._cmd_writer, frame)
 
     def foreign_lowcmds(self, window_s: float) -> int:
@@ -202,9 +196,6 @@ class DdsTransport:
         return ", ".join(parts)
 
     def _participant_properties(self, key: uuid.UUID) -> dict[str, str] | None:
-        from cyclonedds.builtin import BuiltinDataReader, BuiltinTopicDcpsParticipant
-        from cyclonedds.qos import Policy
-
         if self._participants is None:
             self._participants = BuiltinDataReader(self._dp, BuiltinTopicDcpsParticipant)
         for sample in self._participants.read(N=_PARTICIPANTS_READ):
@@ -214,8 +205,6 @@ class DdsTransport:
 
     def release_sport_mode(self, timeout_s: float) -> list[str]:
         """Release sport mode through the motion_switcher RPC."""
-        from masq_deploy.drivers.go2.rpc import MotionSwitcherClient
-
         client = MotionSwitcherClient(self._dp, timeout_s=self.rpc_timeout_s, service=self.motion_switcher)
         return client.ensure_released(timeout_s=timeout_s)
 

@@ -460,7 +460,7 @@ class Go2Sim:
     # --------------------------------------------------------------------------------------- viewer
     def open_viewer(self) -> None:
         """Open MuJoCo's passive viewer (needs a display); later steps refresh it at most 60 times a second."""
-        import mujoco.viewer
+        import mujoco.viewer  # loads the GUI: only where a viewer is opened
 
         if self._viewer is None:
             self._viewer = mujoco.viewer.launch_passive(self.model, self.data)

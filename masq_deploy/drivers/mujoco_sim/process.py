@@ -1,4 +1,4 @@
-"""``masq-deploy sim`` as a child process: started, waited for until it is ready, stopped, its summary read.
+"""``masq-deploy sim`` as a child process: started, waited for until it is ready, stopped, its summary file read.
 
 The dry run, the HIL evaluator and the tests all run the fake robot this way, as a separate process on its own
 DDS participant, so the run path talks to it exactly as it talks to a robot.
@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import json
 import os
 import random
 import subprocess
@@ -18,10 +17,9 @@ import time
 from pathlib import Path
 from typing import IO
 
+from masq_deploy.drivers.mujoco_sim.sim_summary import SimSummary
 from masq_deploy.errors import DriverError
 
-#: The fake robot's last line: this prefix, then its counters and stall record as JSON.
-SUMMARY_PREFIX = "masq-deploy sim: stopped "
 #: DDS domain ids a dry run, an evaluation or a test may claim for a fake robot on loopback.
 DOMAINS = range(100, 230)
 
@@ -104,14 +102,18 @@ class SimProcess:
         self.proc: subprocess.Popen | None = None
         #: The line it printed when ready.
         self.ready_line = ""
-        #: Its summary (counters, ``stalls``, ``stall_max_ms``) once stopped; empty before, or if it printed none.
-        self.summary: dict = {}
-        #: That summary as it printed it.
-        self.summary_line = ""
+        #: Its summary (counters and stall record) once stopped; None before, or if it wrote none.
+        self.summary: SimSummary | None = None
         #: What it wrote to stderr, once stopped.
         self.stderr = ""
         self.returncode: int | None = None
         self._err = None
+        self._summary_dir: tempfile.TemporaryDirectory | None = None
+
+    @property
+    def summary_line(self) -> str:
+        """The summary as the line the fake robot printed at exit; empty without a summary."""
+        return self.summary.line() if self.summary is not None else ""
 
     def start(self) -> SimProcess:
         """Start it and wait for its ready line.
@@ -121,8 +123,9 @@ class SimProcess:
         """
         # Its log goes to a file: a pipe that nobody reads while the run lasts could fill up and block it.
         self._err = tempfile.TemporaryFile(mode="w+")
+        self._summary_dir = tempfile.TemporaryDirectory(prefix="masq-sim-")
         self.proc = subprocess.Popen(
-            self.cmd,
+            [*self.cmd, "--summary", str(self._summary_path)],
             stdout=subprocess.PIPE,
             stderr=self._err,
             text=True,
@@ -136,23 +139,27 @@ class SimProcess:
             raise DriverError(f"the fake robot did not start: {lines[-1] if lines else self.ready_line or 'no output'}")
         return self
 
-    def stop(self, timeout: float = 10.0) -> dict:
-        """SIGTERM, wait (SIGKILL after ``timeout`` s), and return its summary. Idempotent."""
+    @property
+    def _summary_path(self) -> Path:
+        return Path(self._summary_dir.name) / "summary.json"
+
+    def stop(self, timeout: float = 10.0) -> SimSummary | None:
+        """SIGTERM, wait (SIGKILL after ``timeout`` s), and return its summary (None if it wrote none). Idempotent."""
         if self.proc is None or self.returncode is not None:
             return self.summary
         if self.proc.poll() is None:
             self.proc.terminate()
         try:
-            out, _ = self.proc.communicate(timeout=timeout)
+            self.proc.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            out, _ = self.proc.communicate()
+            self.proc.communicate()
         self.returncode = self.proc.returncode
-        for line in out.splitlines():
-            if line.startswith(SUMMARY_PREFIX):
-                with contextlib.suppress(ValueError):
-                    self.summary = json.loads(line[len(SUMMARY_PREFIX) :])
-                self.summary_line = line
+        if self._summary_path.is_file():
+            # A summary that cannot be read is none: the run's other records still say what happened.
+            with contextlib.suppress(OSError, ValueError, TypeError):
+                self.summary = SimSummary.read(self._summary_path)
+        self._summary_dir.cleanup()
         self._err.seek(0)
         self.stderr = self._err.read()
         self._err.close()

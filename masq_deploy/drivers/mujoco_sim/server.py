@@ -8,28 +8,40 @@ frames written during it, as a robot that had run on time would have. The
 motion_switcher service is answered as on the robot: sport mode is active after boot, low-level commands
 are ignored until it is released.
 
-Faults can be scheduled at given times (``--fault``) or injected through :class:`SimServer`'s methods.
+Faults can be scheduled at given times (``--fault``) or injected through :class:`SimServer`'s methods
+(:mod:`~masq_deploy.drivers.mujoco_sim.fault_injection`); the LowCmd frames come in through
+:mod:`~masq_deploy.drivers.mujoco_sim.lowcmd_intake`; at exit the counters and the stall record make a
+:class:`~masq_deploy.drivers.mujoco_sim.sim_summary.SimSummary`.
 """
 
 from __future__ import annotations
 
 import collections
-import dataclasses
 import json
 import logging
 import os
-import random
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from cyclonedds.domain import DomainParticipant
+from cyclonedds.pub import DataWriter
+from cyclonedds.topic import Topic
 
 from masq_deploy.config import RobotConfig
-from masq_deploy.drivers.go2.codec import FrameFilter, LowCmdBuffer, LowStateBuffer, SportModeStateBuffer
-from masq_deploy.drivers.mujoco_sim.latency import CommandLog
+from masq_deploy.drivers.go2 import rpc
+from masq_deploy.drivers.go2.codec import LowStateBuffer, SportModeStateBuffer
+from masq_deploy.drivers.go2.dds_raw import write_raw
+from masq_deploy.drivers.go2.msgs import LowState_, SportModeState_
+from masq_deploy.drivers.go2.transport import configure_cyclonedds
+from masq_deploy.drivers.mujoco_sim.command_latency import CommandLog
+from masq_deploy.drivers.mujoco_sim.fault_injection import FaultInjector, ScheduledFault
+from masq_deploy.drivers.mujoco_sim.lowcmd_intake import LowCmdIntake
 from masq_deploy.drivers.mujoco_sim.physics import Go2Sim, SimFaults
+from masq_deploy.drivers.mujoco_sim.sim_summary import SimSummary, Stall
+from masq_deploy.drivers.mujoco_sim.simtime import CLOCK_TOPIC, SimClock_, encode_clock
 from masq_deploy.errors import ConfigError
 from masq_deploy.runtime.clock import CLOCKS, LOCKSTEP_ANSWER_TIMEOUT_S
 
@@ -39,77 +51,11 @@ NUM_JOINTS = 12
 MODE_FOC = 0x01
 #: A tick that starts this much after its deadline (s) is recorded as a stall of the fake robot.
 STALL_S = 0.005
-#: A stall explains a state-watchdog trip only if it lasted at least this share of the watchdog's limit.
-STALL_SHARE = 0.75
 #: How many of the latest stalls are kept.
 STALLS_KEPT = 64
-#: Most LowCmd frames kept waiting for the ticks that catch up on a stall: a controller's 128 ms at 500 Hz, past
-#: the 100 ms after which :meth:`SimServer.run` skips the missed ticks instead.
-CMD_BACKLOG = 64
-#: Two times of the simulator (s) this close are the same instant: its time is a float sum of physics steps (2250
-#: ticks make 4.499999999999726 s), so a fault at 4.5 s must fire on the tick that reads that.
-TIME_SLACK_S = 1e-7
 #: In lockstep, before the first answer, how often (wall-clock s) the first LowState and clock sample go out again
 #: for a controller that is still starting (a DDS reader misses what was published before it matched).
 IDLE_REPUBLISH_S = 0.02
-
-
-@dataclasses.dataclass(frozen=True)
-class ScheduledFault:
-    """A fault that starts at a given simulation time.
-
-    Kinds and their arguments:
-
-    - ``stop_state``: stop publishing rt/lowstate (for ``duration`` s, or for good when 0).
-    - ``push``: force (fx, fy, fz) in N on the trunk, world frame, for ``duration`` s.
-    - ``dead_motor``: motor index that stops responding (for ``duration`` s, or for good when 0).
-    - ``drop``: drop this fraction of LowStates (for ``duration`` s, or for good when 0).
-    - ``latency``: add this many seconds of delay to every LowState.
-    - ``noise``: sensor noise std (see SimFaults).
-    - ``stall``: the whole fake robot (physics and publishing) stops for ``duration`` s, then catches up: what
-      a host that does not run the process on time does to it.
-    - ``freeze_tick``: every LowState goes on carrying the ``tick`` of the fault's instant (valid CRC, fresh
-      joints), for ``duration`` s or for good: a robot whose clock froze.
-    - ``rewind_tick``: the ``tick`` reads this many seconds less from the fault's instant on (it jumps back once,
-      then advances again), for ``duration`` s or for good: a recorded stream replayed, or a second robot's.
-    - ``nan_joint``: this motor's position reads NaN in every LowState (valid CRC), as a failed encoder would.
-    - ``nan_imu``: the gyroscope and accelerometer read NaN.
-    - ``zero_quat``: the IMU quaternion reads (0, 0, 0, 0).
-    """
-
-    t: float
-    kind: str
-    args: tuple[float, ...] = ()
-    duration: float = 0.0
-
-    KINDS = {"stop_state": 0, "push": 3, "dead_motor": 1, "drop": 1, "latency": 1, "noise": 1, "stall": 0,
-             "freeze_tick": 0, "rewind_tick": 1, "nan_joint": 1, "nan_imu": 0, "zero_quat": 0}
-
-    @classmethod
-    def parse(cls, text: str) -> ScheduledFault:
-        """Parse ``T:KIND[:A,B,C][:DURATION]``, e.g. ``3.0:push:0,60,0:0.2`` or ``5:stop_state``."""
-        parts = text.split(":")
-        try:
-            t = float(parts[0])
-            kind = parts[1]
-        except (ValueError, IndexError):
-            raise ConfigError(
-                f"--fault {text!r}: expected T:KIND[:ARGS][:DURATION], e.g. 3.0:push:0,60,0:0.2"
-            ) from None
-        if kind not in cls.KINDS:
-            raise ConfigError(f"--fault {text!r}: unknown kind {kind!r}; known: {', '.join(cls.KINDS)}")
-        n = cls.KINDS[kind]
-        rest = parts[2:]
-        try:
-            args = tuple(float(v) for v in rest[0].split(",")) if n else ()
-            duration = float(rest[1 if n else 0]) if len(rest) > (1 if n else 0) else 0.0
-        except (ValueError, IndexError):
-            raise ConfigError(f"--fault {text!r}: {kind} takes {n} number(s) then an optional duration") from None
-        if len(args) != n:
-            raise ConfigError(f"--fault {text!r}: {kind} takes {n} number(s), got {len(args)}")
-        if kind in ("dead_motor", "nan_joint") and args[0] not in range(NUM_JOINTS):
-            raise ConfigError(f"--fault {text!r}: {kind} takes a motor index 0..{NUM_JOINTS - 1}, got {args[0]:g}")
-        return cls(t=t, kind=kind, args=args, duration=duration)
 
 
 class SimServer:
@@ -164,7 +110,6 @@ class SimServer:
         self.sim = Go2Sim(robot, model_path, faults=faults, seed=seed)
         self.sim.reset(pose)
         self.domain, self.interface = domain, interface
-        self.schedule = sorted(schedule or [], key=lambda f: f.t)
         self.sport_mode = "normal" if sport_mode_active else ""
         self.period = 1.0 / robot.rates.command_hz
         self.substeps = max(1, round(self.period / self.sim.physics_dt))
@@ -173,31 +118,14 @@ class SimServer:
         for i, off in (encoder_offset or {}).items():
             self.encoder_offset[i] = off
         self.stats: collections.Counter[str] = collections.Counter()
-        self._rng = random.Random(seed)
         self._stop = threading.Event()
-        self._state_stopped_until: float | None = None
-        self._dead_until: float | None = None
-        self._drop_until: float | None = None
-        #: The tick every LowState carries while ``freeze_tick`` lasts, and until when; the ms ``rewind_tick``
-        #: takes off the tick, and until when.
-        self._tick_frozen: int | None = None
-        self._tick_frozen_until: float | None = None
-        self._tick_back_ms = 0
-        self._tick_back_until: float | None = None
-        self._delayed: collections.deque[tuple[float, bytes, int]] = collections.deque()
-        #: Sensor faults in force (nan_joint, nan_imu, zero_quat) and the simulator time each lasts until.
-        self._sensor_faults: dict[str, float] = {}
-        self._nan_joint = 0
+        #: The faults in force and those to come.
+        self.injector = FaultInjector(self.sim, schedule or [], self.stats, seed, self._send_state)
         #: ``tick`` of the newest LowState published (ms); -1 before the first. The simulated clock carries it.
         self.state_tick_sent = -1
-        #: LowCmd frames taken from DDS and not yet fed to the motors, oldest first (see :meth:`_take_commands`).
-        self._backlog: collections.deque[tuple[bytes, int]] = collections.deque(maxlen=CMD_BACKLOG)
         #: The deadline (monotonic s) of the tick :meth:`run` is in; None outside it.
         self._deadline: float | None = None
-        # The robot ignores frames with a bad CRC; so does the fake, and it counts them.
-        self._cmds = FrameFilter(
-            LowCmdBuffer, self.stats, ("lowcmd_received", "lowcmd_bad_frame", "lowcmd_bad_crc", "lowcmd_valid")
-        )
+        self._cmds = LowCmdIntake(self.stats, self.period)
         self._rx = self._cmds.latest
         self._tx = LowStateBuffer()
         self._sport = SportModeStateBuffer()
@@ -211,14 +139,11 @@ class SimServer:
         #: The latest stalls, ``[monotonic start (s), length (s)]``; see :meth:`run`.
         self.stalls: collections.deque[list[float]] = collections.deque(maxlen=STALLS_KEPT)
         self.stall_max_s = 0.0
-        #: Each scheduled fault as it fired: ``[kind, monotonic time (s), simulator time (s)]``, so a test or an
-        #: evaluator can put the controller's reaction on the same clock as the fault.
-        self.fired: list[list] = []
         #: In lockstep, the simulator times (ms) of the first ticks that went ahead without the controller's answer:
         #: after it has gone, or where the host held it up past the answer timeout (then the run was not lockstep).
         self.answer_timeouts_ms: list[int] = []
         #: With ``command_log``: the LowCmds that reached the motors, from which a controller that kept what it
-        #: sent gets its command latency (:mod:`~masq_deploy.drivers.mujoco_sim.latency`). None when off.
+        #: sent gets its command latency (:mod:`~masq_deploy.drivers.mujoco_sim.command_latency`). None when off.
         self.command_log: CommandLog | None = CommandLog() if command_log else None
         #: With ``trace``: per tick, ``(simulator time (s), qpos, qvel)`` after its physics step. None when off.
         self.trace: list[tuple[float, np.ndarray, np.ndarray]] | None = [] if trace else None
@@ -226,32 +151,14 @@ class SimServer:
     # ---- DDS --------------------------------------------------------------------------------------
     def open(self) -> None:
         """Create the participant, endpoints and RPC services."""
-        from cyclonedds.domain import DomainParticipant
-        from cyclonedds.pub import DataWriter
-        from cyclonedds.qos import Policy, Qos
-        from cyclonedds.sub import DataReader
-        from cyclonedds.topic import Topic
-
-        from masq_deploy.drivers.go2 import rpc
-        from masq_deploy.drivers.go2.msgs import LowCmd_, LowState_, SportModeState_
-        from masq_deploy.drivers.go2.transport import configure_cyclonedds
-
         configure_cyclonedds(self.interface)
         dds = self.robot.dds
         self._dp = dp = DomainParticipant(self.domain)
-        backlog = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(CMD_BACKLOG))
-        self._cmd_reader = DataReader(dp, Topic(dp, dds.lowcmd_topic, LowCmd_), qos=backlog)
+        self._cmds.open(dp, dds.lowcmd_topic, lockstep=self.clock == "sim")
         self._state_writer = DataWriter(dp, Topic(dp, dds.lowstate_topic, LowState_), qos=rpc.WRITER_QOS)
         self._sport_writer = DataWriter(dp, Topic(dp, dds.sportstate_topic, SportModeState_), qos=rpc.WRITER_QOS)
         if self.clock == "sim":
-            from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet
-
-            from masq_deploy.drivers.mujoco_sim.simtime import CLOCK_TOPIC, SimClock_
-
             self._clock_writer = DataWriter(dp, Topic(dp, CLOCK_TOPIC, SimClock_), qos=rpc.WRITER_QOS)
-            self._cmd_waitset = WaitSet(dp)
-            mask = SampleState.Any | ViewState.Any | InstanceState.Any
-            self._cmd_waitset.attach(ReadCondition(self._cmd_reader, mask))
         self._servers = [
             rpc.RpcServer(
                 dp,
@@ -298,67 +205,18 @@ class SimServer:
     # ---- faults -----------------------------------------------------------------------------------
     def stop_state(self, duration: float = 0.0) -> None:
         """Stop publishing LowState, for ``duration`` s (0: for good)."""
-        self._state_stopped_until = float("inf") if duration <= 0 else self.sim.time + duration
+        self.injector.stop_state(duration)
 
     def kill_motor(self, index: int, duration: float = 0.0) -> None:
         """Make one motor stop responding."""
-        self.sim.faults.dead_motor = int(index)
-        self._dead_until = float("inf") if duration <= 0 else self.sim.time + duration
-
-    def _apply_fault(self, f: ScheduledFault) -> None:
-        log.warning("fault at %.3f s: %s %s for %s s", self.sim.time, f.kind, f.args, f.duration or "ever")
-        self.stats[f"fault_{f.kind}"] += 1
-        if f.kind == "stop_state":
-            self.stop_state(f.duration)
-        elif f.kind == "push":
-            self.sim.push(f.args, f.duration or 0.1)
-        elif f.kind == "dead_motor":
-            self.kill_motor(int(f.args[0]), f.duration)
-        elif f.kind == "drop":
-            self.sim.faults.state_drop_rate = f.args[0]
-            self._drop_until = float("inf") if f.duration <= 0 else self.sim.time + f.duration
-        elif f.kind == "latency":
-            self.sim.faults.latency_s = f.args[0]
-        elif f.kind == "noise":
-            self.sim.faults.sensor_noise_std = f.args[0]
-        elif f.kind == "stall":
-            time.sleep(f.duration)
-        elif f.kind == "freeze_tick":
-            self._tick_frozen = max(self.sim_ms - self._tick_back_ms, 0)
-            self._tick_frozen_until = float("inf") if f.duration <= 0 else self.sim.time + f.duration
-        elif f.kind in ("nan_joint", "nan_imu", "zero_quat"):
-            if f.kind == "nan_joint":
-                self._nan_joint = int(f.args[0])
-            self._sensor_faults[f.kind] = float("inf") if f.duration <= 0 else self.sim.time + f.duration
-        elif f.kind == "rewind_tick":
-            self._tick_back_ms = round(f.args[0] * 1000.0)
-            self._tick_back_until = float("inf") if f.duration <= 0 else self.sim.time + f.duration
+        self.injector.kill_motor(index, duration)
 
     # ---- one tick ---------------------------------------------------------------------------------
     def _take_commands(self) -> None:
         """Feed the motors the newest frame that has arrived; in a tick that started a period or more late, the
-        newest one written by the tick's deadline.
-
-        Such a tick is the host's doing (it held the fake robot up, and the ticks after run back to back to catch
-        up). The controller went on writing through the stall, so each tick that catches up acts on the frame that
-        was newest at its deadline, as a robot that ran on time would have, and keeps the later ones for the ticks
-        after it: a stall of the fake robot loses no policy step's targets, and adds no latency. The check is made
-        here, after any ``stall`` fault of this tick has slept.
-        """
-        from masq_deploy.drivers.go2.codec import take_raw_stamped
-
-        backlog = self._backlog
-        backlog.extend(take_raw_stamped(self._cmd_reader, CMD_BACKLOG))
-        due = len(backlog)
-        if self._deadline is not None and backlog:
-            late_ns = time.monotonic_ns() - round(self._deadline * 1e9)
-            if late_ns >= self.period * 1e9:
-                # The deadline on the writers' clock (this host's real-time clock, where the controller runs).
-                cutoff = time.time_ns() - late_ns
-                due = next((i for i, (_, stamp) in enumerate(backlog) if stamp > cutoff), due)
-        if due < len(backlog):
-            self.stats["lowcmd_held_ticks"] += 1
-        valid = self._cmds.feed([backlog.popleft()[0] for _ in range(due)])
+        newest one written by the tick's deadline (see :meth:`LowCmdIntake.take`). The check is made here, after
+        any ``stall`` fault of this tick has slept."""
+        valid = self._cmds.take(self._deadline)
         if not valid:
             return
         if self.sport_mode:
@@ -396,54 +254,15 @@ class SimServer:
         np.clip(np.rint(s.foot_force), -32768, 32767, out=s.foot_force)
         tx.foot_force[:] = s.foot_force
         tx.foot_force_est[:] = s.foot_force
-        if self._sensor_faults:
-            self._corrupt_sensors(tx)
-        tick = max(s.tick_ms - self._tick_back_ms, 0) if self._tick_frozen is None else self._tick_frozen
-        tx.tick = tick & 0xFFFFFFFF
-        frame = tx.encode()
-        t = self.sim.time
-        if self._state_stopped_until is not None:
-            if t < self._state_stopped_until - TIME_SLACK_S:
-                self.stats["lowstate_withheld"] += 1
-                return
-            self._state_stopped_until = None
-        faults = self.sim.faults
-        dropped = bool(faults.state_drop_rate) and self._rng.random() < faults.state_drop_rate
-        if dropped:
-            self.stats["lowstate_dropped"] += 1
-        if faults.latency_s > 0 or self._delayed:
-            if not dropped:
-                self._delayed.append((now + faults.latency_s, bytes(frame), tx.tick))
-            # The states that are due go out on this tick whether or not its own state was dropped.
-            while self._delayed and self._delayed[0][0] <= now + TIME_SLACK_S:
-                _, late, tick = self._delayed.popleft()
-                self._send_state(late, tick)
-        elif not dropped:
-            self._send_state(frame, tx.tick)
-
-    def _corrupt_sensors(self, tx: LowStateBuffer) -> None:
-        t = self.sim.time
-        for kind, until in list(self._sensor_faults.items()):
-            if t >= until - TIME_SLACK_S:
-                del self._sensor_faults[kind]
-            elif kind == "nan_joint":
-                tx.q[self._nan_joint] = np.nan
-            elif kind == "nan_imu":
-                tx.gyroscope[:] = np.nan
-                tx.accelerometer[:] = np.nan
-            else:
-                tx.quaternion[:] = 0.0
+        self.injector.stamp(tx, s.tick_ms)
+        self.injector.deliver(tx.encode(), tx.tick, now)
 
     def _send_state(self, frame: bytes | memoryview, tick: int) -> None:
-        from masq_deploy.drivers.go2.codec import write_raw
-
         write_raw(self._state_writer, frame)
         self.state_tick_sent = tick
         self.stats["lowstate_sent"] += 1
 
     def _publish_sport(self) -> None:
-        from masq_deploy.drivers.go2.codec import write_raw
-
         gt = self.sim.ground_truth()
         sp = self._sport
         t = self.sim.time
@@ -457,26 +276,9 @@ class SimServer:
         sp.gyroscope[:] = gt.ang_vel_body
         write_raw(self._sport_writer, sp.encode())
 
-    def _expire_faults(self) -> None:
-        t = self.sim.time + TIME_SLACK_S
-        if self._dead_until is not None and t >= self._dead_until:
-            self.sim.faults.dead_motor = None
-            self._dead_until = None
-        if self._drop_until is not None and t >= self._drop_until:
-            self.sim.faults.state_drop_rate = 0.0
-            self._drop_until = None
-        if self._tick_frozen_until is not None and t >= self._tick_frozen_until:
-            self._tick_frozen = self._tick_frozen_until = None
-        if self._tick_back_until is not None and t >= self._tick_back_until:
-            self._tick_back_ms, self._tick_back_until = 0, None
-
     def step(self, now: float, k: int) -> None:
         """One 2 ms tick: commands in, physics, state out."""
-        while self.schedule and self.schedule[0].t <= self.sim.time + TIME_SLACK_S:
-            f = self.schedule.pop(0)
-            self.fired.append([f.kind, round(now, 4), round(self.sim.time, 4)])
-            self._apply_fault(f)
-        self._expire_faults()
+        self.injector.begin_tick(now)
         self._take_commands()
         self.sim.step(self.substeps)
         if self.trace is not None:
@@ -527,32 +329,11 @@ class SimServer:
         self.stats["ticks"] += k
 
     def _send_clock(self) -> None:
-        from masq_deploy.drivers.go2.codec import write_raw
-        from masq_deploy.drivers.mujoco_sim.simtime import encode_clock
-
         write_raw(self._clock_writer, encode_clock(round(self.sim.time * 1e9), self.state_tick_sent))
         self.stats["clock_sent"] += 1
 
     def _await_answer(self, t_ns: int, timeout_s: float) -> bool:
-        """Take LowCmd frames into the backlog until one answers the instant ``t_ns`` (its source timestamp is that
-        instant) or ``timeout_s`` of wall time has passed; returns whether one did."""
-        from cyclonedds.util import duration
-
-        from masq_deploy.drivers.go2.codec import take_raw_stamped
-
-        backlog = self._backlog
-        give_up = time.monotonic() + timeout_s
-        while True:
-            frames = take_raw_stamped(self._cmd_reader, CMD_BACKLOG)
-            backlog.extend(frames)
-            # Exactly this instant: the controller stamps the instant it answers, and no clock but this one can
-            # produce it (a controller in real time stamps the time of day, which answers nothing).
-            if any(stamp == t_ns for _, stamp in frames):
-                return True
-            left = give_up - time.monotonic()
-            if left <= 0 or self._stop.is_set():
-                return False
-            self._cmd_waitset.wait(duration(seconds=min(left, 0.05)))
+        return self._cmds.await_answer(t_ns, timeout_s, self._stop)
 
     def _run_realtime(self, duration: float | None) -> None:
         """Serve in real time until :meth:`stop` (or for ``duration`` s of wall time).
@@ -619,15 +400,16 @@ class SimServer:
                 self.robot.safety.state_timeout_s * 1e3,
             )
 
-    def timing_report(self) -> dict:
-        """The stall record, for the summary line: count, largest (ms) and the latest stalls as
-        ``[monotonic start (s), length (ms)]``; and the faults that fired, as :attr:`fired`."""
-        return {
-            "stall_max_ms": round(self.stall_max_s * 1e3, 2),
-            "stalls": [[round(t, 4), round(lag * 1e3, 2)] for t, lag in self.stalls],
-            "faults_fired": list(self.fired),
-            "answer_timeouts_ms": list(self.answer_timeouts_ms),
-        }
+    def summary(self) -> SimSummary:
+        """The counters and the stall record (the latest stalls, the faults that fired, the lockstep answers that
+        timed out)."""
+        return SimSummary.from_counters(
+            self.stats,
+            stall_max_ms=self.stall_max_s * 1e3,
+            stalls=[Stall(t, lag * 1e3) for t, lag in self.stalls],
+            faults_fired=self.injector.fired,
+            answer_timeouts_ms=self.answer_timeouts_ms,
+        )
 
     def stop(self) -> None:
         """Ask :meth:`run` to return (thread- and signal-safe)."""
@@ -667,47 +449,3 @@ def save_trace(path: str | Path, trace: list[tuple[float, np.ndarray, np.ndarray
         qvel=np.array([v for _, _, v in trace]).reshape(n, -1),
     )
     return n
-
-
-def stall_behind(summary: dict, t: float, state_timeout_s: float) -> tuple[float, float] | None:
-    """The fake robot's own stall that explains a state-watchdog trip at monotonic time ``t``, if there is one.
-
-    Args:
-        summary: The fake robot's summary (its "stopped" line): ``stalls`` as ``[start (s), length (ms)]``.
-        t: When the watchdog tripped (the loop's clock; the same host's monotonic clock).
-        state_timeout_s: The watchdog's limit (s).
-
-    Returns:
-        ``(start, length_ms)`` of a stall that began before ``t``, overlapped the watchdog's window and lasted
-        at least :data:`STALL_SHARE` of it (a shorter one leaves the rest of the silence to another cause, the
-        controller's own host among them), or None.
-    """
-    for start, ms in reversed(summary.get("stalls", [])):
-        long_enough = ms / 1e3 >= STALL_SHARE * state_timeout_s
-        if long_enough and start <= t and start + ms / 1e3 >= t - state_timeout_s:
-            return float(start), float(ms)
-    return None
-
-
-def host_stall_behind(fault: object, summary: dict, state_timeout_s: float) -> tuple[str, float] | None:
-    """Which side the host held up when a state-watchdog trip ended a HIL run, if either.
-
-    Args:
-        fault: The event that latched DAMPING (:class:`~masq_deploy.safety.supervisor.SafetyEvent`), or None.
-        summary: The fake robot's summary, with its stalls.
-        state_timeout_s: The watchdog's limit (s).
-
-    Returns:
-        ``("the fake robot", ms)`` when its own stall covered the watchdog's window (:func:`stall_behind`),
-        ``("the control loop", ms)`` when the tick that tripped started at least :data:`STALL_SHARE` of the
-        limit late, or None: the trip had another cause.
-    """
-    if fault is None or getattr(fault, "kind", None) != "state_timeout":
-        return None
-    stall = stall_behind(summary, fault.t, state_timeout_s)
-    if stall is not None:
-        return "the fake robot", stall[1]
-    late = float(getattr(fault, "tick_late_s", 0.0))
-    if late >= STALL_SHARE * state_timeout_s:
-        return "the control loop", late * 1e3
-    return None

@@ -30,10 +30,17 @@ from dataclasses import dataclass
 
 import cyclonedds.idl.annotations as annotate
 import cyclonedds.idl.types as types
+from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet
 from cyclonedds.idl import IdlStruct
+from cyclonedds.qos import Policy, Qos
+from cyclonedds.sub import DataReader
+from cyclonedds.topic import Topic
+from cyclonedds.util import duration
 
 from masq_deploy.config import RobotConfig
-from masq_deploy.drivers.go2.codec import LOWSTATE_CDR_DTYPE, FrameError
+from masq_deploy.drivers.go2.cdr_layout import LOWSTATE_CDR_DTYPE
+from masq_deploy.drivers.go2.codec import FrameError
+from masq_deploy.drivers.go2.dds_raw import take_raw, write_raw
 from masq_deploy.drivers.go2.go2 import Go2Driver
 from masq_deploy.drivers.go2.transport import DdsTransport
 from masq_deploy.errors import DriverTimeoutError
@@ -132,11 +139,6 @@ class SimTimeTransport(DdsTransport):
     def open(self) -> None:
         """The Go2 endpoints, plus the clock reader and a waitset over it and the LowState reader."""
         super().open()
-        from cyclonedds.core import InstanceState, ReadCondition, SampleState, ViewState, WaitSet
-        from cyclonedds.qos import Policy, Qos
-        from cyclonedds.sub import DataReader
-        from cyclonedds.topic import Topic
-
         qos = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(16))
         self._clock_reader = DataReader(self._dp, Topic(self._dp, CLOCK_TOPIC, SimClock_), qos=qos)
         self._waitset = WaitSet(self._dp)
@@ -166,8 +168,6 @@ class SimTimeTransport(DdsTransport):
 
     def write_lowcmd(self, frame: memoryview | bytes) -> None:
         """Publish one LowCmd with the simulator time it answers as its source timestamp."""
-        from masq_deploy.drivers.go2.codec import write_raw
-
         t = max(self.time_ns, 0)
         write_raw(self._cmd_writer, frame, timestamp_ns=t)
         self._answered_ns = t
@@ -188,8 +188,6 @@ class SimTimeTransport(DdsTransport):
 
     # ---- the clock --------------------------------------------------------------------------------
     def _pump(self) -> None:
-        from masq_deploy.drivers.go2.codec import take_raw
-
         for frame in take_raw(self._clock_reader, 16):
             try:
                 t, announced = decode_clock(frame)
@@ -214,8 +212,6 @@ class SimTimeTransport(DdsTransport):
         Raises:
             DriverTimeoutError: no clock sample for :attr:`clock_timeout_s` of wall time: the fake robot is gone.
         """
-        from cyclonedds.util import duration
-
         target = round(deadline_s * 1e9) - DEADLINE_SLACK_NS
         reached_at: float | None = None
         while True:

@@ -16,12 +16,9 @@ from cyclonedds.qos import Policy, Qos
 from cyclonedds.sub import DataReader
 from cyclonedds.topic import Topic
 
-from masq_deploy.drivers.go2 import codec
+from masq_deploy.drivers.go2 import codec, dds_raw
+from masq_deploy.drivers.go2.cdr_layout import LOWCMD_C_DTYPE, LOWCMD_CDR_DTYPE, LOWSTATE_C_DTYPE, LOWSTATE_CDR_DTYPE
 from masq_deploy.drivers.go2.codec import (
-    LOWCMD_C_DTYPE,
-    LOWCMD_CDR_DTYPE,
-    LOWSTATE_C_DTYPE,
-    LOWSTATE_CDR_DTYPE,
     FrameError,
     LowCmdBuffer,
     LowStateBuffer,
@@ -388,14 +385,14 @@ def test_raw_lowcmd_is_received_by_a_generic_reader(participant):
     writer, reader = _endpoints(participant, "rt/lowcmd", LowCmd_)
     buf = LowCmdBuffer.from_idl(random_sample(LowCmd_, np.random.default_rng(41)))
     buf.set_low_level_header()
-    codec.write_raw(writer, buf.encode())
+    dds_raw.write_raw(writer, buf.encode())
     (received,) = _wait_for(lambda: reader.take(8))
     assert received == buf.to_idl()
     assert received.crc == bitwise_go2_crc(buf.c_bytes())
 
     buf.q[2] = -1.25
-    codec.write_raw(writer, buf.encode())
-    (frame,) = _wait_for(lambda: codec.take_raw(reader))
+    dds_raw.write_raw(writer, buf.encode())
+    (frame,) = _wait_for(lambda: dds_raw.take_raw(reader))
     assert frame == bytes(buf.encode())
     back = decode_lowcmd(frame)
     assert back.crc_ok() and back.q[2] == -1.25
@@ -406,9 +403,9 @@ def test_generic_lowstate_is_read_raw_and_decoded(participant):
     msg = random_sample(LowState_, np.random.default_rng(42))
     msg.crc = bitwise_go2_crc(pack_lowstate_c(msg))
     writer.write(msg)
-    (frame,) = _wait_for(lambda: codec.take_raw(reader))
+    (frame,) = _wait_for(lambda: dds_raw.take_raw(reader))
     assert frame == msg.serialize()
     view = decode_lowstate(frame)
     assert view.crc_ok()
     assert view.to_idl() == msg
-    assert codec.take_raw(reader) == []
+    assert dds_raw.take_raw(reader) == []

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 import pytest
 from fakes import FakeTransport, lowstate
 
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.base import JointCommand, LifecycleState
-from masq_deploy.drivers.go2.codec import POS_STOP_F, VEL_STOP_F, LowStateBuffer
+from masq_deploy.drivers.go2.codec import POS_STOP_F, VEL_STOP_F, FrameFilter, LowStateBuffer
 from masq_deploy.drivers.go2.go2 import Go2Driver
 from masq_deploy.errors import DriverError, DriverTimeoutError
 
@@ -121,10 +123,6 @@ def test_nan_command_is_refused() -> None:
 
 
 def test_a_corrupt_frame_after_a_good_one_never_overwrites_it() -> None:
-    from collections import Counter
-
-    from masq_deploy.drivers.go2.codec import FrameFilter
-
     stats: Counter = Counter()
     filt = FrameFilter(LowStateBuffer, stats, ("rx", "bad_frame", "bad_crc", "ok"))
     assert filt.feed([lowstate(q0=0.5), lowstate(q0=7.0, corrupt=True), b"\x00\x01short"]) == 1

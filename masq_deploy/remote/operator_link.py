@@ -20,8 +20,10 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import zenoh
+
 from masq_deploy.remote import messages as m
-from masq_deploy.remote.config import LinkConfig, open_session
+from masq_deploy.remote.link_config import LinkConfig, open_session
 from masq_deploy.runtime.operator import OperatorInput
 
 log = logging.getLogger(__name__)
@@ -69,8 +71,6 @@ class OperatorLink:
         Raises:
             RemoteLinkError: Nothing answers at the endpoint, or it refused the credentials.
         """
-        import zenoh
-
         with self._send_lock:
             self.session_id = m.new_session_id()
             self._seq.clear()
@@ -121,8 +121,6 @@ class OperatorLink:
         return self._session
 
     def _on_robot(self, sample: Any) -> None:
-        import zenoh
-
         if sample.kind == zenoh.SampleKind.PUT:
             self._robot_seen.set()
             self._robot_alive.set()

@@ -18,13 +18,28 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cyclonedds.domain import DomainParticipant
+from cyclonedds.sub import DataReader
+from cyclonedds.topic import Topic
 
 from masq_deploy.config import REST_POSES, RobotConfig, load_robot_config
-from masq_deploy.reference.dagger import quiet_supervisor
-from masq_deploy.reference.evaluate import HIL_SCENARIOS, Row, Scenario, Trace
-from masq_deploy.reference.scoring import EvalReport, TraceRecorder, _score, entry_note
+from masq_deploy.drivers.go2.codec import FrameError, SportModeStateBuffer
+from masq_deploy.drivers.go2.dds_raw import take_raw
+from masq_deploy.drivers.go2.msgs import SportModeState_
+from masq_deploy.drivers.go2.rpc import READER_QOS
+from masq_deploy.drivers.go2.transport import configure_cyclonedds
+from masq_deploy.drivers.mujoco_sim.command_latency import CommandLatency, SentCommands
+from masq_deploy.drivers.mujoco_sim.process import SimProcess, claim_domain
+from masq_deploy.drivers.mujoco_sim.sim_summary import SimSummary, host_stall_behind
+from masq_deploy.errors import MasqDeployError
+from masq_deploy.evaluation.rig import quiet_supervisor
+from masq_deploy.evaluation.scenarios import HIL_SCENARIOS, START_POSE, Row, Scenario, Trace
+from masq_deploy.evaluation.scoring import EvalReport, TraceRecorder, entry_note, score_rows
 from masq_deploy.runtime.clock import CLOCKS
+from masq_deploy.runtime.clock import realtime as realtime_priority
 from masq_deploy.runtime.loop import ControlLoop
+from masq_deploy.runtime.onnx_policy import OnnxPolicy
+from masq_deploy.runtime.session import RunOptions, run_session
 
 
 def _profile_toml(sc: Scenario) -> str:
@@ -36,14 +51,6 @@ class _SportStateReader:
     """rt/sportmodestate on one DDS domain, decoded without the generic deserializer into a recorder."""
 
     def __init__(self, robot: RobotConfig, domain: int, rec: TraceRecorder) -> None:
-        from cyclonedds.domain import DomainParticipant
-        from cyclonedds.sub import DataReader
-        from cyclonedds.topic import Topic
-
-        from masq_deploy.drivers.go2.codec import SportModeStateBuffer
-        from masq_deploy.drivers.go2.msgs import SportModeState_
-        from masq_deploy.drivers.go2.rpc import READER_QOS
-
         self._dp = DomainParticipant(domain)
         self._reader = DataReader(self._dp, Topic(self._dp, robot.dds.sportstate_topic, SportModeState_),
                                   qos=READER_QOS)
@@ -52,8 +59,6 @@ class _SportStateReader:
 
     def poll(self) -> None:
         """Take what arrived (never blocks)."""
-        from masq_deploy.drivers.go2.codec import FrameError, take_raw
-
         for frame in take_raw(self._reader, 32):
             try:
                 sp = self._buf.update(frame)
@@ -76,8 +81,8 @@ class _Attempt:
     wall_s: float
     #: The fault that latched DAMPING (None after a clean run).
     fault: Any = None
-    #: The fake robot's summary line (counters and stalls).
-    sim_summary: dict = dataclasses.field(default_factory=dict)
+    #: The fake robot's summary (counters and stalls), or None when it wrote none.
+    sim_summary: SimSummary | None = None
     #: How late the policy's targets reached the motors (None when POLICY never ran or the log is missing).
     latency: Any = None
     #: How late the loop's latest tick started (ms): the longest the host held the loop up.
@@ -87,12 +92,6 @@ class _Attempt:
 def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract: Any, policy_path: Path,
                   entry: float, realtime: bool, root: Path, tmp: Path, start_pose: str, clock: str,
                   model: Path | None) -> _Attempt:
-    from masq_deploy.drivers.mujoco_sim.latency import SentCommands
-    from masq_deploy.drivers.mujoco_sim.process import SimProcess, claim_domain
-    from masq_deploy.errors import MasqDeployError
-    from masq_deploy.runtime.clock import realtime as realtime_priority
-    from masq_deploy.runtime.session import RunOptions, run_session
-
     wall0 = time.perf_counter()
     domain, claim = claim_domain()
     profile = tmp / f"{sc.name}.toml"
@@ -159,8 +158,6 @@ def _clip(reason: str, limit: int = 160) -> str:
 def host_stall(attempt: _Attempt, state_timeout_s: float) -> float | None:
     """Length (ms) of the host stall (of the fake robot or of the loop) that ended this attempt through the state
     watchdog, or None."""
-    from masq_deploy.drivers.mujoco_sim.server import host_stall_behind
-
     found = host_stall_behind(attempt.fault, attempt.sim_summary, state_timeout_s)
     return None if found is None else found[1]
 
@@ -178,7 +175,7 @@ def refuse_lockstep_latency(scenarios: Sequence[Scenario]) -> None:
 def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SCENARIOS, *, robot_name: str = "go2",
                  robot: RobotConfig | None = None, realtime: bool = True, run_root: Path | None = None,
                  stall_reruns: int = 1, progress: Callable[[str], None] | None = None,
-                 start_pose: str = "lying", clock: str = "sim", model: str | Path | None = None) -> EvalReport:
+                 start_pose: str = START_POSE, clock: str = "sim", model: str | Path | None = None) -> EvalReport:
     """The scenario table over DDS: ``masq-deploy sim`` in its own process, the run path here.
 
     Per scenario: start the fake robot on a fresh loopback domain (a push scenario schedules its push there, at
@@ -195,7 +192,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
 
     Args:
         policy_path: The ``.onnx`` file.
-        scenarios: Which scenarios; the evaluator's table by default, less the lockstep-only ones (an added
+        scenarios: Which scenarios; the standard table by default, less the lockstep-only ones (an added
             latency, ``Scenario.delay_ticks``), which raise ValueError here.
         robot_name: Robot config of both sides.
         robot: The control side's config, when it differs from ``robot_name``'s (the fake robot still loads
@@ -204,8 +201,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
         run_root: Where the run directories go; a temporary directory when None.
         stall_reruns: With ``clock="wall"``: how many times a scenario ended by a host stall is run again.
         progress: Called with each finished scenario's name.
-        start_pose: The fake robot's pose at rest before the session stands it up (``masq-deploy sim --pose``):
-            "lying", as the robot is powered on, or "standing".
+        start_pose: The fake robot's pose at rest before the session stands it up (``masq-deploy sim --pose``).
         clock: "sim", the fake robot's simulated clock (lockstep), or "wall", real time.
         model: Another Go2 MJCF for the fake robot (``masq-deploy sim --model``), or None for the bundled one.
 
@@ -219,10 +215,6 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
     Raises:
         ValueError: A lockstep-only scenario, or an unknown start pose.
     """
-    from masq_deploy.drivers.go2.transport import configure_cyclonedds
-    from masq_deploy.drivers.mujoco_sim.latency import CommandLatency
-    from masq_deploy.runtime.onnx_policy import OnnxPolicy
-
     refuse_lockstep_latency(scenarios)
     if start_pose not in REST_POSES:
         raise ValueError(f"start pose must be one of {', '.join(REST_POSES)}, got {start_pose!r}")
@@ -260,7 +252,8 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
                 stalls.append(stall)
             walls[sc.name] = wall
             if clock == "wall":
-                host_stalls[sc.name] = max(float((att.sim_summary or {}).get("stall_max_ms", 0.0)), att.loop_late_ms)
+                sim_stall = att.sim_summary.stall_max_ms if att.sim_summary is not None else 0.0
+                host_stalls[sc.name] = max(sim_stall, att.loop_late_ms)
             rec = att.rec
             extra = {}
             if rec.t_start is not None:
@@ -271,7 +264,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
             trace = rec.trace(sc.duration_s, wall)
             if trace is not None:
                 traces[sc.name] = trace
-            rows.extend(_score(robot, contract, sc, trace, extra))
+            rows.extend(score_rows(sc, trace, extra))
             lat = att.latency
             if lat is not None and len(lat.ticks):
                 latency[sc.name] = lat

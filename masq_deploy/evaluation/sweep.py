@@ -1,13 +1,13 @@
 """Repeated trials of scenarios: how often a policy passes, where one table says only whether it passed once.
 
 A lockstep run is deterministic, so lockstep trials differ by the robot. Each trial draws the sensor noise,
-command latency, foot friction and payload from a :class:`~masq_deploy.reference.dagger.Randomization` (the
-training's, by default; random pushes are not drawn: a scenario keeps its own). Trial k is the same draw in every
+command latency, foot friction and payload from a :class:`~masq_deploy.evaluation.randomization.Randomization`
+(the training's, by default; random pushes are not drawn: a scenario keeps its own). Trial k is the same draw in every
 scenario and for every policy (the generator is seeded by the sweep's seed and k alone), so two policies' sweeps
 meet the same robots.
 
 Over DDS the real-time path varies by itself: each HIL trial runs the scenario again on a fresh fake robot, the
-nominal one, through :func:`~masq_deploy.reference.hil.evaluate_hil`.
+nominal one, through :func:`~masq_deploy.evaluation.hil.evaluate_hil`.
 """
 
 from __future__ import annotations
@@ -21,9 +21,11 @@ from typing import Any
 import numpy as np
 
 from masq_deploy.config import RobotConfig, load_robot_config
-from masq_deploy.reference.dagger import Randomization, RigDraw, draw_rig
-from masq_deploy.reference.evaluate import Row, Scenario, Trace, fall_time
-from masq_deploy.reference.scoring import _score, load_policy, model_note, run_lockstep_scenario
+from masq_deploy.evaluation.hil import evaluate_hil, refuse_lockstep_latency
+from masq_deploy.evaluation.lockstep import load_policy, run_lockstep_scenario
+from masq_deploy.evaluation.randomization import Randomization, RigDraw, draw_rig
+from masq_deploy.evaluation.scenarios import START_POSE, Row, Scenario, Trace, fall_time
+from masq_deploy.evaluation.scoring import model_note, score_rows
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -44,7 +46,7 @@ class Trial:
     max_tilt: float
     wall_s: float
     #: The longest the host held up the fake robot or the loop (ms) in the trial
-    #: (:attr:`~masq_deploy.reference.scoring.EvalReport.host_stall_ms`); 0 in lockstep.
+    #: (:attr:`~masq_deploy.evaluation.scoring.EvalReport.host_stall_ms`); 0 in lockstep.
     host_stall_ms: float = 0.0
 
     @property
@@ -129,12 +131,12 @@ def _ranges_note(r: Randomization) -> str:
 
 def sweep_lockstep(policy_path: str | Path | Any, scenarios: Sequence[Scenario], *, trials: int, seed: int = 0,
                    randomization: Randomization | None = None, robot: RobotConfig | None = None,
-                   start_pose: str = "lying", progress: Callable[[str], None] | None = None,
+                   start_pose: str = START_POSE, progress: Callable[[str], None] | None = None,
                    model: str | Path | None = None) -> SweepReport:
     """Each scenario ``trials`` times in lockstep, each trial on a robot drawn from ``randomization``.
 
     Args:
-        policy_path: The ``.onnx`` file, or a policy object (:func:`~masq_deploy.reference.scoring.load_policy`).
+        policy_path: The ``.onnx`` file, or a policy object (:func:`~masq_deploy.evaluation.lockstep.load_policy`).
         scenarios: Which scenarios.
         trials: Trials per scenario (at least 1).
         seed: Seed of the draws: trial k draws from a generator seeded with (seed, k).
@@ -163,7 +165,7 @@ def sweep_lockstep(policy_path: str | Path | Any, scenarios: Sequence[Scenario],
         for k, draw in enumerate(draws):
             trace, _, wall = run_lockstep_scenario(policy, sc, robot=robot, start_pose=start_pose, draw=draw,
                                                    seed=k, model=model)
-            out.append(_trial(sc, k, _score(robot, policy.contract, sc, trace, {}), trace, draw, wall))
+            out.append(_trial(sc, k, score_rows(sc, trace, {}), trace, draw, wall))
             if progress is not None:
                 progress(f"{sc.name} #{k}")
     notes = [f"start pose: {start_pose}; {_ranges_note(rnd)}; a scenario's own latency replaces the drawn one"]
@@ -181,7 +183,7 @@ def sweep_hil(policy_path: str | Path, scenarios: Sequence[Scenario], *, trials:
         scenarios: Which scenarios (none that adds a lockstep latency).
         trials: Trials per scenario (at least 1).
         progress: Called with "<scenario> #<k>" after each trial.
-        **hil: Passed to :func:`~masq_deploy.reference.hil.evaluate_hil` (robot, start pose, real-time priority).
+        **hil: Passed to :func:`~masq_deploy.evaluation.hil.evaluate_hil` (robot, start pose, real-time priority).
 
     Returns:
         The report; a trial's rows include its session row when the session ended otherwise than by its profile.
@@ -189,13 +191,11 @@ def sweep_hil(policy_path: str | Path, scenarios: Sequence[Scenario], *, trials:
     Raises:
         ValueError: ``trials`` below 1, or a lockstep-only scenario.
     """
-    from masq_deploy.reference.hil import evaluate_hil, refuse_lockstep_latency
-
     if trials < 1:
         raise ValueError(f"trials must be at least 1, got {trials}")
     refuse_lockstep_latency(scenarios)
     out: list[Trial] = []
-    start_pose = hil.get("start_pose", "lying")
+    start_pose = hil.get("start_pose", START_POSE)
     for sc in scenarios:
         for k in range(trials):
             report = evaluate_hil(policy_path, [sc], **hil)

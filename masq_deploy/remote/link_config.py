@@ -9,11 +9,8 @@ Credentials live in a file of ``user:password`` lines, never on the command line
 them). On an accepting side every line is a user that may connect; a connecting side authenticates as
 the first line.
 
-User/password authenticates, but encrypts nothing: off loopback, use ``tls/HOST:PORT`` endpoints
-(:class:`TlsFiles`). A robot's listener with a CA asks every operator for a certificate that CA signed
-(mutual TLS). A grants file (:func:`read_grants`) turns on zenoh's access control on the robot's listener:
-everything is refused except what lets each granted user (by user name or certificate common name) watch
-and command the robot ids it is granted.
+Off loopback the link uses ``tls/HOST:PORT`` endpoints (:mod:`~masq_deploy.remote.tls`), and a grants file
+(:mod:`~masq_deploy.remote.grants`) turns on zenoh's access control on the robot's listener.
 """
 
 from __future__ import annotations
@@ -28,12 +25,13 @@ import stat
 import sys
 import threading
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
+
+import zenoh
 
 from masq_deploy.errors import ConfigError, MasqDeployError
-
-if TYPE_CHECKING:
-    import zenoh
+from masq_deploy.remote.grants import access_control, read_grants
+from masq_deploy.remote.tls import TlsFiles
 
 log = logging.getLogger(__name__)
 
@@ -51,9 +49,6 @@ _ENDPOINT = re.compile(r"^(?P<proto>[a-z0-9-]+)/(?P<addr>[^?#]+)(?P<rest>[?#].*)
 #: Zenoh's reassembly cap on the robot's session (bytes): bounds what one fragmented message may take there. The
 #: robot's own check before decoding (:data:`messages.MAX_PAYLOAD`) is what refuses an oversized command.
 ROBOT_RX_MAX_BYTES = 1 << 20
-
-_PEM_CERT = re.compile(r"-----BEGIN CERTIFICATE-----")
-_PEM_KEY = re.compile(r"-----BEGIN (?:[A-Z]+ )?PRIVATE KEY-----")
 
 
 class RemoteLinkError(MasqDeployError, ConnectionError):
@@ -123,174 +118,6 @@ def read_credentials(path: Path, *, warn: bool = True) -> tuple[str, str]:
     if warn and path.stat().st_mode & (stat.S_IRWXG | stat.S_IRWXO):
         log.warning("%s: the zenoh credentials file is readable by other users (chmod 600 it)", path)
     return pairs[0]
-
-
-def _read_pem(path: Path, what: str, pattern: re.Pattern, flag: str) -> None:
-    try:
-        text = Path(path).read_text(encoding="utf-8", errors="replace")
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read the TLS {what} given by {flag} ({exc.strerror})") from None
-    if not pattern.search(text):
-        raise ConfigError(f"{path}: expected a PEM {what} ({pattern.pattern.replace('(?:[A-Z]+ )?', '')}) for {flag}")
-
-
-@dataclasses.dataclass(kw_only=True, frozen=True)
-class TlsFiles:
-    """PEM files for ``tls/`` endpoints.
-
-    Attributes:
-        ca: The CA that signed the other side's certificate. Connecting, it is required (the robot's, or the
-            router's, certificate is checked against it and against the endpoint's host). Listening, it asks
-            every client for a certificate it signed: mutual TLS.
-        cert: This side's certificate: the robot's on a listener; an operator's for mutual TLS.
-        key: The private key of ``cert``.
-    """
-
-    ca: Path | None = None
-    cert: Path | None = None
-    key: Path | None = None
-
-    def __post_init__(self) -> None:
-        if (self.cert is None) != (self.key is None):
-            raise ConfigError("zenoh TLS: --zenoh-tls-cert and --zenoh-tls-key go together (a certificate and its key)")
-        for name in ("ca", "cert", "key"):
-            if getattr(self, name) is not None:
-                object.__setattr__(self, name, Path(getattr(self, name)))
-        if self.ca is not None:
-            _read_pem(self.ca, "CA certificate", _PEM_CERT, "--zenoh-tls-ca")
-        if self.cert is not None:
-            _read_pem(self.cert, "certificate", _PEM_CERT, "--zenoh-tls-cert")
-            _read_pem(self.key, "private key", _PEM_KEY, "--zenoh-tls-key")
-            if self.key.stat().st_mode & (stat.S_IRWXG | stat.S_IRWXO):
-                log.warning("%s: the TLS private key is readable by other users (chmod 600 it)", self.key)
-
-    @property
-    def given(self) -> bool:
-        """Whether any file is given."""
-        return any(x is not None for x in (self.ca, self.cert, self.key))
-
-
-def add_tls_arguments(p: Any) -> None:
-    """The TLS flags of every zenoh session (robot, teleop, remote view), for ``tls/HOST:PORT`` endpoints."""
-    p.add_argument(
-        "--zenoh-tls-ca",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="PEM CA that signed the other side's certificate: required to connect over tls/; on a tls/ listener "
-        "it makes every operator present a certificate it signed (mutual TLS)",
-    )
-    p.add_argument(
-        "--zenoh-tls-cert",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="PEM certificate of this side: the robot's on a tls/ listener, an operator's for mutual TLS",
-    )
-    p.add_argument(
-        "--zenoh-tls-key", type=Path, default=None, metavar="FILE", help="PEM private key of --zenoh-tls-cert"
-    )
-
-
-def tls_from_args(args: Any) -> TlsFiles | None:
-    """The :class:`~masq_deploy.remote.config.TlsFiles` the TLS flags give, or None without any.
-
-    Raises:
-        ConfigError: A file is missing, unreadable or not PEM, or a certificate comes without its key.
-    """
-    ca, cert, key = (getattr(args, f"zenoh_tls_{n}", None) for n in ("ca", "cert", "key"))
-    if ca is None and cert is None and key is None:
-        return None
-    return TlsFiles(ca=ca, cert=cert, key=key)
-
-
-def read_grants(path: Path) -> dict[str, tuple[str, ...]]:
-    """Read a grants file: which robot ids each zenoh user may watch and command.
-
-    The file is TOML with one table::
-
-        [grants]
-        alice = ["go2-a", "go2-b"]   # a user of the credentials file, or a client certificate's common name
-        bob = ["go2-b"]
-
-    Returns:
-        User name -> robot ids.
-
-    Raises:
-        ConfigError: Unreadable, not TOML, another key than ``[grants]``, a user name that is not one, or a value
-            that is not a non-empty list of robot ids.
-    """
-    from masq_deploy.config_schema import read_toml
-    from masq_deploy.remote.messages import check_name
-
-    if not Path(path).is_file():
-        raise ConfigError(f"{path}: the grants file given by --zenoh-grants does not exist")
-    data = read_toml(path)
-    extra = sorted(set(data) - {"grants"})
-    if extra:
-        raise ConfigError(f"{path}: unknown key {extra[0]!r}; expected only a [grants] table of user = [robot ids]")
-    table = data.get("grants")
-    if not isinstance(table, dict) or not table:
-        raise ConfigError(f"{path}: expected a [grants] table with a line user = [robot ids] per operator")
-    out: dict[str, tuple[str, ...]] = {}
-    for user, ids in table.items():
-        if not user or ":" in user or user != user.strip() or any(c.isspace() for c in user):
-            raise ConfigError(f"{path}: grants.{user!r}: expected a user name (no spaces, no ':')")
-        if not isinstance(ids, list) or not ids or not all(isinstance(x, str) for x in ids):
-            raise ConfigError(f"{path}: grants.{user}: expected a non-empty list of robot ids, e.g. [\"go2\"]")
-        for i, rid in enumerate(ids):
-            try:
-                check_name(rid, "robot id")
-            except ConfigError as exc:
-                raise ConfigError(f"{path}: grants.{user}[{i}]: {exc}") from None
-        out[user] = tuple(dict.fromkeys(ids))
-    return out
-
-
-#: What a granted user may do on one robot's keys, and no more: (rule name, flow as this session sees it, zenoh
-#: message kinds, key under ``masq/<robot_id>/``). Found by trial against zenoh 1.10: each one is needed.
-_ACL_RULES = (
-    ("commands", "ingress", ["put"], "cmd/**"),
-    # An operator's declared publishers send only once they know of a matching subscriber.
-    ("commands-subscription", "egress", ["declare_subscriber"], "cmd/**"),
-    ("telemetry", "egress", ["put"], "telemetry/**"),
-    ("telemetry-subscription", "ingress", ["declare_subscriber"], "telemetry/**"),
-    ("operator-token", "ingress", ["liveliness_token"], "operator/*"),
-    ("robot-token", "egress", ["liveliness_token"], "robot"),
-    ("robot-token-watch", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], "robot"),
-)
-
-
-def access_control(grants: dict[str, tuple[str, ...]]) -> dict:
-    """Zenoh's ``access_control`` section for ``grants``: deny by default; allow each user (by user name, or by
-    client certificate common name) what watching and commanding its robots takes, on those robots' keys only."""
-    robots = sorted({rid for ids in grants.values() for rid in ids})
-    rules = [
-        {
-            "id": f"{rid}:{name}",
-            "permission": "allow",
-            "flows": [flow],
-            "messages": list(messages),
-            "key_exprs": [f"masq/{rid}/{key}"],
-        }
-        for rid in robots
-        for name, flow, messages, key in _ACL_RULES
-    ]
-    subjects, policies = [], []
-    for user, ids in grants.items():
-        subjects += [{"id": f"user:{user}", "usernames": [user]}, {"id": f"cert:{user}", "cert_common_names": [user]}]
-        policies.append({
-            "id": f"grant:{user}",
-            "rules": [f"{rid}:{name}" for rid in ids for name, *_ in _ACL_RULES],
-            "subjects": [f"user:{user}", f"cert:{user}"],
-        })
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": subjects,
-        "policies": policies,
-    }
 
 
 def _proto(endpoint: str) -> str:
@@ -480,8 +307,6 @@ class LinkConfig:
 
 def zenoh_config(cfg: LinkConfig) -> zenoh.Config:
     """Build the zenoh configuration of a link session (robot, operator or router)."""
-    import zenoh
-
     return zenoh.Config.from_json5(json.dumps(cfg.to_json()))
 
 
@@ -493,8 +318,6 @@ def zenoh_error_text(exc: BaseException) -> str:
 def _open_niced(conf: zenoh.Config, nice: int) -> zenoh.Session:
     """``zenoh.open`` from a thread of its own at niceness ``nice``: the threads zenoh starts for the session
     (Linux: niceness is per thread, and a new thread takes its creator's) inherit it, the caller keeps its own."""
-    import zenoh
-
     out: dict[str, Any] = {}
 
     def opener() -> None:
@@ -527,8 +350,6 @@ def open_session(cfg: LinkConfig, *, nice: int = 0) -> zenoh.Session:
         RemoteLinkError: zenoh refused, e.g. a client whose robot is not there or whose credentials were
             refused (zenoh does not tell the two apart).
     """
-    import zenoh
-
     try:
         conf = zenoh_config(cfg)
         if nice > 0 and sys.platform.startswith("linux"):

@@ -1,41 +1,28 @@
-"""Scoring a policy on the scenario table: the trace of one scenario, its rows, and the lockstep table.
+"""Recording and scoring a scenario run on the deployed loop, and the report of a table of them.
 
-The scenarios and metrics are those of :mod:`masq_deploy.reference.evaluate`. Here they are scored on a trace
-recorded while an exported policy runs on the deployed loop: in lockstep (:func:`evaluate_lockstep`), or in
-real time over DDS (:func:`masq_deploy.reference.hil.evaluate_hil`). Ground truth comes from the simulator;
-the robot side (estimated velocity, contacts from the LowState foot forces) from the loop.
+A :class:`TraceRecorder` takes what the robot side measured each tick (the estimated velocity, contacts from the
+LowState foot forces, the stance the gait clock asked for) beside the simulator's ground truth, and gives the
+scenario's :class:`~masq_deploy.evaluation.scenarios.Trace`; :func:`score_rows` scores it. The lockstep table
+(:mod:`masq_deploy.evaluation.lockstep`) and the one over DDS (:mod:`masq_deploy.evaluation.hil`) both report
+through :class:`EvalReport`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import time
-from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from masq_deploy.config import RobotConfig, load_robot_config
+from masq_deploy.config import RobotConfig
 from masq_deploy.contract import PolicyContract
+from masq_deploy.drivers.mujoco_sim.command_latency import CommandLatency
 from masq_deploy.drivers.mujoco_sim.physics import CONTACT_FORCE_N, quat_to_rpy
+from masq_deploy.evaluation.scenarios import SCHEDULE_WARMUP_S, Row, Scenario, Trace, format_table, score_scenario
 from masq_deploy.joints import JointMap
-from masq_deploy.reference.dagger import LockstepRig, RigDraw, quiet_supervisor
-from masq_deploy.reference.evaluate import (
-    SCENARIOS,
-    SCHEDULE_WARMUP_S,
-    LockstepEvaluator,
-    Row,
-    Scenario,
-    Trace,
-    format_table,
-)
 from masq_deploy.runtime.loop import ControlLoop
 from masq_deploy.safety.supervisor import Mode
-
-if TYPE_CHECKING:
-    from masq_deploy.drivers.mujoco_sim.latency import CommandLatency
 
 #: Seconds after a push's start over which the estimator's error counts as "while pushed".
 PUSH_WINDOW_S = 1.0
@@ -106,7 +93,7 @@ class TraceRecorder:
                             np.array(vel_world, dtype=np.float64)))
 
     def trace(self, duration_s: float, wall_s: float) -> Trace | None:
-        """The evaluator's :class:`Trace` over ``duration_s`` of POLICY, at the ground truth's samples.
+        """The scenario's :class:`Trace` over ``duration_s`` of POLICY, at the ground truth's samples.
 
         Returns:
             None when POLICY never started or no ground truth arrived during it.
@@ -128,8 +115,7 @@ class TraceRecorder:
                      est_lin_vel=np.stack([self._ticks[i][1] for i in idx]),
                      true_lin_vel=body_velocity(quat, np.stack([s[3] for s in truth])),
                      contact=np.stack([self._ticks[i][2] for i in idx]),
-                     expected_stance=np.stack([self._ticks[i][3] for i in idx]),
-                     foot_pos=np.full((len(truth), 4, 3), np.nan), wall_s=wall_s)
+                     expected_stance=np.stack([self._ticks[i][3] for i in idx]), wall_s=wall_s)
 
 
 def velocity_rms(trace: Trace, t_from: float, t_to: float) -> float:
@@ -182,7 +168,7 @@ class EvalReport:
     #: Lines printed under the table (e.g. the command latency measured over DDS).
     notes: list[str] = dataclasses.field(default_factory=list)
     #: Scenario -> how late its targets reached the motors
-    #: (:class:`~masq_deploy.drivers.mujoco_sim.latency.CommandLatency`; HIL only).
+    #: (:class:`~masq_deploy.drivers.mujoco_sim.command_latency.CommandLatency`; HIL only).
     latency: dict[str, CommandLatency] = dataclasses.field(default_factory=dict)
     #: Scenario -> :attr:`TraceRecorder.entry_offset`: where STAND left the joints (absent when POLICY never started).
     entry_offsets: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
@@ -204,13 +190,18 @@ class EvalReport:
                 f"rows pass; {sum(self.walls.values()):.1f} s wall in all")
 
 
-def _score(robot: RobotConfig, contract: PolicyContract, sc: Scenario, trace: Trace | None,
-           extra: dict[str, float]) -> list[Row]:
-    """The scenario's metric rows (failed rows when there is no trace), then the estimator and push rows."""
+def score_rows(sc: Scenario, trace: Trace | None, extra: dict[str, float]) -> list[Row]:
+    """The scenario's metric rows (failed rows when there is no trace), then the estimator and push rows.
+
+    Args:
+        sc: The scenario.
+        trace: Its recorded trace; None when POLICY never started.
+        extra: ``push_at_s``, the push's measured start after POLICY entry, where the run measured it (HIL).
+    """
     if trace is None:
         return [Row(scenario=sc.name, metric=m, value=float("nan"), target="no POLICY phase recorded", passed=False)
                 for m in sc.metrics]
-    rows = LockstepEvaluator(robot, contract).score(trace, sc)
+    rows = score_scenario(trace, sc)
     if sc.pushes:
         at = extra.get("push_at_s", sc.pushes[0].at_s)
         if "push_at_s" in extra:
@@ -221,109 +212,3 @@ def _score(robot: RobotConfig, contract: PolicyContract, sc: Scenario, trace: Tr
         rows.append(_info(sc.name, "vel_rms_walk", velocity_rms(trace, SCHEDULE_WARMUP_S, sc.duration_s),
                           "estimator RMS planar velocity error while walking (m/s)"))
     return rows
-
-
-def run_lockstep_scenario(policy: Any, sc: Scenario, *, robot: RobotConfig, start_pose: str = "lying",
-                          draw: RigDraw | None = None, seed: int = 0,
-                          model: str | Path | None = None) -> tuple[Trace | None, TraceRecorder, float]:
-    """Run one scenario with a loaded policy on the lockstep rig: STAND from ``start_pose``, then ``duration_s``
-    of POLICY.
-
-    Args:
-        policy: An :class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy` (or an object with its interface).
-        sc: The scenario; its latency (``delay_ticks``), when it has one, replaces the draw's.
-        robot: Robot config.
-        start_pose: The fake robot's pose before STAND.
-        draw: The rig's sensor noise, latency, friction and payload; the nominal robot when None.
-        seed: Seed of the sensor noise.
-        model: Another Go2 MJCF for the fake robot; the bundled one when None.
-
-    Returns:
-        The trace (None when POLICY never started), the recorder, and the run's wall-clock seconds.
-    """
-    wall0 = time.perf_counter()
-    d = draw if draw is not None else RigDraw()
-    rig = LockstepRig(robot, policy, sensor_noise_std=d.sensor_noise_std, delay_ticks=sc.delay_ticks or d.delay_ticks,
-                      friction_scale=d.friction_scale, payload_kg=d.payload_kg, seed=seed, pose=start_pose,
-                      model=model)
-    rec = TraceRecorder(robot, policy.contract)
-    pushes = deque(sorted(sc.pushes, key=lambda p: p.at_s))
-    with quiet_supervisor():
-        rig.start_policy(sc.gait, sc.command)
-        t0 = rig.sim.time
-        n_ticks = round(sc.duration_s / rig.period)
-        for k in range(n_ticks):
-            if k:
-                rig.tick()
-            while pushes and pushes[0].at_s <= rig.sim.time - t0 + 1e-9:
-                p = pushes.popleft()
-                rig.sim.push(p.force, p.duration_s)
-            rec.on_tick(rig.loop)
-            gt = rig.sim.ground_truth()
-            rec.truth(gt.time_s, gt.base_pos, gt.base_quat, gt.lin_vel_world)
-        rig.close()
-    wall = time.perf_counter() - wall0
-    return rec.trace(sc.duration_s, wall), rec, wall
-
-
-def load_policy(policy: str | Path | Any) -> tuple[Any, str]:
-    """A policy for the lockstep rig and the name a report gives it.
-
-    Args:
-        policy: An ``.onnx`` path, loaded through :class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy`, or a
-            policy object (``contract``, ``reset()``, ``step(obs)``, such as
-            :func:`~masq_deploy.reference.dagger.expert_policy`), used as it is and named by its ``name``.
-    """
-    if isinstance(policy, (str, Path)):
-        from masq_deploy.runtime.onnx_policy import OnnxPolicy
-
-        return OnnxPolicy.load(policy), str(policy)
-    return policy, str(getattr(policy, "name", type(policy).__name__))
-
-
-def evaluate_lockstep(policy_path: str | Path | Any, scenarios: Sequence[Scenario] = SCENARIOS, *,
-                      robot: RobotConfig | None = None, progress: Callable[[str], None] | None = None,
-                      start_pose: str = "lying", model: str | Path | None = None) -> EvalReport:
-    """The scenario table with an exported policy on the deployed loop, in lockstep.
-
-    Each scenario starts the fake robot at rest in ``start_pose`` and stands it up through the supervisor's STAND,
-    as a session stands up a robot, then enters POLICY. From lying the feet grip the floor as the legs unfold, so
-    STAND leaves the joints off the default pose; from standing they start at it.
-
-    Args:
-        policy_path: The ``.onnx`` file, or a policy object (:func:`load_policy`).
-        scenarios: Which scenarios; the evaluator's table by default.
-        robot: Robot config; "go2" when None.
-        progress: Called with each finished scenario's name.
-        start_pose: "lying" (as the robot is powered on, and as the HIL table's fake robot starts) or "standing".
-        model: Another Go2 MJCF for the fake robot (joints matched by name, see
-            :mod:`~masq_deploy.drivers.mujoco_sim.model_map`); the bundled one when None.
-
-    Returns:
-        The report; its notes give the start pose, the joints' offsets at POLICY entry and the model, when one
-        is given.
-
-    Raises:
-        ConfigError: ``model`` cannot be loaded as a Go2.
-    """
-    robot = robot if robot is not None else load_robot_config("go2")
-    policy, name = load_policy(policy_path)
-    rows: list[Row] = []
-    walls: dict[str, float] = {}
-    traces: dict[str, Trace] = {}
-    offsets: dict[str, np.ndarray] = {}
-    for sc in scenarios:
-        trace, rec, walls[sc.name] = run_lockstep_scenario(policy, sc, robot=robot, start_pose=start_pose,
-                                                           model=model)
-        if trace is not None:
-            traces[sc.name] = trace
-        if rec.entry_offset is not None:
-            offsets[sc.name] = rec.entry_offset
-        rows.extend(_score(robot, policy.contract, sc, trace, {}))
-        if progress is not None:
-            progress(sc.name)
-    notes = [entry_note(start_pose, list(offsets.values()))]
-    if model is not None:
-        notes.append(model_note(model))
-    return EvalReport(mode="lockstep", rows=rows, walls=walls, policy=name, traces=traces, notes=notes,
-                      entry_offsets=offsets)

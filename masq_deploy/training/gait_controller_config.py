@@ -1,0 +1,127 @@
+"""Gains and geometry of the expert gait controller (:mod:`masq_deploy.training.gait_controller`), per gait."""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(kw_only=True)
+class GaitControllerConfig:
+    """Gains and geometry of the expert. Lengths in m, velocities in m/s, angles in rad."""
+
+    #: Motor stiffness (N m/rad) per joint of a leg: hip, thigh, calf. They become the contract's action.kp.
+    kp: tuple[float, float, float] = (40.0, 40.0, 40.0)
+    #: Motor damping (N m s/rad) per joint of a leg: hip, thigh, calf. They become the contract's action.kd.
+    kd: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    #: Trunk origin height above the floor that the stance legs hold.
+    body_height: float = 0.30
+    #: Peak foot rise during swing, above the straight line from lift-off to landing.
+    swing_height: float = 0.08
+    #: Lateral distance of each nominal foot from the body's centre line (hip y + thigh offset = 0.142).
+    stance_width: float = 0.142
+    #: Forward shift of every nominal foot from under its hip.
+    stance_x_shift: float = 0.0
+    #: Fraction of the way the stance plan jumps to the measured foot at touchdown (0 keeps the plan). A swing
+    #: foot lags its target and lands short; holding it to the plan would drag the body back.
+    touchdown_blend: float = 0.5
+    #: Raibert gain k on the velocity error (s); sqrt(h / g) = 0.175 is the classic value.
+    raibert_gain: float = 0.3
+    #: Bound on the Raibert correction per axis, so a bad estimate cannot throw a foot out of reach.
+    raibert_max: float = 0.08
+    #: Proportional gain on the velocity error in the stance sweep (1).
+    vel_gain: float = 2.0
+    #: Integral gain on the velocity error in the stance sweep (1/s): removes the steady lag.
+    vel_int: float = 2.0
+    #: Bound on the sweep's velocity correction per axis (m/s), so a start from rest or a push cannot ask for a
+    #: runaway sweep.
+    vel_max: float = 0.2
+    #: Proportional gain on the yaw-rate error in the stance sweep (1).
+    yaw_gain: float = 1.0
+    #: Integral gain on the yaw-rate error (1/s): holds the heading against a steady turning bias.
+    yaw_int: float = 1.0
+    #: Bound on the sweep's yaw-rate correction (rad/s). A larger one lets a lagging turn wind the sweep up to a
+    #: stride the legs cannot follow (the fall at |wz| >= 0.7 rad/s); :attr:`yaw_torque_gain` carries the turn.
+    yaw_max: float = 0.5
+    #: Levelling gain (1): the level plan of a stance foot is turned into the body frame by the tilt minus
+    #: (gain * tilt + rate_gain * rate). 0 holds any tilt, 1 holds the plan fixed in the body frame, above 1
+    #: over-corrects, so the stance legs push the trunk back toward level.
+    tilt_gain: float = 2.0
+    #: Gain on the roll/pitch rate in the levelling (s).
+    tilt_rate_gain: float = 0.1
+    #: Fraction of the stance feet's levelling correction a swing foot takes (0 = placed in the level frame).
+    swing_tilt: float = 0.5
+    #: Time after reset over which the swing height ramps up from 0 (s): the first steps from a standstill shuffle
+    #: instead of dropping the trunk onto the far side of a wide stance.
+    start_ramp_s: float = 1.0
+    #: Robot mass carried by the stance legs (kg).
+    mass: float = 15.2
+    #: Fraction of the stance legs' weight share folded into the position target (1 = full compensation).
+    weight_ff: float = 1.0
+    #: Fraction of the planned stance joint velocity folded into the target, cancelling the kd drag.
+    vel_ff: float = 1.0
+    #: Fraction of stance at each end over which a leg's weight share ramps in and out.
+    load_ramp: float = 0.15
+    #: Lead of the plan (policy steps): a target held for a step is right at the middle of its interval.
+    lead_steps: float = 0.5
+    #: Largest rate of change of the velocity command the plan follows: vx, vy (m/s^2) and wz (rad/s^2). A step
+    #: command from rest otherwise throws the first strides at full length and leaves a roll the gait never loses.
+    cmd_accel: tuple[float, float, float] = (1.5, 1.0, 2.0)
+    #: Attitude stiffness (N m/rad): the stance legs' vertical forces are shared out so that, besides carrying
+    #: the weight, they push the trunk level with this torque per radian of roll and pitch.
+    att_kp: float = 40.0
+    #: Attitude damping (N m s/rad) on the roll and pitch rates, in the same force sharing.
+    att_kd: float = 3.0
+    #: Centre of mass ahead of the trunk origin (m), about which the stance forces balance.
+    com_x: float = 0.0
+    #: Yaw torque per unit yaw-rate error (N m s/rad), pushed by tangential stance forces. The stance legs are too
+    #: soft at the contract's gains to follow a short tangential sweep; this carries the turn that their lag loses.
+    yaw_torque_gain: float = 30.0
+    #: Largest distance (m) a stance foot's plan may run ahead of the measured foot along x; 0 leaves it
+    #: unbounded. At speed the soft legs lag the sweep, and an unbounded plan runs out past the leg's reach (the
+    #: calf at its stop by the end of every stance): the fall at vx 1.0 m/s. 0.06 walks 1.0 m/s at 0.9 m/s. Off
+    #: here; the trot's override turns it on from 0.5 m/s (``stance_lead_min_vx``), as the bundled policy was
+    #: distilled.
+    stance_lead_max: float = 0.0
+    #: The bound above acts only while the commanded forward speed (after the rate limit) is at least this (m/s).
+    #: Bounded at 0.06 the expert trots 0.8 m/s with the motors 1-3 ticks behind, where unbounded it falls after
+    #: about 3 s; in 24 trot episodes with a command of 0.6 m/s or more, drawn as the collection draws them,
+    #: bounded from 0.5 m/s on it fell in 1, unbounded in 5. Bounded at all speeds it fell at (0.4, 0.15, 0.5) on
+    #: the deployed loop, which it walks unbounded. Off here, as the bound is; the trot's override sets both.
+    stance_lead_min_vx: float = 0.0
+
+    #: Per-gait changes of the fields above, keyed by the name
+    #: :func:`~masq_deploy.training.gait_controller.classify_gait` gives the phases. The motor gains cannot change
+    #: per gait: they are the contract's. The trot bounds its stance plan from 0.5 m/s on: the expert then trots
+    #: 0.8 m/s with the motors 1-3 ticks behind, and so do its students. The bound follows a forward command at a
+    #: third of the trot's rate: with the trot's 1.5 m/s^2 its first strides from rest threw it over in bound_0.3
+    #: started lying, and in 20 of 20 lockstep runs with the collection's randomization (noise, latency,
+    #: friction, payload); at 0.5 m/s^2 it walked 29 of 30 such runs at 0.3 m/s and 28 of 30 at 0.35 m/s.
+    gait_overrides: dict[str, dict[str, object]] = dataclasses.field(default_factory=lambda: {
+        "trot": {"stance_lead_max": 0.06, "stance_lead_min_vx": 0.5},
+        "pronk": {"swing_height": 0.05, "body_height": 0.32, "swing_tilt": 1.0, "tilt_gain": 1.5,
+                  "tilt_rate_gain": 0.05, "start_ramp_s": 0.0},
+        "bound": {"swing_height": 0.05, "att_kp": 0.0, "att_kd": 0.0, "cmd_accel": (0.5, 1.0, 2.0)},
+        "pace": {"stance_width": 0.06, "swing_tilt": 0.0, "swing_height": 0.06, "start_ramp_s": 1.0, "att_kp": 0.0,
+                 "att_kd": 0.0},
+    })
+
+    def __post_init__(self) -> None:
+        for gait, fields in self.gait_overrides.items():
+            bad = sorted(set(fields) - _TUNABLE)
+            if bad:
+                raise ValueError(f"GaitControllerConfig.gait_overrides[{gait!r}]: cannot override {bad}; "
+                                 f"these can be: {sorted(_TUNABLE)}")
+        if len(self.kp) != 3 or len(self.kd) != 3:
+            raise ValueError("GaitControllerConfig.kp and .kd need 3 values [hip, thigh, calf]")
+        if not all(k > 0.0 for k in self.kp) or not all(k >= 0.0 for k in self.kd):
+            raise ValueError(f"GaitControllerConfig: kp must be > 0 and kd >= 0, got kp {self.kp}, kd {self.kd}")
+        if not 0.15 <= self.body_height <= 0.40:
+            raise ValueError(f"GaitControllerConfig.body_height must be in [0.15, 0.40] m, got {self.body_height}")
+        if not 0.0 <= self.load_ramp < 0.5:
+            raise ValueError(f"GaitControllerConfig.load_ramp must be in [0, 0.5), got {self.load_ramp}")
+        if not 0.0 <= self.touchdown_blend <= 1.0:
+            raise ValueError(f"GaitControllerConfig.touchdown_blend must be in [0, 1], got {self.touchdown_blend}")
+
+
+#: Fields a gait may override: everything but the motor gains and the overrides themselves.
+_TUNABLE = {f.name for f in dataclasses.fields(GaitControllerConfig)} - {"kp", "kd", "gait_overrides"}
