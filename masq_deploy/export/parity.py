@@ -11,9 +11,8 @@ import dataclasses
 
 import numpy as np
 
-#: Parity tolerances. Measured on a 128-wide, 2-layer recurrent actor: with actions up to 20 float32 rounding
-#: reaches about 2e-5 absolute (0.2 of this bound) and up to 110, 5e-5 (0.6 of it), also on small values whose
-#: rounding comes from the large ones around them; one weight off by 0.1 % is 7 to 40 times the bound.
+#: Parity tolerances: float32 rounding in a 128-wide, 2-layer recurrent actor whose actions reach about 100 stays
+#: inside them, one weight off by 0.1 % does not (docs/results/parity_margin.md measures both).
 ATOL = 5e-5
 RTOL = 1e-4
 
