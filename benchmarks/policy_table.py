@@ -30,7 +30,9 @@ def passed_rows(table: str) -> tuple[int, int]:
     return int(found[1]), int(found[2])
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, command: str | None = None) -> int:
+    """Run the evaluation and print or write the results file; ``command`` is what the file says made it (default:
+    this script with its arguments)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", type=Path, help="an exported policy (default: the bundled one)")
     parser.add_argument("--out", type=Path, help="write the results file here (docs/results/reference_policy.md)")
@@ -51,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     me = ["python benchmarks/policy_table.py"] + (["--policy", str(args.policy)] if args.policy else [])
     if args.out is not None:
         me += ["--out", str(args.out)]
+    if command is not None:
+        me = [command]
     day = datetime.now(timezone.utc).strftime("%Y-%m-%d")
     title = f"{args.policy.name}'s" if args.policy else "The reference policy's"
     shown = " ".join(evaluate).replace(f"{REPO}/", "")
