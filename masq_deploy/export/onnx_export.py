@@ -259,34 +259,51 @@ def trace_onnx(actor: nn.Module, spec: ActorSpec, num_agents: int) -> bytes:
     return buf.getvalue()
 
 
-def _finish_model(raw: bytes, contract: PolicyContract, ckpt: Checkpoint) -> bytes:
-    """Attach the metadata, run the ONNX checker and refuse anything stored outside the protobuf."""
-    import onnx
+def seal_model(raw: bytes, meta: dict[str, str], doc: str, source: Path, what: str) -> bytes:
+    """A serialized graph with masq-deploy's metadata, checked by the ONNX checker, every weight inside.
+
+    Args:
+        raw: The model's bytes.
+        meta: The metadata_props to set (replacing any the graph had).
+        doc: The model's doc string.
+        source: The file it came from, named in errors.
+        what: What the graph is, for errors ("traced", "imported").
+
+    Raises:
+        ExportError: A tensor stored outside the file, or a graph the checker refuses.
+    """
+    import onnx  # a few hundred ms to load: only when a file is written
     from onnx.external_data_helper import uses_external_data
 
     model = onnx.load_from_string(raw)
+    external = [t.name for t in model.graph.initializer if uses_external_data(t)]
+    if external:
+        raise ExportError(f"{source}: the {what} graph stores {len(external)} tensors outside the file "
+                          f"({', '.join(external[:3])}); refusing to write a multi-file policy")
+    del model.metadata_props[:]
+    for key, value in meta.items():
+        model.metadata_props.add(key=key, value=value)
+    model.producer_name = "masq-deploy"
+    model.producer_version = masq_deploy.__version__
+    model.doc_string = doc
+    try:
+        onnx.checker.check_model(model, full_check=True)
+    except onnx.checker.ValidationError as exc:
+        first = " ".join(str(exc).split())[:200]
+        raise ExportError(f"{source}: the {what} graph fails the ONNX checker ({first})") from None
+    return model.SerializeToString()
+
+
+def _finish_model(raw: bytes, contract: PolicyContract, ckpt: Checkpoint) -> bytes:
+    """The traced graph with the contract and the checkpoint's provenance in its metadata."""
     meta = {
         META_CONTRACT: contract.to_json(),
         META_CHECKPOINT_SHA256: ckpt.sha256,
         META_VERSION: masq_deploy.__version__,
         META_SOURCE_CHECKPOINT: ckpt.path.name,
     }
-    del model.metadata_props[:]
-    for key, value in meta.items():
-        model.metadata_props.add(key=key, value=value)
-    model.producer_name = "masq-deploy"
-    model.producer_version = masq_deploy.__version__
-    model.doc_string = f"{contract.policy.name}: {contract.policy.kind} policy from {ckpt.path.name}"
-    external = [t.name for t in model.graph.initializer if uses_external_data(t)]
-    if external:
-        raise ExportError(f"{ckpt.path}: the traced graph stores {len(external)} tensors outside the file "
-                          f"({', '.join(external[:3])}); refusing to write a multi-file policy")
-    try:
-        onnx.checker.check_model(model, full_check=True)
-    except onnx.checker.ValidationError as exc:
-        first = " ".join(str(exc).split())[:200]
-        raise ExportError(f"{ckpt.path}: the exported graph fails the ONNX checker ({first})") from None
-    return model.SerializeToString()
+    doc = f"{contract.policy.name}: {contract.policy.kind} policy from {ckpt.path.name}"
+    return seal_model(raw, meta, doc, ckpt.path, "traced")
 
 
 @contextlib.contextmanager

@@ -10,7 +10,6 @@ side, and moves the file into place only when every action agrees within the par
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
 from pathlib import Path
 from typing import Protocol
@@ -20,7 +19,8 @@ import numpy as np
 import masq_deploy
 from masq_deploy.contract import PolicyContract
 from masq_deploy.errors import ExportError
-from masq_deploy.export.onnx_export import parity_observations, segment_starts, staged_file
+from masq_deploy.export.checkpoint import sha256_file
+from masq_deploy.export.onnx_export import parity_observations, seal_model, segment_starts, staged_file
 from masq_deploy.export.parity import ATOL, RTOL, Agreement
 from masq_deploy.runtime.onnx_policy import (
     META_CHECKPOINT_SHA256,
@@ -80,26 +80,8 @@ class ImportReport:
     onnx_sha256: str
 
 
-def sha256_of(path: Path) -> str:
-    """SHA-256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def finish_graph(src: SourcePolicy, sha256: str) -> bytes:
-    """The graph with masq-deploy's metadata, checked by the ONNX checker, every weight inside."""
-    # onnx loads in a few hundred ms: imported when a file is written, not when the package is.
-    import onnx
-    from onnx.external_data_helper import uses_external_data
-
-    model = onnx.load_from_string(src.graph)
-    external = [t.name for t in model.graph.initializer if uses_external_data(t)]
-    if external:
-        raise ExportError(f"{src.source}: the graph stores {len(external)} tensors outside the file "
-                          f"({', '.join(external[:3])}); refusing to write a multi-file policy")
+    """The graph with masq-deploy's metadata (the contract, the source's SHA-256 and format), checked."""
     meta = {
         META_CONTRACT: src.contract.to_json(),
         META_CHECKPOINT_SHA256: sha256,
@@ -107,18 +89,8 @@ def finish_graph(src: SourcePolicy, sha256: str) -> bytes:
         META_SOURCE_CHECKPOINT: src.source.name,
         META_SOURCE_FORMAT: src.format,
     }
-    del model.metadata_props[:]
-    for key, value in meta.items():
-        model.metadata_props.add(key=key, value=value)
-    model.producer_name = "masq-deploy"
-    model.producer_version = masq_deploy.__version__
-    model.doc_string = f"{src.contract.policy.name}: imported from {src.format} ({src.source.name})"
-    try:
-        onnx.checker.check_model(model, full_check=True)
-    except onnx.checker.ValidationError as exc:
-        first = " ".join(str(exc).split())[:200]
-        raise ExportError(f"{src.source}: the imported graph fails the ONNX checker ({first})") from None
-    return model.SerializeToString()
+    doc = f"{src.contract.policy.name}: imported from {src.format} ({src.source.name})"
+    return seal_model(src.graph, meta, doc, src.source, "imported")
 
 
 def parity_rollout(reference: Reference, policy: OnnxPolicy, obs: np.ndarray, reset_step: int, *,
@@ -154,7 +126,7 @@ def write_imported(src: SourcePolicy, out: str | Path, *, steps: int = 200, atol
         if not value >= 0.0:
             raise ExportError(f"{name} must be a number >= 0, got {value}")
     out = Path(out)
-    sha = sha256_of(src.source)
+    sha = sha256_file(src.source)
     data = finish_graph(src, sha)
     c = src.contract
     magnitude = c.obs_clip if c.obs_clip > 0 else 10.0
@@ -166,7 +138,7 @@ def write_imported(src: SourcePolicy, out: str | Path, *, steps: int = 200, atol
             os.replace(tmp, out)
     report = ImportReport(path=out, format=src.format, source=src.source, source_sha256=sha, contract=c,
                           notes=list(src.notes), parity=agree, steps=steps, reset_step=reset_step,
-                          file_bytes=len(data), onnx_sha256=sha256_of(out) if agree.ok else "")
+                          file_bytes=len(data), onnx_sha256=sha256_file(out) if agree.ok else "")
     if not agree.ok:
         err = ExportError(f"{src.source}: the {src.format} source and the imported graph disagree over {steps} "
                           f"steps: {agree.why()}; {out} was not written")

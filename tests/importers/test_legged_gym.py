@@ -31,15 +31,6 @@ LAYOUT_48 = [("base_lin_vel", 3, 2.0), ("base_ang_vel", 3, 0.25), ("projected_gr
              ("dof_pos", 12, 1.0), ("dof_vel", 12, 0.05), ("last_action", 12, 1.0)]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny networks step faster on one thread, and the rollouts stay quick on a loaded host."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _layout(contract) -> list[tuple[str, int, float]]:
     return [(t.term, t.size, t.scale) for t in contract.observation]
 

@@ -20,16 +20,6 @@ from legged_gym_sources import (  # noqa: E402
 from masq_deploy.errors import ContractError  # noqa: E402
 from masq_deploy.importers import rsl_rl  # noqa: E402
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny networks step faster on one thread, and the rollouts stay quick on a loaded host."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 CASES = {
     # name: (writer options, (architecture, rnn_type, recurrent_n, rnn_hidden), reference class)
     "v2-lstm": (dict(version="2", rnn_type="lstm"), ("rsl_rl_rnn", "lstm", 1, 32), "ActorReference"),
