@@ -194,3 +194,19 @@ def test_the_checks_catch_a_stale_command_a_stale_flag_and_a_placeholder() -> No
     found = list(commands(text))
     assert found == [(2, ["report", "runs/x"]), (4, ["check", "--latency", "60"])]
     assert slug("Keyboard and remote") == "keyboard-and-remote" and slug("`--trials N` sweeps") == "--trials-n-sweeps"
+
+
+TEST_REF = re.compile(r"\b(tests/[\w/]+\.py)(?:::(\w+))?")
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=rel)
+def test_every_cited_test_exists(doc: Path) -> None:
+    """A test a document names as proof (``tests/x.py::test_y``) is still there."""
+    missing = []
+    for path, name in TEST_REF.findall(doc.read_text()):
+        source = REPO / path
+        if not source.is_file():
+            missing.append(path)
+        elif name and not re.search(rf"^\s*(async )?def {name}\(", source.read_text(), re.MULTILINE):
+            missing.append(f"{path}::{name}")
+    assert not missing, f"{rel(doc)} cites tests that do not exist: {missing}"
