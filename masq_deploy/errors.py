@@ -6,6 +6,8 @@ message names the file (or device), the field and what was expected.
 
 from __future__ import annotations
 
+import importlib
+
 
 class MasqDeployError(Exception):
     """Base of every error the CLI reports as one line without a traceback."""
@@ -57,8 +59,6 @@ def require_package(module: str, extra: str) -> object:
     Returns:
         The imported module.
     """
-    import importlib
-
     try:
         return importlib.import_module(module)
     except ImportError as exc:

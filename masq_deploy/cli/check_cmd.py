@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
 
 def print_departures(robot: object) -> None:
     """Print each value of the robot config that departs from the packaged go2.toml (or that there is none)."""
-    from masq_deploy.config import PACKAGED_CONFIG, departures
+    from masq_deploy.config import PACKAGED_CONFIG, departures  # as in run(): only when the verb runs
 
     found = departures(robot)
     if not found:
@@ -108,7 +108,7 @@ def print_departures(robot: object) -> None:
 
 
 def _latency(seconds: float, robot: object) -> int:
-    from masq_deploy.runtime import latency
+    from masq_deploy.runtime import latency  # as in run(): only when the verb runs
 
     period = 1.0 / robot.rates.command_hz
     print(f"host wake-up latency: a SCHED_FIFO process per CPU sleeping 1 ms, {seconds:g} s")

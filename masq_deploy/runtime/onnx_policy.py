@@ -30,7 +30,7 @@ FEEDFORWARD_IO = (("obs",), ("actions",))
 
 
 def _session(path: Path) -> Any:
-    import onnxruntime as ort
+    import onnxruntime as ort  # a few hundred ms to load: only once a policy is opened
 
     so = ort.SessionOptions()
     # The control loop owns the only busy core; ORT's thread pools would spin or migrate across cores and add
@@ -73,7 +73,7 @@ class OnnxPolicy:
     """
 
     def __init__(self, path: Path, session: Any, contract: PolicyContract, metadata: dict[str, str]) -> None:
-        import onnxruntime as ort
+        import onnxruntime as ort  # loaded already by _session
 
         self.path = path
         self.contract = contract
@@ -239,7 +239,7 @@ def graph_parameter_count(path: str | Path) -> int:
     Returns:
         The parameter count; the training-only log-std is not in the graph and not counted.
     """
-    import onnx
+    import onnx  # the robot's runtime needs only onnxruntime; this count is for inspect and export
 
     model = onnx.load(str(path), load_external_data=False)
     floating = {onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE, onnx.TensorProto.FLOAT16}
