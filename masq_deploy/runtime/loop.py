@@ -178,11 +178,7 @@ class ControlLoop:
         self.stepped = True
         self.policy_steps += 1
         self._actions[:] = actions
-        if self.decoder.clip:
-            # What the training stacks feed back as the previous action is the clipped one (legged_gym, Isaac Lab's
-            # clip_actions); the targets are made from it too.
-            np.clip(self._actions, -self.decoder.clip, self.decoder.clip, out=self._actions)
-        self.q_policy = self.decoder.decode(self._actions)
+        self.q_policy = self.decoder.decode(self._actions)  # clips self._actions, which is then fed back
         x.last_last_action[:] = x.last_action
         x.last_action[:] = self._actions
         self.gait.advance()

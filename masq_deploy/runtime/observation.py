@@ -238,12 +238,14 @@ class ActionDecoder:
         self.q_des = np.zeros(12)
 
     def decode(self, actions: np.ndarray) -> np.ndarray:
-        """Joint targets (rad), SDK order. The returned array is reused by the next call."""
-        a = actions.reshape(12)
+        """Joint targets (rad), SDK order. The returned array is reused by the next call.
+
+        ``actions`` is clipped in place: the clipped action is what the training stacks feed back as the previous
+        action (legged_gym, Isaac Lab's clip_actions), so the loop feeds back the array it passed here.
+        """
         if self.clip:
-            np.clip(a, -self.clip, self.clip, out=self._pol)
-        else:
-            self._pol[:] = a
+            np.clip(actions, -self.clip, self.clip, out=actions)
+        self._pol[:] = actions.reshape(12)
         np.multiply(self._pol, self.scale, out=self._pol)
         np.add(self._pol, self.default_pos, out=self._pol)
         self.q_des[self.joints.policy_to_sdk] = self._pol
