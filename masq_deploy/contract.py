@@ -473,6 +473,11 @@ def load_policy_spec(path: str | Path) -> PolicyContract:
     return PolicyContract.from_dict(read_toml(path), str(path))
 
 
+def format_values(v: float | list[float]) -> str:
+    """A contract value as written in messages and tables: ``0.25``, or ``[20, 20, 40]``."""
+    return f"{v:g}" if isinstance(v, (int, float)) else "[" + ", ".join(f"{x:g}" for x in v) + "]"
+
+
 def director_values(offsets: list[float], clock: float) -> list[float]:
     """The temporal director sin(2 pi (g + Delta_i)) for each leg, at gait clock g (cycles)."""
     return [math.sin(2.0 * math.pi * (clock + d)) for d in offsets]

@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 
 from masq_deploy.cli import argtypes, command
-from masq_deploy.contract import PolicyContract
+from masq_deploy.contract import PolicyContract, format_values
 from masq_deploy.export import export_policy
 from masq_deploy.export.parity import ATOL, RTOL
 from masq_deploy.runtime.onnx_policy import (
@@ -64,12 +64,6 @@ def _add_inspect(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the contract as JSON instead")
 
 
-def _num(v: float | list[float]) -> str:
-    if isinstance(v, list):
-        return "[" + ", ".join(f"{x:g}" for x in v) + "]"
-    return f"{v:g}"
-
-
 def _table(rows: list[list[str]], indent: str = "  ") -> list[str]:
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return [indent + "  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)).rstrip() for r in rows]
@@ -85,7 +79,7 @@ def describe_contract(c: PolicyContract) -> list[str]:
         tclip = (f"{term.clip:g}" + (" before scale" if term.clip_first else "")) if term.clip else "-"
         hist = "-" if term.history == 1 else (f"{term.history} {term.history_order.replace('_', ' ')}, "
                                               f"fill {term.history_fill}")
-        rows.append([str(sl.start), str(term.size), term.term, _num(term.scale), tclip, hist])
+        rows.append([str(sl.start), str(term.size), term.term, format_values(term.scale), tclip, hist])
     out += _table(rows)
 
     joints = c.policy_joint_names()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from masq_deploy.config import BOUNDS, RobotConfig
-from masq_deploy.contract import PolicyContract
+from masq_deploy.contract import PolicyContract, format_values
 from masq_deploy.drivers.base import RobotState
 from masq_deploy.errors import SafetyError
 
@@ -43,9 +43,10 @@ def check_contract(contract: PolicyContract, robot: RobotConfig) -> None:
         bound = BOUNDS[field]
         for joint, value in zip(joints, contract.joint_values(key), strict=True):
             if not bound.admits(value):
+                given = format_values(getattr(contract.action, key))
                 raise SafetyError(
-                    f"startup check: policy action.{key} {_fmt(getattr(contract.action, key))}: {joint} {value:g} is "
-                    f"outside {bound.describe()} (the bound on {field})"
+                    f"startup check: policy action.{key} {given}: {joint} {value:g} is outside {bound.describe()} "
+                    f"(the bound on {field})"
                 )
     cs = contract.commands
     for name in BOUNDED_COMMANDS:
@@ -72,10 +73,6 @@ def check_contract(contract: PolicyContract, robot: RobotConfig) -> None:
         if not lo <= q <= hi:
             raise SafetyError(f"startup check: policy default pose {name.removesuffix('_joint')} {q} rad is outside "
                               f"[{lo}, {hi}]")
-
-
-def _fmt(v: float | list[float]) -> str:
-    return f"{v:g}" if isinstance(v, float) else "[" + ", ".join(f"{x:g}" for x in v) + "]"
 
 
 def check_state(state: RobotState, robot: RobotConfig, *, crc_errors: int = 0, states_valid: int = 1) -> None:
