@@ -30,6 +30,8 @@ from masq_deploy.runtime.onnx_policy import (
     OnnxPolicy,
 )
 
+#: Actions of a Go2 whole-body policy.
+ACT_DIM = 12
 #: Extra metadata key of an imported file: the stack it came from.
 META_SOURCE_FORMAT = "masq_deploy.source_format"
 

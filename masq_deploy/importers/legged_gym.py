@@ -28,8 +28,8 @@ import numpy as np
 
 from masq_deploy.contract import ALL_JOINTS, LEGS, PolicyContract, PolicySection
 from masq_deploy.errors import ContractError, require_package
-from masq_deploy.importers.common import SourcePolicy
-from masq_deploy.importers.legged_gym_config import ACT_DIM, COMMANDS, TaskConfig, read_task_config
+from masq_deploy.importers.common import ACT_DIM, SourcePolicy
+from masq_deploy.importers.legged_gym_config import COMMANDS, TaskConfig, read_task_config
 from masq_deploy.importers.torch_nets import ACTIVATIONS, build_mlp, build_rnn, step_module, trace_graph
 
 if TYPE_CHECKING:

@@ -15,9 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from masq_deploy.errors import ContractError, require_package
+from masq_deploy.importers.common import ACT_DIM
 
-#: Actions of a Go2 whole-body policy.
-ACT_DIM = 12
 #: The velocity commands legged_gym observes (commands[:, :3]), in order.
 COMMANDS = ("lin_vel_x", "lin_vel_y", "ang_vel_yaw")
 #: legged_gym's default command ranges (LeggedRobotCfg.commands.ranges), used when the config has none.

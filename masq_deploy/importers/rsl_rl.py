@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 from masq_deploy.contract import PolicyContract
 from masq_deploy.errors import CheckpointError, ContractError, require_package
 from masq_deploy.export.checkpoint import load_checkpoint
-from masq_deploy.importers.common import SourcePolicy
+from masq_deploy.importers.common import ACT_DIM, SourcePolicy
 from masq_deploy.importers.torch_nets import (
     ACTIVATIONS,
     NORMALIZER_EPS,
@@ -46,8 +46,6 @@ if TYPE_CHECKING:
     from torch import nn
 
 FORMAT = "rsl_rl"
-#: Actions of a Go2 whole-body policy.
-ACT_DIM = 12
 _GATES = {4: "lstm", 3: "gru"}
 _RNN_KEY = re.compile(r"(weight_ih|weight_hh|bias_ih|bias_hh)_l(\d+)")
 _MLP_KEY = re.compile(r"(\d+)\.(weight|bias)")

@@ -23,8 +23,6 @@ if TYPE_CHECKING:
 
 #: ONNX opset of the written graph.
 OPSET = 17
-#: Actions of a Go2 whole-body policy.
-ACT_DIM = 12
 #: rsl_rl's EmpiricalNormalization default eps (a constructor argument, not stored in the checkpoint).
 NORMALIZER_EPS = 1e-2
 #: rsl_rl's activation names (``resolve_nn_activation``) -> torch.nn class names.

@@ -27,6 +27,9 @@ REQUIRED_METADATA = (META_CONTRACT, META_CHECKPOINT_SHA256, META_VERSION, META_S
 RECURRENT_IO = (("obs", "h_in"), ("actions", "h_out"))
 LSTM_IO = (("obs", "h_in", "c_in"), ("actions", "h_out", "c_out"))
 FEEDFORWARD_IO = (("obs",), ("actions",))
+#: What :meth:`OnnxPolicy.state` reads for a state the graph does not carry.
+_NO_STATE = np.zeros((0,), np.float32)
+_NO_STATE.flags.writeable = False
 
 
 def _session(path: Path) -> Any:
@@ -188,7 +191,7 @@ class OnnxPolicy:
         """The state the next step reads as input ``name`` (``h_in`` or ``c_in``); a read-only view."""
         names = [n for n, _ in self.state_names]
         if name not in names:
-            return np.zeros((0,), np.float32)
+            return _NO_STATE
         view = self._states[names.index(name)][self._k].view()
         view.flags.writeable = False
         return view
