@@ -1,24 +1,20 @@
-"""The CRC the Go2 requires on every LowCmd (and sends on every LowState), in numpy.
+"""The CRC the Go2 requires on every LowCmd (and sends on every LowState), through zlib.
 
 Algorithm (Unitree's ``crc32_core``): CRC-32 with init 0xFFFFFFFF, polynomial 0x04C11DB7, no reflection and
 no final xor, fed one little-endian uint32 word at a time, most significant bit first. That is CRC-32/MPEG-2
 over the message with each 4-byte group byte-reversed. It runs over the natural-alignment C struct (not the
 CDR bytes), over every word except the last, which is the ``crc`` field itself.
 
-A byte-at-a-time table loop in Python costs ~100 us per LowState; too slow for a 500 Hz loop. Because the CRC
-is linear over GF(2), the register after ``n`` words is::
-
-    crc = G^n(init) ^ G^n(w_0) ^ G^(n-1)(w_1) ^ ... ^ G^1(w_(n-1))
-
-where ``G`` advances the register by 32 zero bits. ``G^k`` of a word is the xor of ``G^k`` of its four bytes,
-so one table of shape (n, 4, 256) per message length turns the whole CRC into one gather and one xor
-reduction: a few microseconds regardless of length. The tables cost 4 KiB per word of message (0.8 MiB for
-LowCmd, 1.2 MiB for LowState) and a few milliseconds to build, once per length.
+A table loop in Python costs ~100 us per LowState; too slow for a 500 Hz loop. zlib's ``crc32`` runs the same
+polynomial in C, but reflected: it takes each byte least significant bit first and keeps its register
+bit-reversed. So the message goes in with every byte's bits reversed (``bytes.translate``), the register starts
+at all ones (zlib's ``value=0``, which it inverts), and zlib's result is inverted back (it xors all ones on the way
+out) and bit-reversed. With the words' byte reversal that is four C calls, a few microseconds for either message.
 """
 
 from __future__ import annotations
 
-import functools
+import zlib
 
 import numpy as np
 
@@ -32,72 +28,24 @@ LOWCMD_WORDS = 202
 LOWSTATE_WORDS = 294
 """Words the LowState CRC covers: the 1180-byte C struct is 295 words, the last of which is the CRC."""
 
-
-def _advance32(x: np.ndarray) -> np.ndarray:
-    """Apply ``G`` (32 zero-bit steps of the register) elementwise.
-
-    Args:
-        x: uint32 array of register values.
-
-    Returns:
-        A new uint32 array of the same shape.
-    """
-    x = x.astype(np.uint32, copy=True)
-    poly = np.uint32(POLY)
-    for _ in range(32):
-        top = x >> np.uint32(31)
-        x = (x << np.uint32(1)) ^ (top * poly)
-    return x
+#: Every byte value with its bits in reverse order.
+_REVERSED_BITS = bytes(int(f"{b:08b}"[::-1], 2) for b in range(256))
 
 
-@functools.lru_cache(maxsize=1)
-def _g1_table() -> np.ndarray:
-    """``G`` of every byte value at every byte position of a word, shape (4, 256) uint32."""
-    b = np.arange(256, dtype=np.uint32)
-    return _advance32(np.stack([b << np.uint32(8 * j) for j in range(4)]))
+def _finish(zlib_crc: int) -> int:
+    """The MSB-first register from zlib's reflected result: undo its final inversion, reverse the 32 bits."""
+    return int.from_bytes((zlib_crc ^ 0xFFFFFFFF).to_bytes(4, "little").translate(_REVERSED_BITS), "big")
 
 
-def _apply(table: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Apply the linear map whose byte tables are ``table`` (4, 256) to the uint32 array ``x``."""
-    m = np.uint32(0xFF)
-    return (
-        table[0][x & m]
-        ^ table[1][(x >> np.uint32(8)) & m]
-        ^ table[2][(x >> np.uint32(16)) & m]
-        ^ table[3][(x >> np.uint32(24)) & m]
-    )
-
-
-@functools.lru_cache(maxsize=8)
-def _position_tables(n_words: int) -> tuple[np.ndarray, int]:
-    """Per-position byte tables for messages of ``n_words`` words.
-
-    Args:
-        n_words: Message length in uint32 words (>= 1).
-
-    Returns:
-        ``(table, seed)``: ``table`` is flat uint32 of length ``n_words * 1024`` where entry
-        ``1024 * i + 256 * j + b`` is ``G^(n_words - i)`` of byte value ``b`` at byte ``j`` (LSB first) of
-        word ``i``; ``seed`` is ``G^n_words(INIT)``.
-    """
-    g1 = _g1_table()
-    powers = np.empty((n_words, 4, 256), dtype=np.uint32)
-    powers[0] = g1
-    for k in range(1, n_words):
-        powers[k] = _apply(g1, powers[k - 1])
-    # Word i is advanced n - i times, so position i takes power n - i (index n - i - 1).
-    table = np.ascontiguousarray(powers[::-1]).reshape(-1)
-    seed = np.array([INIT], dtype=np.uint32)
-    for _ in range(n_words):
-        seed = _advance32(seed)
-    table.flags.writeable = False
-    return table, int(seed[0])
+def _crc_of_big_endian_words(data: bytes) -> int:
+    """CRC of words given most significant byte first (each word's bytes as the register takes them)."""
+    return _finish(zlib.crc32(data.translate(_REVERSED_BITS), 0))
 
 
 class WordCrc:
-    """The CRC of fixed-length word messages, with its own scratch arrays (no allocation per call).
+    """The CRC of fixed-length word messages, with its own scratch array (no allocation but the bytes zlib reads).
 
-    One instance is not thread-safe; give each thread (each frame buffer) its own. The tables are shared.
+    One instance is not thread-safe; give each thread (each frame buffer) its own.
 
     Args:
         n_words: Number of uint32 words each call covers.
@@ -108,10 +56,7 @@ class WordCrc:
             raise ValueError(f"n_words must be >= 1, got {n_words}")
         self.n_words = n_words
         """Words covered per call."""
-        self._table, self._seed = _position_tables(n_words)
-        self._base = np.arange(4 * n_words, dtype=np.intp) * 256
-        self._idx = np.empty(4 * n_words, dtype=np.intp)
-        self._vals = np.empty(4 * n_words, dtype=np.uint32)
+        self._big_endian = np.empty(n_words, dtype=">u4")
 
     def of_bytes(self, data: np.ndarray) -> int:
         """CRC of ``4 * n_words`` bytes holding little-endian words.
@@ -122,20 +67,16 @@ class WordCrc:
         Returns:
             The CRC, 0 <= crc < 2**32.
         """
-        np.add(self._base, data, out=self._idx)
-        np.take(self._table, self._idx, out=self._vals)
-        return int(np.bitwise_xor.reduce(self._vals)) ^ self._seed
+        # The copy into a big-endian array reverses each word's bytes on the way.
+        np.copyto(self._big_endian, data.view("<u4"))
+        return _crc_of_big_endian_words(self._big_endian.tobytes())
 
 
 def _crc_of_bytes(data: np.ndarray) -> int:
-    """CRC of a uint8 array of little-endian words (length a multiple of 4), allocating its temporaries."""
-    n_words = data.size // 4
-    if n_words == 0:
+    """CRC of a uint8 array of little-endian words (length a multiple of 4)."""
+    if data.size == 0:
         return INIT
-    table, seed = _position_tables(n_words)
-    idx = np.arange(4 * n_words, dtype=np.intp) * 256
-    idx += data
-    return int(np.bitwise_xor.reduce(table[idx])) ^ seed
+    return _crc_of_big_endian_words(np.ascontiguousarray(data).view("<u4").astype(">u4").tobytes())
 
 
 def crc32_words(words: np.ndarray) -> int:
