@@ -8,9 +8,9 @@ configures, leaving it shuts down, so every exit path ends passive.
 from __future__ import annotations
 
 import abc
-import dataclasses
 import enum
 import functools
+import math
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -62,9 +62,56 @@ def requires_state(*states: LifecycleState) -> Callable[[F], F]:
     return deco
 
 
-@dataclasses.dataclass
+#: RobotState's float fields, in the order they lie in its buffer (:attr:`RobotState.f`), with their lengths. The
+#: fields a Go2 LowState carries as float32 come first, so a driver fills them with one gather.
+STATE_FLOAT_FIELDS: tuple[tuple[str, int], ...] = (
+    ("q", NUM_JOINTS), ("dq", NUM_JOINTS), ("tau_est", NUM_JOINTS), ("quat", 4), ("gyro", 3), ("acc", 3), ("rpy", 3),
+    ("power_v", 1), ("power_a", 1), ("foot_force", 4), ("motor_temp", NUM_JOINTS), ("battery_soc", 1),
+)
+#: RobotState's uint32 fields, in the order they lie in :attr:`RobotState.u`.
+STATE_U32_FIELDS: tuple[tuple[str, int], ...] = (("motor_lost", NUM_JOINTS), ("motor_error", NUM_JOINTS))
+#: JointCommand's fields, the rows of :attr:`JointCommand.buf`.
+COMMAND_FIELDS: tuple[str, ...] = ("q", "dq", "kp", "kd", "tau")
+
+
+def _slices(fields: tuple[tuple[str, int], ...]) -> dict[str, slice]:
+    out, at = {}, 0
+    for name, n in fields:
+        out[name] = slice(at, at + n)
+        at += n
+    return out
+
+
+#: Where each field lies in :attr:`RobotState.f` and :attr:`RobotState.u`.
+STATE_FLOAT_SLICES = _slices(STATE_FLOAT_FIELDS)
+STATE_U32_SLICES = _slices(STATE_U32_FIELDS)
+_STATE_SCALARS = ("power_v", "power_a", "battery_soc")
+_STATE_ARRAYS = frozenset([n for n, _ in STATE_FLOAT_FIELDS if n not in _STATE_SCALARS]
+                          + [n for n, _ in STATE_U32_FIELDS] + ["wireless_remote"])
+
+
+class _BufferScalar:
+    """A float field of :class:`RobotState` that lives in its buffer: read as a Python float, set in place."""
+
+    def __init__(self, at: int) -> None:
+        self.at = at
+
+    def __get__(self, obj: RobotState | None, owner: type) -> object:
+        if obj is None:
+            return self
+        return float(obj.f[self.at])
+
+    def __set__(self, obj: RobotState, value: float) -> None:
+        obj.f[self.at] = value
+
+
 class RobotState:
     """One state sample in SI units, joints in SDK order.
+
+    Every number lives in three preallocated buffers, so copying a sample is three copies and a driver fills it with
+    a few gathers: :attr:`f` (float64: the fields of :data:`STATE_FLOAT_FIELDS`), :attr:`u` (uint32: the motor
+    flags) and :attr:`wireless_remote`. The named arrays are views into them; assigning one copies into the view
+    (``state.q = x`` is ``state.q[:] = x``), so the views always stay the buffer's.
 
     Attributes:
         stamp: Receive time (s, time.monotonic()).
@@ -88,33 +135,45 @@ class RobotState:
             jumps by more than 1 says how many samples arrived since the last read (only the newest is kept).
     """
 
-    stamp: float = 0.0
-    tick: int = 0
-    q: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS))
-    dq: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS))
-    tau_est: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS))
-    quat: np.ndarray = dataclasses.field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
-    gyro: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
-    acc: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
-    rpy: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
-    foot_force: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
-    wireless_remote: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(40, dtype=np.uint8))
-    motor_temp: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS))
-    motor_lost: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS, dtype=np.uint32))
-    motor_error: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS, dtype=np.uint32))
-    battery_soc: float = 0.0
-    power_v: float = 0.0
-    power_a: float = 0.0
-    seq: int = 0
+    power_v = _BufferScalar(STATE_FLOAT_SLICES["power_v"].start)
+    power_a = _BufferScalar(STATE_FLOAT_SLICES["power_a"].start)
+    battery_soc = _BufferScalar(STATE_FLOAT_SLICES["battery_soc"].start)
+
+    def __init__(self, **fields: object) -> None:
+        object.__setattr__(self, "f", np.zeros(sum(n for _, n in STATE_FLOAT_FIELDS)))
+        object.__setattr__(self, "u", np.zeros(sum(n for _, n in STATE_U32_FIELDS), dtype=np.uint32))
+        object.__setattr__(self, "wireless_remote", np.zeros(40, dtype=np.uint8))
+        for name, sl in STATE_FLOAT_SLICES.items():
+            if name not in _STATE_SCALARS:
+                object.__setattr__(self, name, self.f[sl])
+        for name, sl in STATE_U32_SLICES.items():
+            object.__setattr__(self, name, self.u[sl])
+        self.quat[0] = 1.0
+        self.stamp = 0.0
+        self.tick = 0
+        self.seq = 0
+        for name, value in fields.items():
+            if not hasattr(self, name):
+                raise TypeError(f"RobotState has no field {name!r}")
+            setattr(self, name, value)
+
+    def __setattr__(self, name: str, value: object) -> None:
+        if name in _STATE_ARRAYS:
+            getattr(self, name)[:] = value
+        else:
+            object.__setattr__(self, name, value)
+
+    def __repr__(self) -> str:
+        return f"RobotState(seq={self.seq}, tick={self.tick}, stamp={self.stamp}, q={self.q.tolist()})"
 
     def copy_from(self, other: RobotState) -> None:
-        """Copy every field of ``other`` into this sample's arrays (no allocation)."""
-        for f in dataclasses.fields(self):
-            v = getattr(other, f.name)
-            if isinstance(v, np.ndarray):
-                getattr(self, f.name)[:] = v
-            else:
-                setattr(self, f.name, v)
+        """Copy every field of ``other`` into this sample's buffers (no allocation)."""
+        self.f[:] = other.f
+        self.u[:] = other.u
+        self.wireless_remote[:] = other.wireless_remote
+        object.__setattr__(self, "stamp", other.stamp)
+        object.__setattr__(self, "tick", other.tick)
+        object.__setattr__(self, "seq", other.seq)
 
     def copy(self) -> RobotState:
         """An independent copy."""
@@ -123,9 +182,11 @@ class RobotState:
         return out
 
 
-@dataclasses.dataclass
 class JointCommand:
     """One command for the 12 motors, SDK order: tau = tau_ff + kp (q - q_m) + kd (dq - dq_m).
+
+    The five arrays are the rows of one (5, 12) float64 buffer :attr:`buf` (:data:`COMMAND_FIELDS` order), so a copy
+    or a finiteness check is one call; assigning a field copies into its row.
 
     Attributes:
         q: (12,) target positions (rad).
@@ -135,11 +196,30 @@ class JointCommand:
         tau: (12,) feed-forward torque (N m).
     """
 
-    q: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS))
-    dq: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS))
-    kp: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS))
-    kd: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS))
-    tau: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(NUM_JOINTS))
+    def __init__(self, **fields: object) -> None:
+        object.__setattr__(self, "buf", np.zeros((len(COMMAND_FIELDS), NUM_JOINTS)))
+        for i, name in enumerate(COMMAND_FIELDS):
+            object.__setattr__(self, name, self.buf[i])
+        for name, value in fields.items():
+            if name not in COMMAND_FIELDS:
+                raise TypeError(f"JointCommand has no field {name!r}")
+            setattr(self, name, value)
+
+    def __setattr__(self, name: str, value: object) -> None:
+        if name in COMMAND_FIELDS:
+            getattr(self, name)[:] = value
+        else:
+            object.__setattr__(self, name, value)
+
+    def __repr__(self) -> str:
+        return "JointCommand(" + ", ".join(f"{n}={getattr(self, n).tolist()}" for n in COMMAND_FIELDS) + ")"
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, JointCommand):
+            return NotImplemented
+        return bool(np.array_equal(self.buf, other.buf))
+
+    __hash__ = None  # type: ignore[assignment]
 
     @classmethod
     def damping(cls, kd: float, q: np.ndarray | None = None) -> JointCommand:
@@ -152,25 +232,22 @@ class JointCommand:
 
     def set_damping(self, kd: float, q: np.ndarray | None = None) -> JointCommand:
         """Turn this command into a damping command in place (see :meth:`damping`)."""
+        self.buf[:] = 0.0
         self.q[:] = NO_POSITION if q is None else q
-        self.dq[:] = 0.0
-        self.kp[:] = 0.0
         self.kd[:] = kd
-        self.tau[:] = 0.0
         return self
 
     def copy_from(self, other: JointCommand) -> None:
         """Copy every array of ``other`` into this command (no allocation)."""
-        for f in dataclasses.fields(self):
-            getattr(self, f.name)[:] = getattr(other, f.name)
+        self.buf[:] = other.buf
 
     def holds_position(self) -> np.ndarray:
         """(12,) bool: the joints whose position target means anything (kp > 0)."""
         return self.kp > 0.0
 
     def is_finite(self) -> bool:
-        """True when no field holds NaN or Inf."""
-        return all(np.isfinite(getattr(self, f.name)).all() for f in dataclasses.fields(self))
+        """True when no field holds NaN or Inf (a sum of finite values that overflows counts as not finite)."""
+        return math.isfinite(self.buf.sum())
 
 
 class Driver(abc.ABC):

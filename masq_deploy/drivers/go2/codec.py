@@ -160,6 +160,10 @@ class _Frame:
             raise TypeError(f"{self.layout.name} has no crc field")
         return self._crc.of_bytes(self._crc_src) == int(self._c_words[-1])
 
+    def stored_crc(self) -> int:
+        """The record's ``crc`` word as it stands (what :meth:`encode` filled in), without a field lookup."""
+        return int(self._c_words[-1])
+
     def c_bytes(self) -> bytes:
         """A copy of the C record's bytes (what the CRC covers, plus the crc word)."""
         return self._c_u8.tobytes()
@@ -396,6 +400,8 @@ class FrameFilter:
     def __init__(self, frame_type: type[_Frame], stats: Any, keys: tuple[str, str, str, str]) -> None:
         self.latest = frame_type()
         self._scratch = frame_type()
+        # A copy of the record's bytes: assigning the structured record field by field costs ~30 us.
+        self._latest_mv, self._scratch_mv = self.latest._c_mv, self._scratch._c_mv
         self.stats = stats
         self._received, self._bad_frame, self._bad_crc, self._valid = keys
 
@@ -414,6 +420,6 @@ class FrameFilter:
                 stats[self._bad_crc] += 1
                 continue
             valid += 1
-            self.latest.c[...] = scratch.c
+            self._latest_mv[:] = self._scratch_mv
         stats[self._valid] += valid
         return valid

@@ -21,6 +21,7 @@ import numpy as np
 from masq_deploy.config import RobotConfig
 from masq_deploy.drivers.base import NUM_JOINTS, Driver, JointCommand, LifecycleState, RobotState
 from masq_deploy.drivers.go2.codec import FrameFilter, LowCmdBuffer, LowStateBuffer
+from masq_deploy.drivers.go2.fastpath import CommandScatter, StateGather
 from masq_deploy.drivers.go2.transport import DdsTransport, Transport
 from masq_deploy.errors import DriverError, DriverTimeoutError
 
@@ -125,19 +126,16 @@ class Go2Driver(Driver):
         self._filter = FrameFilter(
             LowStateBuffer, self.stats, ("states_received", "frame_errors", "crc_errors", "states_valid")
         )
-        self._rx = self._filter.latest
-        # Views into the newest valid frame for the health fields that LowStateBuffer does not name: one copy each
-        # per state, no field lookup. reserve[0] is read as the motor's error word (the Go2 documents none).
-        c = self._rx.c
-        self._rx_lost = c["motor_state"]["lost"][:NUM_JOINTS]
-        self._rx_error = c["motor_state"]["reserve"][:NUM_JOINTS, 0]
-        self._rx_battery = (c["bms_state"]["soc"], c["power_v"], c["power_a"])
+        # The newest valid frame becomes the state in a few gathers (reserve[0] is read as the motor's error word).
+        self._gather = StateGather(self._filter.latest)
         self._state = RobotState()
         self._tx = _lowcmd_buffer()
+        self._scatter = CommandScatter(self._tx)
         self._sent = JointCommand()
         #: CRC of the last LowCmd published (it identifies the frame on the wire); 0 before the first.
         self.last_crc = 0
         self._tau_max = np.array(robot.joints.tau_max)
+        self._neg_tau_max = -self._tau_max
         if watchdog_s is None:
             watchdog_s = max(DEFAULT_WATCHDOG_S, robot.safety.state_timeout_s)
         if not watchdog_s >= 0:
@@ -314,38 +312,21 @@ class Go2Driver(Driver):
         # Every frame is checked so each bad one is counted, and each valid one's tick is judged; only the newest
         # valid one becomes the state.
         valid = 0
-        feed, rx = self._filter.feed, self._rx
+        feed, tick = self._filter.feed, self._gather.tick
         for frame in self.transport.take_lowstate():
             if feed([frame]):
                 valid += 1
-                self._check_tick(int(rx.tick))
+                self._check_tick(tick())
         if valid:
-            self._publish_state(valid)
-            self._state.stamp = self.clock()
+            st = self._state
+            self._gather.fill(st)
+            # seq counts every valid frame, so a reader that sees it jump knows how many samples it did not see.
+            st.seq += valid
+            st.stamp = self.clock()
         if self._take_foreign is not None:
             handles = self._take_foreign()
             if handles:
                 self._check_foreign(handles)
-
-    def _publish_state(self, valid: int) -> None:
-        # seq counts every valid frame, so a reader that sees it jump knows how many samples it did not see.
-        rx, st = self._rx, self._state
-        st.tick = int(rx.tick)
-        st.q[:] = rx.q[:NUM_JOINTS]
-        st.dq[:] = rx.dq[:NUM_JOINTS]
-        st.tau_est[:] = rx.tau_est[:NUM_JOINTS]
-        st.quat[:] = rx.quaternion
-        st.gyro[:] = rx.gyroscope
-        st.acc[:] = rx.accelerometer
-        st.rpy[:] = rx.rpy
-        st.foot_force[:] = rx.foot_force
-        st.wireless_remote[:] = rx.wireless_remote
-        st.motor_temp[:] = rx.temperature[:NUM_JOINTS]
-        st.motor_lost[:] = self._rx_lost
-        st.motor_error[:] = self._rx_error
-        soc, volts, amps = self._rx_battery
-        st.battery_soc, st.power_v, st.power_a = float(soc), float(volts), float(amps)
-        st.seq += valid
 
     def _read(self) -> RobotState:
         self._poll()
@@ -367,9 +348,11 @@ class Go2Driver(Driver):
             raise DriverError("refusing to send a LowCmd with NaN or Inf in it (the supervisor should have damped)")
         tx, sent = self._tx, self._sent
         sent.copy_from(cmd)
-        np.clip(sent.tau, -self._tau_max, self._tau_max, out=sent.tau)
-        _fill(tx, sent)
+        tau = sent.tau
+        np.minimum(tau, self._tau_max, out=tau)
+        np.maximum(tau, self._neg_tau_max, out=tau)
+        self._scatter.put(sent)
         self.transport.write_lowcmd(tx.encode())
-        self.last_crc = int(tx.crc)
+        self.last_crc = tx.stored_crc()
         self.stats["commands_sent"] += 1
         return sent
