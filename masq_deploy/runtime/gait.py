@@ -21,15 +21,39 @@ class GaitClock:
 
     Each leg's phase is g + Delta_i, and the temporal director the policy sees is
     d_i = sin(2 pi (g + Delta_i)). A leg is expected in stance while its phase (mod 1) < duration.
+
+    The phases and the stance change only when the clock or the gait does, so they are worked out then, into
+    :attr:`phases_now` and :attr:`stance_now` (arrays reused for the clock's life: copy what you keep).
     """
 
     def __init__(self, contract: PolicyContract, gait: str | None = None) -> None:
         self._contract = contract
         self._dt = contract.policy.dt
-        self.clock = 0.0
+        self._clock = 0.0
         self._offsets = np.zeros(4)
         self._director = np.zeros(4)
+        #: (4,) leg phases now, cycles in [0, 1), policy leg order (reused).
+        self.phases_now = np.zeros(4)
+        #: (4,) bool: the legs the schedule wants on the ground now, policy leg order (reused).
+        self.stance_now = np.zeros(4, dtype=bool)
+        self.duration = 0.0
         self.set_gait(gait or contract.gait.default)
+
+    @property
+    def clock(self) -> float:
+        """The gait clock g (cycles, [0, 1))."""
+        return self._clock
+
+    @clock.setter
+    def clock(self, g: float) -> None:
+        self._clock = g
+        self._refresh()
+
+    def _refresh(self) -> None:
+        p = self.phases_now
+        np.add(self._offsets, self._clock, out=p)
+        np.remainder(p, 1.0, out=p)
+        np.less(p, self.duration, out=self.stance_now)
 
     def set_gait(self, name: str) -> None:
         """Switch gait; the clock keeps running so the switch is continuous in g."""
@@ -41,6 +65,7 @@ class GaitClock:
         self.frequency = spec.frequency
         self.duration = spec.duration
         self._offsets[:] = self._contract.leg_phase_offsets(name)
+        self._refresh()
 
     def reset(self) -> None:
         """Start the cycle again at g = 0."""
@@ -51,8 +76,8 @@ class GaitClock:
         self.clock = (self.clock + self._dt * self.frequency) % 1.0
 
     def phases(self) -> np.ndarray:
-        """(4,) leg phases in cycles [0, 1), policy leg order."""
-        return (self.clock + self._offsets) % 1.0
+        """(4,) leg phases in cycles [0, 1), policy leg order (a copy of :attr:`phases_now`)."""
+        return self.phases_now.copy()
 
     def director(self) -> np.ndarray:
         """(4,) temporal director values, policy leg order; the returned array is reused."""
@@ -60,8 +85,9 @@ class GaitClock:
         return self._director
 
     def expected_stance(self) -> np.ndarray:
-        """(4,) bool: the legs the gait schedule wants on the ground now, policy leg order."""
-        return self.phases() < self.duration
+        """(4,) bool: the legs the gait schedule wants on the ground now, policy leg order (a copy of
+        :attr:`stance_now`)."""
+        return self.stance_now.copy()
 
 
 #: The velocity commands (m/s, m/s, rad/s) by name, in (vx, vy, wz) order.
@@ -84,6 +110,9 @@ class Commands:
         self.high = np.array(spec.max, dtype=np.float64)
         self.scales = np.array(spec.scales, dtype=np.float64)
         self._contract = contract
+        # Where vx, vy, wz lie in the vector (read every tick for telemetry), when the contract has all three.
+        have = [self._index.get(n) for n in VELOCITY_COMMANDS]
+        self._velocity_at = np.array(have) if None not in have else None
 
     def set(self, name: str, value: float) -> float:
         """Set one command by name, clipped to its range; returns the value kept."""
@@ -111,7 +140,9 @@ class Commands:
         return out
 
     def velocity(self) -> tuple[float, float, float]:
-        """(vx, vy, wz) currently commanded."""
+        """(vx, vy, wz) currently commanded (0 for a name the contract lacks)."""
+        if self._velocity_at is not None:
+            return tuple(self.values[self._velocity_at].tolist())
         return tuple(self.get(n) if n in self._index else 0.0 for n in VELOCITY_COMMANDS)
 
     def apply_gait(self, name: str) -> None:

@@ -189,16 +189,14 @@ class ControlLoop:
     # ---- one tick ---------------------------------------------------------------------------------
     def tick(self, deadline: float) -> None:
         """Run one tick whose nominal start is ``deadline``."""
-        clk, tm, wall = self.clock, self.timing, time.perf_counter
+        clk, wall = self.clock, time.perf_counter
         start = clk.now()
         w0 = wall()
-        tm.begin(deadline, start)
         k = self.tick_count
 
         self.state = st = self.driver.read()
         link_fault = self.driver.fault()
         t1 = wall()
-        tm.section("read", t1 - w0)
 
         if st.seq != self._last_seq:
             self.estimate = self.estimator.update(st)
@@ -206,7 +204,6 @@ class ControlLoop:
             if self.remote is not None:
                 self.remote.update(st.wireless_remote, start)
         t2 = wall()
-        tm.section("estimate", t2 - t1)
 
         for reason in self.operator.pop_estops():
             self.sup.estop(reason)
@@ -239,7 +236,6 @@ class ControlLoop:
             if self.sup.mode is Mode.POLICY and (k - self._policy_phase) % self.decimation == 0:
                 self._policy_step()
         t3 = wall()
-        tm.section("policy", t3 - t2)
 
         cmd = self.sup.tick(
             start,
@@ -252,19 +248,18 @@ class ControlLoop:
         if self.sup.mode is not Mode.POLICY:
             self._policy_ok = True
         t4 = wall()
-        tm.section("safety", t4 - t3)
 
         sent = self.driver.write(cmd)
         t5 = wall()
-        tm.section("write", t5 - t4)
 
         if self.telemetry is not None:
             self.telemetry(self._fill_record(start, sent))
         if self.on_tick is not None:
             self.on_tick(self)
         end = wall()
-        tm.section("telemetry", end - t5)
-        if tm.end(deadline, start, clk.now(), compute=end - w0):
+        # Sections in LoopTiming's order: read, estimate, policy, safety, write, telemetry.
+        if self.timing.record(deadline, start, clk.now(), end - w0, (t1 - w0, t2 - t1, t3 - t2, t4 - t3, t5 - t4,
+                                                                      end - t5)):
             self.sup.note("overrun", f"tick {k} took {(end - w0) * 1e3:.2f} ms", throttle=True)
         self.tick_count += 1
 
@@ -318,8 +313,8 @@ class ControlLoop:
         if self.policy is not None:
             rec.velocity = self.commands.velocity()
             rec.gait = self.gait.gait
-            rec.expected_stance = self.gait.expected_stance()
-            rec.phases = self.gait.phases()
+            rec.expected_stance = self.gait.stance_now
+            rec.phases = self.gait.phases_now
         return rec
 
     # ---- the loop ---------------------------------------------------------------------------------

@@ -12,6 +12,10 @@ SECTIONS = ("read", "estimate", "policy", "safety", "write", "telemetry")
 class LoopTiming:
     """Preallocated ring buffers of per-tick timings (s).
 
+    One row per tick holds the period error, the compute time and each section's share; :attr:`period_error`,
+    :attr:`compute` and :attr:`sections` are column views of it. The loop hands a whole row over in
+    :meth:`record` (one call per tick); :meth:`begin`, :meth:`section` and :meth:`end` fill it piece by piece.
+
     Args:
         period: The nominal tick period (s).
         capacity: Ticks kept for the percentiles (older ones are overwritten; counts stay exact).
@@ -20,24 +24,37 @@ class LoopTiming:
     def __init__(self, period: float, capacity: int = 1 << 17) -> None:
         self.period = period
         self.capacity = capacity
-        self.period_error = np.zeros(capacity)
-        self.compute = np.zeros(capacity)
-        self.sections = {name: np.zeros(capacity) for name in SECTIONS}
+        self._rows = np.zeros((capacity, 2 + len(SECTIONS)))
+        self.period_error = self._rows[:, 0]
+        self.compute = self._rows[:, 1]
+        self.sections = {name: self._rows[:, 2 + j] for j, name in enumerate(SECTIONS)}
+        self._column = {name: 2 + j for j, name in enumerate(SECTIONS)}
         self.ticks = 0
         self.overruns = 0
         self._i = 0
-        self._marks = {name: 0.0 for name in SECTIONS}
+
+    def record(self, deadline: float, start: float, end: float, compute: float, sections: tuple[float, ...]) -> bool:
+        """One whole tick: it started at ``start`` for ``deadline`` and its work was done at ``end`` (the loop's
+        clock), having cost ``compute`` seconds of wall time, split into ``sections`` (:data:`SECTIONS` order).
+        Returns True when it overran (finished past the next deadline)."""
+        self._i = i = self.ticks % self.capacity
+        self._rows[i] = (start - deadline, compute, *sections)
+        self.ticks += 1
+        over = end > deadline + self.period
+        if over:
+            self.overruns += 1
+        return over
 
     def begin(self, deadline: float, start: float) -> None:
         """A tick started at ``start`` for ``deadline``."""
         self._i = self.ticks % self.capacity
-        self.period_error[self._i] = start - deadline
-        for name in SECTIONS:
-            self.sections[name][self._i] = 0.0
+        row = self._rows[self._i]
+        row[:] = 0.0
+        row[0] = start - deadline
 
     def section(self, name: str, seconds: float) -> None:
         """Add ``seconds`` of compute to a section of the current tick."""
-        self.sections[name][self._i] += seconds
+        self._rows[self._i, self._column[name]] += seconds
 
     def end(self, deadline: float, start: float, end: float, compute: float | None = None) -> bool:
         """The tick's work is done at ``end`` (the loop's clock); returns True when it overran (finished past the

@@ -16,6 +16,8 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from masq_deploy.drivers.base import STATE_FLOAT_FIELDS, STATE_U32_FIELDS
+
 if TYPE_CHECKING:
     from masq_deploy.drivers.base import JointCommand, RobotState
     from masq_deploy.runtime.estimator import BodyEstimate
@@ -58,19 +60,69 @@ class TickRecord:
     health_level: int = 0
 
 
-@dataclasses.dataclass
+#: A snapshot's arrays, in the order they lie in its row (:attr:`TickSnapshot.row`), with their lengths. The first
+#: three groups are copies of a RobotState's float and uint32 buffers and of a JointCommand's, made by the control
+#: thread in one call each; the last group is worked out on the telemetry thread.
+SNAPSHOT_FIELDS: tuple[tuple[str, int], ...] = (
+    *STATE_FLOAT_FIELDS,
+    *STATE_U32_FIELDS,
+    ("q_des", 12), ("dq_des", 12), ("kp", 12), ("kd", 12), ("tau_ff", 12),
+    ("lin_vel", 3), ("projected_gravity", 3), ("contact", 4),
+    ("stance_policy", 4), ("phases_policy", 4), ("commands", 3),
+    ("tau_pred", 12), ("expected_stance", 4), ("phases", 4), ("battery", 3),
+)
+_SNAPSHOT_SCALARS = frozenset(("power_v", "power_a", "battery_soc"))
+_SNAPSHOT_ARRAYS = frozenset(n for n, _ in SNAPSHOT_FIELDS) - _SNAPSHOT_SCALARS
+
+
+def _slices() -> dict[str, slice]:
+    out, at = {}, 0
+    for name, n in SNAPSHOT_FIELDS:
+        out[name] = slice(at, at + n)
+        at += n
+    return out
+
+
+_SNAPSHOT_SLICES = _slices()
+#: Floats in a snapshot's row.
+SNAPSHOT_WIDTH = _SNAPSHOT_SLICES["battery"].stop
+_STATE_F = slice(0, sum(n for _, n in STATE_FLOAT_FIELDS))
+_STATE_U = slice(_STATE_F.stop, _STATE_F.stop + sum(n for _, n in STATE_U32_FIELDS))
+_CMD = slice(_SNAPSHOT_SLICES["q_des"].start, _SNAPSHOT_SLICES["tau_ff"].stop)
+
+
+class _RowScalar:
+    """A scalar of a snapshot's state copy, read as a Python float."""
+
+    def __init__(self, at: int) -> None:
+        self.at = at
+
+    def __get__(self, obj: TickSnapshot | None, owner: type) -> Any:
+        if obj is None:
+            return self
+        return float(obj.row[self.at])
+
+    def __set__(self, obj: TickSnapshot, value: float) -> None:
+        obj.row[self.at] = value
+
+
 class TickSnapshot:
     """One control tick, copied. Joint arrays are SDK order, leg arrays SDK leg order (FR, FL, RR, RL).
+
+    Every array is a view into one float64 row (:attr:`row`, :data:`SNAPSHOT_FIELDS` order); assigning one copies
+    into its view.
 
     Attributes:
         t: Loop time (s, monotonic).
         tick: Tick index since the loop started.
         mode: Supervisor mode name.
         q, dq, tau_est: (12,) measured joints (rad, rad/s, N m).
-        q_des, kp, kd: (12,) the command sent (rad, N m/rad, N m s/rad).
+        q_des, kp, kd: (12,) the command sent (rad, N m/rad, N m s/rad); q_des is NaN where kp is 0 (no target).
+        dq_des, tau_ff: (12,) the command's velocity target and feed-forward torque.
         tau_pred: (12,) the torque the command asks for: kp (q_des - q) - kd dq (N m).
         quat: (4,) IMU orientation (w, x, y, z).
         gyro: (3,) body angular velocity (rad/s).
+        acc, rpy: (3,) the IMU's specific force (m/s^2) and roll, pitch, yaw (rad).
         lin_vel: (3,) estimated body linear velocity (m/s, body frame).
         projected_gravity: (3,).
         foot_force: (4,) foot force readings.
@@ -86,31 +138,32 @@ class TickSnapshot:
         health_level: The health monitors' level (0 OK, 1 WARN, 2 SIT, 3 DAMPING).
     """
 
-    t: float = 0.0
-    tick: int = 0
-    mode: str = ""
-    q: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
-    dq: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
-    tau_est: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
-    q_des: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
-    kp: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
-    kd: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
-    tau_pred: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
-    quat: np.ndarray = dataclasses.field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
-    gyro: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
-    lin_vel: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
-    projected_gravity: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
-    foot_force: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
-    contact: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
-    expected_stance: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
-    phases: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
-    commands: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
-    gait: str = ""
-    motor_temp: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
-    motor_lost: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
-    motor_error: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(12))
-    battery: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
-    health_level: int = 0
+    power_v = _RowScalar(_SNAPSHOT_SLICES["power_v"].start)
+    power_a = _RowScalar(_SNAPSHOT_SLICES["power_a"].start)
+    battery_soc = _RowScalar(_SNAPSHOT_SLICES["battery_soc"].start)
+
+    def __init__(self, **fields: Any) -> None:
+        object.__setattr__(self, "row", np.zeros(SNAPSHOT_WIDTH))
+        for name, sl in _SNAPSHOT_SLICES.items():
+            if name not in _SNAPSHOT_SCALARS:
+                object.__setattr__(self, name, self.row[sl])
+        self.quat[0] = 1.0
+        self.t, self.tick, self.mode, self.gait, self.health_level = 0.0, 0, "", "", 0
+        #: Whether the tick came with a gait schedule (the loop runs a policy).
+        self.scheduled = False
+        for name, value in fields.items():
+            if not hasattr(self, name):
+                raise TypeError(f"TickSnapshot has no field {name!r}")
+            setattr(self, name, value)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in _SNAPSHOT_ARRAYS:
+            getattr(self, name)[:] = value
+        else:
+            object.__setattr__(self, name, value)
+
+    def __repr__(self) -> str:
+        return f"TickSnapshot(t={self.t}, tick={self.tick}, mode={self.mode!r}, gait={self.gait!r})"
 
 
 class Sink(Protocol):
@@ -146,6 +199,7 @@ class TelemetryTap:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._leg_map = leg_policy_to_sdk
+        self._since_wake = 0
         #: Events handed over, handled by the sinks, and dropped because too many were pending.
         self.events_offered = 0
         self.events_handled = 0
@@ -161,7 +215,13 @@ class TelemetryTap:
 
     # ---- control thread ---------------------------------------------------------------------------
     def offer(self, rec: TickRecord) -> None:
-        """Copy one tick into a free slot; never blocks."""
+        """Copy one tick into a free slot; never blocks.
+
+        About ten calls copy the tick (the state's and the command's buffers whole); what can wait (the predicted
+        torque, the schedule in SDK leg order) is worked out on the telemetry thread. That thread is woken once per
+        :data:`WAKE_EVERY` ticks, and at once for an event, rather than every tick: each wake-up is a hand-over of
+        the interpreter lock the control thread needs.
+        """
         self.offered += 1
         if (rec.tick % self.every) != 0:
             return
@@ -170,32 +230,41 @@ class TelemetryTap:
         except IndexError:
             self.dropped += 1
             return
-        st, est, cmd = rec.state, rec.estimate, rec.cmd
-        s.t, s.tick, s.mode = rec.t, rec.tick, rec.mode
-        s.q[:], s.dq[:], s.tau_est[:] = st.q, st.dq, st.tau_est
-        s.q_des[:], s.kp[:], s.kd[:] = cmd.q, cmd.kp, cmd.kd
-        s.q_des[cmd.kp <= 0.0] = np.nan  # no stiffness: the target means nothing (a damping command's NO_POSITION)
-        np.subtract(cmd.q, st.q, out=s.tau_pred)
-        s.tau_pred *= cmd.kp
-        s.tau_pred -= cmd.kd * st.dq
-        s.quat[:], s.gyro[:], s.foot_force[:] = st.quat, st.gyro, st.foot_force
+        st, est, row = rec.state, rec.estimate, s.row
+        s.t, s.tick, s.mode, s.gait, s.health_level = rec.t, rec.tick, rec.mode, rec.gait, rec.health_level
+        row[_STATE_F] = st.f
+        row[_STATE_U] = st.u
+        row[_CMD] = rec.cmd.buf.reshape(-1)
         if est is not None:
-            s.lin_vel[:], s.projected_gravity[:] = est.base_lin_vel, est.projected_gravity
+            s.lin_vel[:] = est.base_lin_vel
+            s.projected_gravity[:] = est.projected_gravity
             s.contact[:] = est.contacts
+        s.commands[:] = rec.velocity
         stance = rec.expected_stance
-        if stance is not None and self._leg_map is not None:
-            s.expected_stance[self._leg_map] = stance
-            s.phases[self._leg_map] = rec.phases
+        s.scheduled = stance is not None and self._leg_map is not None
+        if s.scheduled:
+            s.stance_policy[:] = stance
+            s.phases_policy[:] = rec.phases
+        self._ready.append(s)
+        self._since_wake += 1
+        if self._since_wake >= WAKE_EVERY:
+            self._since_wake = 0
+            self._wake.set()
+
+    def _finish(self, s: TickSnapshot) -> None:
+        """The telemetry thread's part of a snapshot: what the command asks for, the schedule in SDK leg order."""
+        np.subtract(s.q_des, s.q, out=s.tau_pred)
+        s.tau_pred *= s.kp
+        s.tau_pred -= s.kd * s.dq
+        s.q_des[s.kp <= 0.0] = np.nan  # no stiffness: the target means nothing (a damping command's NO_POSITION)
+        if s.scheduled:
+            s.expected_stance[self._leg_map] = s.stance_policy
+            s.phases[self._leg_map] = s.phases_policy
         else:
             s.expected_stance[:] = 0.0
-        s.commands[:] = rec.velocity
-        s.gait = rec.gait
-        s.motor_temp[:], s.motor_lost[:], s.motor_error[:] = st.motor_temp, st.motor_lost, st.motor_error
+            s.phases[:] = 0.0
         b = s.battery
-        b[0], b[1], b[2] = st.battery_soc, st.power_v, st.power_a
-        s.health_level = rec.health_level
-        self._ready.append(s)
-        self._wake.set()
+        b[0], b[1], b[2] = s.battery_soc, s.power_v, s.power_a
 
     def event(self, ev: SafetyEvent) -> None:
         """Hand over one supervisor event; beyond :data:`EVENTS_PENDING_MAX` not yet handled, dropped and counted."""
@@ -218,6 +287,7 @@ class TelemetryTap:
                     self._call("event", item[1])
                     self.events_handled += 1
                     continue
+                self._finish(item)
                 self._call("handle", item)
                 self.delivered += 1
                 self._free.append(item)
@@ -253,6 +323,8 @@ class TelemetryTap:
 
 #: Supervisor events waiting for the sinks beyond which new ones are dropped (a flood of refusals cannot grow it).
 EVENTS_PENDING_MAX = 1000
+#: Ticks offered between two wake-ups of the telemetry thread (20 ms at 500 Hz; it also wakes every 50 ms).
+WAKE_EVERY = 10
 
 
 def wait_until(predicate, timeout_s: float, period_s: float = 0.01) -> bool:
