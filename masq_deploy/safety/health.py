@@ -3,8 +3,9 @@
 Each monitor has levels (:class:`Level`): WARN logs once per crossing, SIT asks the supervisor to sit the robot
 down (and damp once it sits), DAMPING latches damping at once. An analog reading reaches a level once it has stayed
 at or past it for the debounce time, and leaves it once it has come back by the hysteresis; the flags count
-consecutive samples. :meth:`HealthMonitor.update` runs on the control thread: a few numpy calls on preallocated
-arrays while all is well, and Python only on the rare sample that changes a level.
+consecutive samples. :meth:`HealthMonitor.update` runs on the control thread: while all is well it reduces each
+reading as a Python list (on 12 values cheaper than a numpy call) and compares floats; the numpy work on
+preallocated arrays starts only when a reading nears a level or a flag is set.
 
 What the robot reports (``RobotState``): ``motor_temp`` (deg C), ``motor_lost`` (each motor's lost-frame counter: a
 counter that rises is a motor whose frames are being lost), ``motor_error`` (each motor's error word, non-zero when
@@ -37,8 +38,8 @@ class Level(enum.IntEnum):
 EVENT_KINDS = {Level.OK: "health_clear", Level.WARN: "health_warn", Level.SIT: "health_sit",
                Level.DAMPING: "health_damping"}
 _LEVELS = (Level.WARN, Level.SIT, Level.DAMPING)
-# The reductions of the quiet path, called as ufuncs: ndarray.max() and friends go through a Python wrapper first.
-_MAX, _MIN, _SUM, _OR = np.maximum.reduce, np.minimum.reduce, np.add.reduce, np.bitwise_or.reduce
+# NaN-propagating reductions, called as ufuncs: ndarray.max() and friends go through a Python wrapper first.
+_MAX, _MIN = np.maximum.reduce, np.minimum.reduce
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -106,8 +107,14 @@ class ThresholdBand:
     def update(self, x: np.ndarray, out: list[HealthEvent]) -> bool:
         """Take one sample of every channel; append the events it raises to ``out``. Returns whether any level
         changed."""
-        if self._idle and not (_MAX(x) if self._sign > 0 else -_MIN(x)) >= self._lowest:
-            return False  # far from every level (or NaN): nothing counts, nothing to clear
+        if self._idle:
+            # Far from every level (or NaN anywhere): nothing counts, nothing to clear. Python's max() of the
+            # readings settles most samples; it may step over a NaN, so the ufunc (NaN wins) has the last word.
+            xs = x.tolist()
+            if not (max(xs) if self._sign > 0 else -min(xs)) >= self._lowest:
+                return False
+            if not (_MAX(x) if self._sign > 0 else -_MIN(x)) >= self._lowest:
+                return False
         sx = x if self._sign > 0 else np.multiply(x, self._sign, out=self._x)
         np.greater_equal(sx[:, None], self._thr, out=self._above)
         self.count += 1
@@ -264,6 +271,8 @@ class HealthMonitor:
         self._error_flag = np.zeros(NUM_JOINTS, dtype=bool)
         self._seq = -1
         self._primed = False
+        # The bands' thresholds are fixed: their quiet readings, taken once.
+        self._soc_quiet, self._v_quiet = self.soc.quiet_from, self.voltage.quiet_from
 
     def update(self, state: RobotState) -> bool:
         """Judge a state sample (a sample already judged is skipped). Returns whether :attr:`events` holds events
@@ -276,25 +285,27 @@ class HealthMonitor:
             events.clear()
         changed = self.temperature.update(state.motor_temp, events)
         soc, volts = state.battery_soc, state.power_v
-        # Plain float tests first: a full battery costs no numpy call.
-        if volts > 0.0 and not (self.soc.idle and self.voltage.idle and soc > self.soc.quiet_from
-                                and volts > self.voltage.quiet_from):
+        # Plain float tests first: a full battery costs no numpy call. (The bands' flags are read as attributes
+        # here and below, not through their properties: this runs every tick.)
+        if volts > 0.0 and not (self.soc._idle and self.voltage._idle and soc > self._soc_quiet
+                                and volts > self._v_quiet):
             b = self._battery
             b[0], b[1] = soc, volts
             changed |= self.soc.update(self._soc_view, events)
             changed |= self.voltage.update(self._v_view, events)
-        # Lost counters only rise: an unchanged total (one reduction) is an unchanged sample.
+        # Lost counters only rise: an unchanged total is an unchanged sample (summed as Python ints: exact, and
+        # cheaper than a ufunc on 12 values).
         lost = state.motor_lost
-        total = int(_SUM(lost))
+        total = sum(lost.tolist())
         if not self._primed:
             self._prev_lost[:] = lost
             self._primed = True
-        elif total != self._lost_total or self.lost.busy:
+        elif total != self._lost_total or self.lost._busy:
             np.not_equal(lost, self._prev_lost, out=self._lost_flag)
             changed |= self.lost.update(self._lost_flag, lost, events)
             self._prev_lost[:] = lost
         self._lost_total = total
-        if self.error is not None and (self.error.busy or _OR(state.motor_error)):
+        if self.error is not None and (self.error._busy or any(state.motor_error.tolist())):
             np.not_equal(state.motor_error, 0, out=self._error_flag)
             changed |= self.error.update(self._error_flag, state.motor_error, events)
         if changed:

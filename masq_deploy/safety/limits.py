@@ -1,6 +1,15 @@
-"""Per-tick limits on joint targets: position clamp, rate limit and predicted-torque clamp."""
+"""Per-tick limits on joint targets: position clamp, rate limit and predicted-torque clamp.
+
+Two forms of the same limits: :meth:`TargetLimiter.apply` takes one command's 12 values as Python floats and runs all
+three limits in one pass (the supervisor's every tick: on this few values a Python loop costs less than the dozen
+numpy calls of the array form), and the array methods clamp (12,) arrays in place, one limit each. Both do the same
+IEEE operations per joint, so they give the same bits (a zero limit aside, where the sign of a clamped zero may differ).
+"""
 
 from __future__ import annotations
+
+import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -8,7 +17,7 @@ from masq_deploy.config import RobotConfig
 
 
 class TargetLimiter:
-    """Clamps joint targets in place. Each method returns a (12,) bool mask of the joints it changed.
+    """Clamps joint targets. Each array method clamps in place and returns a (12,) bool mask of the joints it changed.
 
     Args:
         robot: Limits and margins come from its ``joints`` and ``safety`` sections (SDK order).
@@ -22,28 +31,103 @@ class TargetLimiter:
         self.vel_max = np.array(robot.joints.vel_max) * robot.safety.velocity_limit_factor
         self.max_step = robot.safety.max_target_step
         self._mask = np.zeros(12, dtype=bool)
+        self._above = np.zeros(12, dtype=bool)
         self._tmp = np.zeros(12)
+        self._abs = np.zeros(12)
+        # The same limits as Python floats, for apply() and fast_joints().
+        self._lo, self._hi, self._tau = self.pos_lo.tolist(), self.pos_hi.tolist(), self.tau_max.tolist()
+        self._vel = self.vel_max.tolist()
+        self._vel_floor = min(self._vel)
 
+    # ---- the supervisor's form: one command as Python floats -----------------------------------------------------
+    def apply(
+        self,
+        target: Sequence[float],
+        prev: Sequence[float] | None,
+        q: Sequence[float],
+        dq: Sequence[float],
+        kp: Sequence[float],
+        kd: Sequence[float],
+    ) -> tuple[list[float], bool, bool, bool]:
+        """The three limits of one command, in order: :meth:`clamp_position`, :meth:`rate_limit` against ``prev``
+        (skipped when None) and :meth:`clamp_torque`; each joint's value is what those methods make of it.
+
+        Returns:
+            The limited targets, and whether the position clamp, the rate limit and the torque clamp changed any.
+        """
+        step, neg_step = self.max_step, -self.max_step
+        clamped = rated = torqued = False
+        out: list[float] = []
+        append = out.append
+        limit_rate = prev is not None
+        for v, lo, hi, tau_max, p, qj, w, k, c in zip(target, self._lo, self._hi, self._tau,
+                                                      prev if limit_rate else target, q, dq, kp, kd, strict=True):
+            if v < lo:
+                v = lo
+                clamped = True
+            elif v > hi:
+                v = hi
+                clamped = True
+            if limit_rate:
+                d = v - p
+                if d > step:
+                    d = step
+                    rated = True
+                elif d < neg_step:
+                    d = neg_step
+                    rated = True
+                v = p + d  # also when not limited: the array form adds the step back to prev too
+            damp = c * w
+            tau = k * (v - qj) - damp
+            if tau > tau_max or tau < -tau_max:
+                torqued = True
+                if k > 0.0:  # move the target to where the torque is at its limit: the clipped torque
+                    v = qj + ((tau_max if tau > 0.0 else -tau_max) + damp) / k
+            append(v)
+        return out, clamped, rated, torqued
+
+    def fast_joints(self, dq: Sequence[float]) -> list[int]:
+        """The joints (indices) whose measured speed, as Python floats, is past its limit: :meth:`velocity_exceeded`
+        as a list, empty when none."""
+        # Most ticks every joint is slower than the lowest limit: a max() and a min() instead of 12 comparisons.
+        floor = self._vel_floor
+        if max(dq) <= floor and min(dq) >= -floor:
+            return []
+        return [i for i, (v, m) in enumerate(zip(dq, self._vel, strict=True)) if abs(v) > m]
+
+    # ---- the array form ------------------------------------------------------------------------------------------
     def clamp_position(self, q_des: np.ndarray) -> np.ndarray:
         """Keep targets inside the joint limits minus the margin."""
-        np.logical_or(q_des < self.pos_lo, q_des > self.pos_hi, out=self._mask)
-        np.clip(q_des, self.pos_lo, self.pos_hi, out=q_des)
+        np.less(q_des, self.pos_lo, out=self._mask)
+        np.greater(q_des, self.pos_hi, out=self._above)
+        np.logical_or(self._mask, self._above, out=self._mask)
+        # What np.clip does (max with the low limit, then min with the high one, NaN kept) without its overhead.
+        np.maximum(q_des, self.pos_lo, out=q_des)
+        np.minimum(q_des, self.pos_hi, out=q_des)
         return self._mask
 
     def rate_limit(self, q_des: np.ndarray, q_prev: np.ndarray) -> np.ndarray:
         """Limit the change from the previous tick's target to ``max_target_step``."""
-        np.subtract(q_des, q_prev, out=self._tmp)
-        np.greater(np.abs(self._tmp), self.max_step, out=self._mask)
-        np.clip(self._tmp, -self.max_step, self.max_step, out=self._tmp)
-        np.add(q_prev, self._tmp, out=q_des)
+        d = self._tmp
+        np.subtract(q_des, q_prev, out=d)
+        np.absolute(d, out=self._abs)
+        np.greater(self._abs, self.max_step, out=self._mask)
+        np.maximum(d, -self.max_step, out=d)
+        np.minimum(d, self.max_step, out=d)
+        np.add(q_prev, d, out=q_des)
         return self._mask
 
     def clamp_torque(
         self, q_des: np.ndarray, q: np.ndarray, dq: np.ndarray, kp: np.ndarray, kd: np.ndarray
     ) -> np.ndarray:
         """Move targets so the predicted torque kp (q_des - q) - kd dq stays within the torque limits."""
-        tau = kp * (q_des - q) - kd * dq
-        np.greater(np.abs(tau), self.tau_max, out=self._mask)
+        tau, damp = self._tmp, self._abs
+        np.subtract(q_des, q, out=tau)
+        np.multiply(kp, tau, out=tau)
+        np.multiply(kd, dq, out=damp)
+        np.subtract(tau, damp, out=tau)
+        np.absolute(tau, out=damp)
+        np.greater(damp, self.tau_max, out=self._mask)
         if self._mask.any():
             stiff = self._mask & (kp > 0)
             tau_c = np.clip(tau, -self.tau_max, self.tau_max)
@@ -52,13 +136,20 @@ class TargetLimiter:
 
     def velocity_exceeded(self, dq: np.ndarray) -> np.ndarray:
         """Joints whose measured speed is past its limit."""
-        np.greater(np.abs(dq), self.vel_max, out=self._mask)
+        np.absolute(dq, out=self._abs)
+        np.greater(self._abs, self.vel_max, out=self._mask)
         return self._mask
 
 
-def roll_pitch(quat: np.ndarray) -> tuple[float, float]:
+def roll_pitch(quat: Sequence[float]) -> tuple[float, float]:
     """Roll and pitch (rad) of a (w, x, y, z) quaternion."""
-    w, x, y, z = (float(v) for v in quat)
-    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
-    return float(roll), float(pitch)
+    w, x, y, z = quat.tolist() if isinstance(quat, np.ndarray) else (float(v) for v in quat)
+    return roll_pitch_of(w, x, y, z)
+
+
+def roll_pitch_of(w: float, x: float, y: float, z: float) -> tuple[float, float]:
+    """:func:`roll_pitch` of a quaternion given as four Python floats (w, x, y, z)."""
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    # min/max keep a NaN as NaN (math.asin would raise on a value past +-1, never on NaN).
+    pitch = math.asin(min(max(2.0 * (w * y - z * x), -1.0), 1.0))
+    return roll, pitch

@@ -36,7 +36,7 @@ from masq_deploy.config import RobotConfig
 from masq_deploy.drivers.base import JointCommand, RobotState
 from masq_deploy.runtime.console import DETAIL_KINDS, PROGRESS, PROGRESS_KINDS
 from masq_deploy.safety.health import HealthMonitor, Level
-from masq_deploy.safety.limits import TargetLimiter, roll_pitch
+from masq_deploy.safety.limits import TargetLimiter, roll_pitch_of
 
 log = logging.getLogger(__name__)
 
@@ -121,15 +121,38 @@ def _smooth(alpha: float) -> float:
 #: quaternion, which reads as level to a careless conversion, has norm 0).
 QUAT_NORM_TOLERANCE = 0.1
 
+#: The state fields the loop reads, in the order a bad one is reported.
+_STATE_FIELDS = ("q", "dq", "quat", "gyro", "acc")
+#: The modes that send a position target, and so are tilt-checked, velocity-checked and limited.
+_HOLDING = frozenset((Mode.STAND, Mode.POLICY, Mode.SIT))
 
-def _bad_state(state: RobotState) -> str | None:
-    """Why a state sample cannot be acted on, or None: NaN/Inf anywhere the loop reads, or a broken quaternion."""
-    for name in ("q", "dq", "quat", "gyro", "acc"):
-        if not np.isfinite(getattr(state, name)).all():
-            return f"{name} holds NaN or Inf"
-    norm = float(np.linalg.norm(state.quat))
+
+def _bad_state(state: RobotState, q: list[float], dq: list[float], quat: list[float]) -> str | None:
+    """Why a state sample cannot be acted on, or None: NaN/Inf anywhere the loop reads, or a broken quaternion.
+
+    ``q``, ``dq`` and ``quat`` are the state's joints and quaternion as Python floats (the caller uses them again).
+    """
+    w, x, y, z = quat
+    # One sum over every value: NaN or Inf anywhere makes it NaN or Inf. Only then (or when huge finite values
+    # overflow it) is each field looked at, for the message.
+    if not math.isfinite(sum(q) + sum(dq) + w + x + y + z + sum(state.gyro.tolist()) + sum(state.acc.tolist())):
+        for name in _STATE_FIELDS:
+            if not np.isfinite(getattr(state, name)).all():
+                return f"{name} holds NaN or Inf"
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
     if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
         return f"IMU quaternion norm {norm:.3f} (expected 1 +- {QUAT_NORM_TOLERANCE})"
+    return None
+
+
+def _finite_target(q_policy: np.ndarray | None) -> list[float] | None:
+    """The policy's targets as Python floats, or None when there are none or one is NaN or Inf."""
+    if q_policy is None:
+        return None
+    target = (q_policy if isinstance(q_policy, np.ndarray) else np.asarray(q_policy, dtype=np.float64)).tolist()
+    # A non-finite sum is a NaN or Inf, or finite values that overflow it: only then look at each.
+    if math.isfinite(sum(target)) or np.isfinite(q_policy).all():
+        return target
     return None
 
 
@@ -173,10 +196,14 @@ class Supervisor:
         self._requests: collections.deque[tuple[str, str]] = collections.deque()
         self._last_logged: dict[str, float] = {}
         self._cmd = JointCommand()
-        self._q_prev = np.zeros(12)
+        #: The previous tick's target (Python floats), once there is one: the rate limit's reference.
+        self._q_prev = [0.0] * 12
         self._have_prev = False
         self._interp_from = np.zeros(12)
         self._interp_to = np.zeros(12)
+        # The interpolation's start and span (to - from) as Python floats, for the per-tick target.
+        self._interp_base = [0.0] * 12
+        self._interp_span = [0.0] * 12
         self._interp_t0 = 0.0
         self._interp_T = 1.0
         self._now = 0.0
@@ -232,7 +259,7 @@ class Supervisor:
             self._start_interp(q, self.lying_pos, self.safety.sit_duration_s)
         elif mode is Mode.POLICY:
             self.policy_epoch += 1
-        self._q_prev[:] = q
+        self._q_prev = np.asarray(q, dtype=np.float64).tolist()
         self._have_prev = True
         move = Transition(old, mode, reason)
         self._event("transition", str(move), transition=move)
@@ -250,6 +277,8 @@ class Supervisor:
         self._interp_from[:] = q_from
         self.limits.clamp_position(self._interp_from)
         self._interp_to[:] = q_to
+        self._interp_base = self._interp_from.tolist()
+        self._interp_span = (self._interp_to - self._interp_from).tolist()
         self._interp_t0 = self._now
         self._interp_T = max(duration, 1e-6)
 
@@ -317,11 +346,17 @@ class Supervisor:
             The command to send (reused between ticks).
         """
         self._tick_late = tick_late_s
-        self.apply_requests(now, state)
-        q, dq = state.q, state.dq
+        self._now = now
+        if self._requests:
+            self.apply_requests(now, state)
+        q = state.q
+        # The state as Python floats, taken once: the checks and the limits below all read them. Nothing leaves
+        # DAMPING within a tick, so a tick that starts in DAMPING needs none of them.
+        ql = dql = quat = target = None
 
         if self.mode is not Mode.DAMPING:
-            if (bad := _bad_state(state)) is not None:
+            ql, dql, quat = q.tolist(), state.dq.tolist(), state.quat.tolist()
+            if (bad := _bad_state(state, ql, dql, quat)) is not None:
                 self.fault("bad_state", bad, q)
             elif state_age > self.safety.state_timeout_s:
                 late = f"; this tick started {tick_late_s * 1e3:.1f} ms late" if tick_late_s > 0.001 else ""
@@ -335,15 +370,15 @@ class Supervisor:
             self._on_health(q)
         if self._health_sit and self.mode is Mode.POLICY and self._now - self._health_sit_t >= HEALTH_HALT_S:
             self._enter(Mode.SIT, f"health_sit: {self._health_sit} (no halt within {HEALTH_HALT_S:g} s)", q)
-        if self.mode in (Mode.STAND, Mode.POLICY, Mode.SIT):
-            roll, pitch = roll_pitch(state.quat)
-            over = self.limits.velocity_exceeded(dq)
-            if max(abs(roll), abs(pitch)) > self.safety.tilt_limit:
+        if self.mode in _HOLDING:
+            roll, pitch = roll_pitch_of(*quat)
+            tilt = self.safety.tilt_limit
+            if abs(roll) > tilt or abs(pitch) > tilt:
                 self.fault("tilt", f"roll {roll:+.2f} pitch {pitch:+.2f} rad beyond {self.safety.tilt_limit} rad", q)
-            elif over.any():
-                names = [self.robot.robot.joint_names[i] for i in np.flatnonzero(over)]
+            elif fast := self.limits.fast_joints(dql):
+                names = [self.robot.robot.joint_names[i] for i in fast]
                 self.fault("joint_velocity", f"{', '.join(names)} faster than the limit", q)
-            elif self.mode is Mode.POLICY and (not policy_ok or q_policy is None or not np.isfinite(q_policy).all()):
+            elif self.mode is Mode.POLICY and (not policy_ok or (target := _finite_target(q_policy)) is None):
                 self.fault(
                     "policy_nan",
                     "observation or action holds NaN or Inf"
@@ -351,7 +386,7 @@ class Supervisor:
                     else "no policy target",
                     q,
                 )
-        return self._command(q, dq, q_policy)
+        return self._command(ql, dql, target, q)
 
     def _on_health(self, q: np.ndarray) -> None:
         """Act on this tick's health events: each is logged; the worst DAMPING latches DAMPING; the worst SIT sits the
@@ -380,35 +415,47 @@ class Supervisor:
         SIT), or None."""
         return self._health_sit
 
-    def _command(self, q: np.ndarray, dq: np.ndarray, q_policy: np.ndarray | None) -> JointCommand:
+    def _command(self, q: list[float] | None, dq: list[float] | None, target: list[float] | None,
+                 q_state: np.ndarray) -> JointCommand:
+        """The command of the mode: damping, or ``target`` (POLICY; else the STAND/SIT interpolation) limited.
+
+        ``q`` and ``dq`` are the measured joints as Python floats (None when the tick started in DAMPING),
+        ``q_state`` the state's joint array (for a transition).
+        """
         cmd = self._cmd
+        mode = self.mode
         g = self.robot.gains
-        if self.mode is Mode.PASSIVE:
+        if mode is Mode.PASSIVE:
             return cmd.set_damping(g.passive_kd)
-        if self.mode is Mode.DAMPING:
+        if mode is Mode.DAMPING:
             return cmd.set_damping(g.damping_kd)
-        if self.mode is Mode.POLICY:
-            cmd.q[:] = q_policy
-            cmd.kp[:], cmd.kd[:] = self.policy_kp, self.policy_kd
+        if mode is Mode.POLICY:
+            kp, kd = self.policy_kp, self.policy_kd
         else:
             a = _smooth((self._now - self._interp_t0) / self._interp_T)
-            np.multiply(self._interp_to - self._interp_from, a, out=cmd.q)
-            cmd.q += self._interp_from
-            cmd.kp[:], cmd.kd[:] = self.stand_kp, self.stand_kd
-            if self.mode is Mode.SIT and a >= 1.0:
+            if mode is Mode.SIT and a >= 1.0:
                 if self._health_sit is not None:
-                    self.fault("health_damping", f"{self._health_sit}; sat down: damping latched", q)
+                    self.fault("health_damping", f"{self._health_sit}; sat down: damping latched", q_state)
                     return cmd.set_damping(g.damping_kd)
-                self._enter(Mode.PASSIVE, "sit finished", q)
+                self._enter(Mode.PASSIVE, "sit finished", q_state)
                 return cmd.set_damping(g.passive_kd)
-        cmd.dq[:] = 0.0
-        cmd.tau[:] = 0.0
-        if self.limits.clamp_position(cmd.q).any():
+            target = [span * a + base for span, base in zip(self._interp_span, self._interp_base, strict=True)]
+            kp, kd = self.stand_kp, self.stand_kd
+        # (Copies with [...]: numpy's fast path for a whole-array assignment, cheaper than a [:] slice.)
+        cmd.kp[...] = kp
+        cmd.kd[...] = kd
+        cmd.dq.fill(0.0)
+        cmd.tau.fill(0.0)
+        out, clamped, rated, torqued = self.limits.apply(
+            target, self._q_prev if self._have_prev else None, q, dq, cmd.kp.tolist(), cmd.kd.tolist()
+        )
+        cmd.q[...] = out
+        if clamped:
             self._event("joint_limit", "target clamped to the joint limits", throttle=True)
-        if self._have_prev and self.limits.rate_limit(cmd.q, self._q_prev).any():
+        if rated:
             self._event("rate_limit", "target change limited per tick", throttle=True)
-        if self.limits.clamp_torque(cmd.q, q, dq, cmd.kp, cmd.kd).any():
+        if torqued:
             self._event("torque_limit", "predicted torque clamped", throttle=True)
-        self._q_prev[:] = cmd.q
+        self._q_prev = out
         self._have_prev = True
         return cmd

@@ -189,6 +189,19 @@ def test_a_sample_already_judged_is_not_counted_again() -> None:
     assert f.mon.level is Level.OK and f.mon.temperature.count.max() == 1
 
 
+@pytest.mark.parametrize("nan_at", [0, 11])
+def test_a_nan_reading_is_judged_alike_wherever_it_lies(nan_at) -> None:
+    # A NaN among the readings: the band skips the sample, whether the NaN comes before or after a hot motor.
+    f = Feed()
+    f.state.motor_temp[5] = CFG.motor_temp_damping_c + 1
+    f.state.motor_temp[nan_at] = np.nan
+    f.send(3 * TEMP_N)
+    assert f.events == [] and f.mon.level is Level.OK
+    f.state.motor_temp[nan_at] = 40.0
+    f.send(TEMP_N)
+    assert _kinds(f.events) == [("motor_temperature", NAMES[5], Level.DAMPING)]
+
+
 def test_the_quiet_path_allocates_no_array() -> None:
     tracemalloc = pytest.importorskip("tracemalloc")
     f = Feed()
