@@ -3,7 +3,11 @@
 Records a few seconds of Go2Sim states while the robot trots open-loop (so contacts, touchdowns and lift-offs
 all occur), then times, one call at a time over that sequence:
 
-- ``StateEstimator.update`` (kinematics, contact hysteresis, stance weighting, leg odometry, Kalman filter);
+- ``StateEstimator.update`` (kinematics, contact hysteresis, stance weighting, leg odometry, Kalman filter) as
+  the run builds it (the Go2 config's ``[estimator]``, ``foot_sensors = "auto"``) and bound as the control loop
+  binds it, to a stand-in for the loop (:class:`LoopStandIn`: supervisor in POLICY, a trotting gait clock). So the
+  path timed is the real loop's: the dead-sensor watch counts every tick and compares the readings with the gait
+  schedule every ``WATCH_EVERY`` ticks (the recorded sensors are alive, so contacts stay the sensors');
 - the baseline: plain leg odometry, the average of ``-(J dq + omega x p)`` over the legs whose force is above
   the contact threshold, no hysteresis, no filter (same kinematics code);
 - ``Go2Kinematics.update`` alone, for reference.
@@ -23,11 +27,15 @@ from collections.abc import Callable
 
 import numpy as np
 
-from masq_deploy.config import load_robot_config
+from masq_deploy.config import RobotConfig, load_robot_config
 from masq_deploy.drivers.base import RobotState
 from masq_deploy.drivers.mujoco_sim import Go2Sim
 from masq_deploy.runtime.estimator import StateEstimator
+from masq_deploy.runtime.gait import GaitClock
 from masq_deploy.runtime.kinematics import Go2Kinematics
+from masq_deploy.runtime.onnx_policy import OnnxPolicy
+from masq_deploy.runtime.preflight import DEFAULT_POLICY
+from masq_deploy.safety.supervisor import Mode
 
 
 def _record(seconds: float) -> list[RobotState]:
@@ -57,6 +65,27 @@ def _record(seconds: float) -> list[RobotState]:
         st = RobotState(q=s.q, dq=s.dq, quat=s.imu_quat, gyro=s.gyro, acc=s.acc, foot_force=s.foot_force)
         states.append(st)
     return states
+
+
+class _Supervisor:
+    """The supervisor as the estimator sees it: walking (POLICY), and a place for its events."""
+
+    mode = Mode.POLICY
+
+    def note(self, kind: str, reason: str, *, throttle: bool = False) -> None:
+        print(f"event {kind}: {reason}")
+
+
+class LoopStandIn:
+    """What :meth:`StateEstimator.bind` reads of a control loop: the robot, the default policy's contract, a
+    trotting gait clock and the supervisor."""
+
+    def __init__(self, robot: RobotConfig) -> None:
+        self.robot = robot
+        self.policy = OnnxPolicy.load(DEFAULT_POLICY)
+        self.contract = self.policy.contract
+        self.gait = GaitClock(self.contract, "trot")
+        self.sup = _Supervisor()
 
 
 class PlainLegOdometry:
@@ -108,7 +137,10 @@ def main() -> None:
 
     states = _record(args.seconds)
     robot = load_robot_config("go2")
-    est = StateEstimator(robot)
+    est = StateEstimator(robot, config=robot.estimator)
+    loop = LoopStandIn(robot)
+    est.bind(loop)
+    assert est.schedule is not None and robot.estimator.foot_sensors == "auto"
     plain = PlainLegOdometry(est.config.contact_on_n)
     kin = Go2Kinematics()
     stance_share = np.mean([(s.foot_force > est.config.contact_on_n).mean() for s in states])

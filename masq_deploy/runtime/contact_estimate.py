@@ -15,8 +15,8 @@ which feet stand, so :class:`~masq_deploy.runtime.estimator.StateEstimator` can 
   for ``dead_sensor_s`` while the schedule walks it through both swing and stance is dead. A live sensor changes
   with its load (and its noise) every cycle; a dead one reads a constant, zero or its last value.
 
-Everything here runs on the control thread on preallocated (4,) arrays; the watch looks every
-:data:`WATCH_EVERY` ticks, which finds a stuck sensor as surely and costs a tenth.
+Everything here runs on the control thread, on Python floats and bools (cheaper than numpy calls on four numbers);
+the watch looks every :data:`WATCH_EVERY` ticks, which finds a stuck sensor as surely and costs a tenth.
 """
 
 from __future__ import annotations
@@ -111,6 +111,12 @@ class ScheduleContacts:
             tau: (12,) joint torques (N m), SDK order: each leg's third is its calf.
             span: Ticks since the previous update.
         """
+        out[:] = self.contact_list(foot_pos, up, tau, span)
+        return out
+
+    def contact_list(self, foot_pos: np.ndarray, up: tuple[float, float, float], tau: np.ndarray,
+                     span: int) -> list[bool]:
+        """:meth:`update` as four Python bools (what the estimator merges with the sensors' contacts)."""
         # Four feet: Python floats cost less here than a dozen numpy calls on (4,) arrays.
         ux, uy, uz = up
         z = [ux * x + uy * y + uz * h for x, y, h in foot_pos.tolist()]
@@ -120,12 +126,8 @@ class ScheduleContacts:
             stance = sched.stance_list(span)
             thr = self.torque_nm if self.torque_nm > 0.0 else -1.0  # 0: the gate is off
             calf = tau[2::3].tolist()
-            for i in range(4):
-                out[i] = z[i] <= top and stance[i] and abs(calf[i]) > thr
-        else:
-            for i in range(4):
-                out[i] = z[i] <= top
-        return out
+            return [zi <= top and st and abs(t) > thr for zi, st, t in zip(z, stance, calf, strict=True)]
+        return [zi <= top for zi in z]
 
 
 class DeadSensorWatch:
@@ -140,11 +142,12 @@ class DeadSensorWatch:
         self.limit_ticks = config.dead_sensor_s / dt
         #: (4,) bool: the feet found dead so far (never cleared: a sensor that died is not trusted again in a run).
         self.dead = np.zeros(4, dtype=bool)
-        self._last = np.full(4, np.nan)
-        self._same = np.zeros(4, dtype=bool)
-        self._ticks = np.zeros(4)
-        self._saw_stance = np.zeros(4, dtype=bool)
-        self._saw_swing = np.zeros(4, dtype=bool)
+        # Per foot, as Python values (cheaper than numpy on four numbers): the last reading compared, the ticks it
+        # has stayed the same, whether the schedule had the foot in stance and in swing over those ticks.
+        self._last = [math.nan] * 4
+        self._ticks = [0.0] * 4
+        self._saw_stance = [False] * 4
+        self._saw_swing = [False] * 4
         self._sched = np.zeros(4, dtype=bool)
         self._found = np.zeros(4, dtype=bool)
         self._span = 0
@@ -160,29 +163,26 @@ class DeadSensorWatch:
             return None
         ticks, self._span = self._span, 0
         if not schedule.walking:
-            self._ticks[:] = 0.0
-            self._saw_stance[:] = False
-            self._saw_swing[:] = False
-            self._last[:] = np.nan
+            self._ticks = [0.0] * 4
+            self._saw_stance = [False] * 4
+            self._saw_swing = [False] * 4
+            self._last = [math.nan] * 4
             return None
-        np.equal(force, self._last, out=self._same)
-        self._last[:] = force
-        # A reading that changed starts its foot's count again.
-        self._ticks += ticks
-        self._ticks *= self._same
-        np.logical_and(self._saw_stance, self._same, out=self._saw_stance)
-        np.logical_and(self._saw_swing, self._same, out=self._saw_swing)
-        stance = schedule.stance(ticks, self._sched)
-        np.logical_or(self._saw_stance, stance, out=self._saw_stance)
-        np.logical_not(stance, out=stance)
-        np.logical_or(self._saw_swing, stance, out=self._saw_swing)
-        found = self._found
-        np.greater_equal(self._ticks, self.limit_ticks, out=found)
-        found &= self._saw_stance
-        found &= self._saw_swing
-        # Only the feet not found before (True > False).
-        np.greater(found, self.dead, out=found)
-        if not found.any():
+        stance = schedule.stance(ticks, self._sched).tolist()
+        limit, counts, saw_stance, saw_swing = self.limit_ticks, self._ticks, self._saw_stance, self._saw_swing
+        new = [False] * 4
+        readings = zip(force.tolist(), self._last, stance, self.dead.tolist(), strict=True)
+        for i, (now, last, st, dead) in enumerate(readings):
+            same = now == last
+            self._last[i] = now
+            # A reading that changed starts its foot's count again.
+            counts[i] = t = (counts[i] + ticks) * same
+            saw_stance[i] = in_stance = (saw_stance[i] and same) or st
+            saw_swing[i] = in_swing = (saw_swing[i] and same) or not st
+            # Only the feet not found before.
+            new[i] = t >= limit and in_stance and in_swing and not dead
+        if not any(new):
             return None
-        self.dead |= found
-        return found
+        self._found[:] = new
+        self.dead |= self._found
+        return self._found

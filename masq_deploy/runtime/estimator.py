@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 from typing import Protocol
 
 import numpy as np
@@ -142,24 +143,30 @@ class StateEstimator:
         self._qv = (cfg.acc_noise_std * self.dt) ** 2
         self._qb = cfg.acc_bias_walk**2 * self.dt
         self._r_leg = cfg.leg_vel_std**2
+        # The estimate's float vectors are views of one buffer: stance_weight first (written as soon as known, the
+        # odometry's product reads it), then the other five, written with one pack of floats at the end of an update.
+        self._out = np.zeros(19)
+        out = self._out
         #: The estimate, overwritten by every update; foot_pos is a view of the kinematics' foot positions.
-        self.estimate = BodyEstimate(foot_pos=self.kin.pos)
-        self._above_on = np.zeros(4, dtype=bool)
-        self._above_off = np.zeros(4, dtype=bool)
+        self.estimate = BodyEstimate(stance_weight=out[0:4], projected_gravity=out[4:7], base_ang_vel=out[7:10],
+                                     base_lin_vel=out[10:13], acc_bias=out[13:16], leg_lin_vel=out[16:19],
+                                     foot_pos=self.kin.pos)
+        self._out_view = memoryview(out)
+        self._contacts_view = memoryview(self.estimate.contacts)
+        self._pack_out = struct.Struct("15d").pack_into
         on, off = cfg.thresholds()
-        self._on, self._off = np.array(on), np.array(off)
+        self._on, self._off = tuple(float(v) for v in on), tuple(float(v) for v in off)
         self._legs = tuple(robot.robot.legs)
         #: (4,) bool, SDK order: the feet whose contact comes from the gait schedule, not the sensor (every foot with
         #: ``foot_sensors = "off"``; with "auto" those found dead). Never cleared within a run.
         self.sensorless = np.full(4, cfg.foot_sensors == "off")
         self._any_sensorless = bool(self.sensorless.any())
         self._fallback = ScheduleContacts(cfg)
-        self._fallback_out = np.zeros(4, dtype=bool)
         self._watch = DeadSensorWatch(cfg, self.dt) if cfg.foot_sensors == "auto" else None
         #: The gait schedule of the loop this estimator is bound to (:meth:`bind`), or None.
         self.schedule: GaitSchedule | None = None
         self._sup = None
-        self._stance_ticks = np.zeros(4)
+        self._stance_ticks = (0.0, 0.0, 0.0, 0.0)
         self._sums = np.zeros(9)
         #: Ticks skipped because the IMU sample was not finite (since construction).
         self.skipped = 0
@@ -203,10 +210,16 @@ class StateEstimator:
         e.stance_weight[:] = 0.0
         e.leg_lin_vel[:] = 0.0
         e.acc_bias[:] = 0.0
-        self._stance_ticks[:] = 0.0
+        # Per foot: ticks in contact since touchdown; the contacts and stance weights last written to the estimate
+        # (an update writes them only when they change).
+        self._stance_ticks = (0.0, 0.0, 0.0, 0.0)
+        self._contacts = (False, False, False, False)
+        self._weights = (0.0, 0.0, 0.0, 0.0)
         # World-frame velocity of the IMU point (m/s) and body-frame accelerometer bias (m/s^2).
-        self._v = [0.0, 0.0, 0.0]
-        self._b = [0.0, 0.0, 0.0]
+        self._v = (0.0, 0.0, 0.0)
+        self._b = (0.0, 0.0, 0.0)
+        # The leg odometry's last reading (leg_lin_vel).
+        self._leg_vel = (0.0, 0.0, 0.0)
         # Per-axis covariance of (velocity, bias): [[pvv, pvb], [pvb, pbb]].
         self._pvv = cfg.init_vel_std**2
         self._pvb = 0.0
@@ -225,7 +238,8 @@ class StateEstimator:
         """
         cfg = self.config
         e = self.estimate
-        # 3-vectors are cheaper as Python floats than through numpy calls.
+        # Every small vector is handled as Python floats: a numpy call costs more than the arithmetic on them. The
+        # per-foot steps are written out for the four feet, which is cheaper than a loop or a comprehension.
         w, x, y, z = state.quat.tolist()
         wx, wy, wz = state.gyro.tolist()
         ax, ay, az = state.acc.tolist()
@@ -253,18 +267,20 @@ class StateEstimator:
         r00, r01, r02 = 1.0 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y)
         r10, r11, r12 = s * (x * y + w * z), 1.0 - s * (x * x + z * z), s * (y * z - w * x)
         r20, r21, r22 = s * (x * z - w * y), s * (y * z + w * x), 1.0 - s * (x * x + y * y)
-        e.projected_gravity[:] = (-r20, -r21, -r22)
-        e.base_ang_vel[:] = (wx, wy, wz)
         ix, iy, iz = self._imu
         # omega x p_imu: the IMU point's velocity relative to the trunk origin.
         ox, oy, oz = wy * iz - wz * iy, wz * ix - wx * iz, wx * iy - wy * ix
 
-        # Contacts with hysteresis: in above the on threshold, out below the off threshold.
+        # Contacts with hysteresis: in above the on threshold, out below the off threshold (NaN: out).
         f = state.foot_force
-        np.greater(f, self._on, out=self._above_on)
-        np.greater_equal(f, self._off, out=self._above_off)
-        np.logical_and(self._above_off, e.contacts, out=self._above_off)
-        np.logical_or(self._above_on, self._above_off, out=e.contacts)
+        f0, f1, f2, f3 = f.tolist()
+        on0, on1, on2, on3 = self._on
+        off0, off1, off2, off3 = self._off
+        last = c0, c1, c2, c3 = self._contacts
+        c0 = f0 > on0 or (f0 >= off0 and c0)
+        c1 = f1 > on1 or (f1 >= off1 and c1)
+        c2 = f2 > on2 or (f2 >= off2 and c2)
+        c3 = f3 > on3 or (f3 >= off3 and c3)
         kin = self.kin
         kin.update(state.q, state.dq)
         if self._watch is not None and self.schedule is not None:
@@ -272,39 +288,61 @@ class StateEstimator:
             if found is not None:
                 self._sensors_dead(found, f)
         if self._any_sensorless:
-            fb = self._fallback.update(kin.pos, (r20, r21, r22), state.tau_est, span, self._fallback_out)
-            np.copyto(e.contacts, fb, where=self.sensorless)
-        ticks = self._stance_ticks
-        ticks += span
-        ticks *= e.contacts
-        wgt = e.stance_weight
-        np.subtract(ticks, self._delay_ticks, out=wgt)
-        wgt *= self._inv_ramp
-        np.minimum(wgt, 1.0, out=wgt)
-        np.maximum(wgt, 0.0, out=wgt)
+            # The gait schedule (gated by height and torque) for the feet without a working sensor.
+            fb = self._fallback.contact_list(kin.pos, (r20, r21, r22), state.tau_est, span)
+            sensor = (c0, c1, c2, c3)
+            c0, c1, c2, c3 = (b if off else c for b, c, off in zip(fb, sensor, self.sensorless.tolist(), strict=True))
+        contacts = c0, c1, c2, c3
+        if contacts != last:
+            self._contacts = contacts
+            mc = self._contacts_view
+            mc[0], mc[1], mc[2], mc[3] = contacts
+
+        # Stance weight: ticks in contact (0 in swing), 0 until touchdown_delay_s, then a ramp to 1.
+        t0, t1, t2, t3 = self._stance_ticks
+        t0 = (t0 + span) * c0
+        t1 = (t1 + span) * c1
+        t2 = (t2 + span) * c2
+        t3 = (t3 + span) * c3
+        self._stance_ticks = (t0, t1, t2, t3)
+        d, k = self._delay_ticks, self._inv_ramp
+        w0 = (t0 - d) * k
+        w1 = (t1 - d) * k
+        w2 = (t2 - d) * k
+        w3 = (t3 - d) * k
+        w0 = 0.0 if w0 < 0.0 else 1.0 if w0 > 1.0 else w0
+        w1 = 0.0 if w1 < 0.0 else 1.0 if w1 > 1.0 else w1
+        w2 = 0.0 if w2 < 0.0 else 1.0 if w2 > 1.0 else w2
+        w3 = 0.0 if w3 < 0.0 else 1.0 if w3 > 1.0 else w3
+        weights = w0, w1, w2, w3
+        if weights != self._weights:
+            self._weights = weights
+            mw = self._out_view
+            mw[0], mw[1], mw[2], mw[3] = weights
 
         # Prediction: v += (R (acc - bias) - g) dt at the IMU point.
-        b = self._b
-        ax -= b[0]
-        ay -= b[1]
-        az -= b[2]
-        v = self._v
-        v[0] += (r00 * ax + r01 * ay + r02 * az) * dt
-        v[1] += (r10 * ax + r11 * ay + r12 * az) * dt
-        v[2] += (r20 * ax + r21 * ay + r22 * az - cfg.gravity) * dt
+        bx, by, bz = self._b
+        ax -= bx
+        ay -= by
+        az -= bz
+        vx, vy, vz = self._v
+        vx += (r00 * ax + r01 * ay + r02 * az) * dt
+        vy += (r10 * ax + r11 * ay + r12 * az) * dt
+        vz += (r20 * ax + r21 * ay + r22 * az - cfg.gravity) * dt
         pvv, pvb, pbb = self._pvv, self._pvb, self._pbb
         # One accelerometer sample stands for every period of the span: its noise grows with the span, squared.
         pvv += dt * (dt * pbb - 2.0 * pvb) + self._qv * (span * span)
         pvb -= dt * pbb
         pbb += self._qb * span
 
-        w_sum = float(wgt.sum())
+        w_sum = w0 + w1 + w2 + w3
         if w_sum > 0.0:
             # The leg reading is linear in per-leg terms, so weight-sum positions, foot velocities and calf rates
-            # across the legs first (one product) and finish on 3-vectors:
+            # across the legs first and finish on 3-vectors:
             #   v_origin = -(sum w J dq + omega x sum w p - (sum w omega_c) x (r n)) / sum w,
             # omega_c = omega + calf rate relative to the trunk, n = the world's up in the body frame.
-            np.matmul(wgt, kin.leg_state, out=self._sums)
+            # (The array method: np.dot costs a dispatch more for the same BLAS product.)
+            e.stance_weight.dot(kin.leg_state, out=self._sums)
             px, py, pz, fx, fy, fz, cx, cy, cz = sums = self._sums.tolist()
             # A corrupt joint sample (NaN) must not reach the filter state either.
             finite = math.isfinite(sum(sums))
@@ -317,39 +355,41 @@ class StateEstimator:
             r = self._r_foot
             nx, ny, nz = r * r20, r * r21, r * r22
             inv = 1.0 / w_sum
-            lx = -(fx + wy * pz - wz * py - (cy * nz - cz * ny)) * inv
-            ly = -(fy + wz * px - wx * pz - (cz * nx - cx * nz)) * inv
-            lz = -(fz + wx * py - wy * px - (cx * ny - cy * nx)) * inv
-            e.leg_lin_vel[:] = (lx, ly, lz)
+            leg_x = -(fx + wy * pz - wz * py - (cy * nz - cz * ny)) * inv
+            leg_y = -(fy + wz * px - wx * pz - (cz * nx - cx * nz)) * inv
+            leg_z = -(fz + wx * py - wy * px - (cx * ny - cy * nx)) * inv
             # Correction with the leg reading moved to the IMU point and turned into the world frame.
-            lx += ox
-            ly += oy
-            lz += oz
-            dx = r00 * lx + r01 * ly + r02 * lz - v[0]
-            dy = r10 * lx + r11 * ly + r12 * lz - v[1]
-            dz = r20 * lx + r21 * ly + r22 * lz - v[2]
+            lx, ly, lz = leg_x + ox, leg_y + oy, leg_z + oz
+            dx = r00 * lx + r01 * ly + r02 * lz - vx
+            dy = r10 * lx + r11 * ly + r12 * lz - vy
+            dz = r20 * lx + r21 * ly + r22 * lz - vz
             s_inn = pvv + self._r_leg * inv
             kv = pvv / s_inn
             kb = pvb / s_inn
-            v[0] += kv * dx
-            v[1] += kv * dy
-            v[2] += kv * dz
-            # The bias lives in the body frame: turn the world innovation back.
+            vx += kv * dx
+            vy += kv * dy
+            vz += kv * dz
+            # The bias lives in the body frame: turn the world innovation back, then clamp it to +-acc_bias_max.
             lim = cfg.acc_bias_max
-            b[0] = min(lim, max(-lim, b[0] + kb * (r00 * dx + r10 * dy + r20 * dz)))
-            b[1] = min(lim, max(-lim, b[1] + kb * (r01 * dx + r11 * dy + r21 * dz)))
-            b[2] = min(lim, max(-lim, b[2] + kb * (r02 * dx + r12 * dy + r22 * dz)))
+            bx += kb * (r00 * dx + r10 * dy + r20 * dz)
+            by += kb * (r01 * dx + r11 * dy + r21 * dz)
+            bz += kb * (r02 * dx + r12 * dy + r22 * dz)
+            bx = lim if bx > lim else -lim if bx < -lim else bx
+            by = lim if by > lim else -lim if by < -lim else by
+            bz = lim if bz > lim else -lim if bz < -lim else bz
             pbb -= kb * pvb
             pvb *= 1.0 - kv
             pvv *= 1.0 - kv
+            self._leg_vel = (leg_x, leg_y, leg_z)
+        self._v = (vx, vy, vz)
+        self._b = (bx, by, bz)
         self._pvv, self._pvb, self._pbb = pvv, pvb, pbb
         e.lin_vel_std = math.sqrt(pvv)
-        e.acc_bias[:] = b
 
-        # Output: the trunk origin's body-frame velocity, R^T v_imu - omega x p_imu.
-        e.base_lin_vel[:] = (
-            r00 * v[0] + r10 * v[1] + r20 * v[2] - ox,
-            r01 * v[0] + r11 * v[1] + r21 * v[2] - oy,
-            r02 * v[0] + r12 * v[1] + r22 * v[2] - oz,
-        )
+        # Output: gravity, the gyro, the trunk origin's body-frame velocity R^T v_imu - omega x p_imu, the bias and
+        # the leg reading (its last value while no leg is weighted).
+        leg_x, leg_y, leg_z = self._leg_vel
+        self._pack_out(self._out, 32, -r20, -r21, -r22, wx, wy, wz, r00 * vx + r10 * vy + r20 * vz - ox,
+                       r01 * vx + r11 * vy + r21 * vz - oy, r02 * vx + r12 * vy + r22 * vz - oz, bx, by, bz,
+                       leg_x, leg_y, leg_z)
         return e

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
+from math import cos, sin
 
 import numpy as np
 
@@ -64,7 +66,7 @@ def _as_legs(q: np.ndarray) -> np.ndarray:
 
 
 class _Plan:
-    """Views and temporaries for one batch shape, made once for the single-robot path so it allocates nothing.
+    """Views and temporaries for one call of the batch API (:meth:`Go2Kinematics.forward` and ``jacobian``).
 
     Args:
         q: (..., 4, 3) joint angles the plan reads (rad).
@@ -79,13 +81,15 @@ class _Plan:
         self.ang = np.empty(shape)
         self.ang_hip_thigh, self.ang_sum = self.ang[..., 0:2], self.ang[..., 2]
         self.q_hip_thigh, self.q_thigh, self.q_calf = q[..., 0:2], q[..., 1], q[..., 2]
-        self.sin = np.empty(shape)
-        self.cos = np.empty(shape)
+        # Sines and cosines stacked, so a and b below come from one product and one sum.
+        self.trig = np.empty((2,) + shape)
+        self.sin, self.cos = self.trig[0], self.trig[1]
         self.s1, self.c1 = self.sin[..., 0], self.cos[..., 0]
         self.ns1 = np.empty(shape[:-1])
         # a = l1 sin(q2) + l2 sin(q2 + q3 + beta) = -vx and b = l1 cos(q2) + l2 cos(q2 + q3 + beta) = -vz.
-        self.a = np.empty(shape[:-1])
-        self.b = np.empty(shape[:-1])
+        self.terms = np.empty((2,) + shape)
+        self.ab = np.empty((2,) + shape[:-1])
+        self.a, self.b = self.ab[0], self.ab[1]
         self.tmp = np.empty(shape[:-1])
         self.m = np.empty(shape[:-1])
         self.s23, self.c23 = self.sin[..., 2], self.cos[..., 2]
@@ -98,6 +102,46 @@ class _Plan:
         self.py_rel, self.pz_neg = jac[..., 2, 0], jac[..., 1, 0]
         self.j01, self.j11, self.j21 = jac[..., 0, 1], jac[..., 1, 1], jac[..., 2, 1]
         self.j02, self.j12, self.j22 = jac[..., 0, 2], jac[..., 1, 2], jac[..., 2, 2]
+
+
+def _leg(q_hip: float, q_thigh: float, q_calf: float, dq_hip: float, dq_thigh: float, dq_calf: float,
+         const: tuple[float, ...]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """One leg's Jacobian (9, row-major) and its leg_state row (pos, foot_vel, calf_omega) from its joint angles
+    and rates as Python floats: :meth:`Go2Kinematics._core`'s arithmetic, operation for operation, then J dq.
+
+    The zero terms of the sums there (0 * sin(q_hip) in a and b, 0 * dq_hip in the foot's x velocity) are left
+    out: they only carry a non-finite hip angle or rate, which :meth:`Go2Kinematics.update` handles apart.
+
+    Args:
+        const: The leg's (l1, l2, -l2, beta, hip x, hip y, signed thigh offset).
+    """
+    l1, l2, nl2, beta, hip_x, hip_y, y0 = const
+    s1 = sin(q_hip)
+    c1 = cos(q_hip)
+    q23 = (q_thigh + q_calf) + beta
+    s23 = sin(q23)
+    c23 = cos(q23)
+    a = l1 * sin(q_thigh) + l2 * s23
+    b = l1 * cos(q_thigh) + l2 * c23
+    ns1 = -s1
+    py_rel = y0 * c1 - b * ns1
+    pz_neg = b * c1 - y0 * s1
+    m = s23 * l2
+    # The thigh column (-b, a ns1, a c1) and the calf column (-l2 c23, m ns1, m c1); the hip's is (0, pz_neg, py_rel).
+    j01 = -b
+    j02 = c23 * nl2
+    j11 = a * ns1
+    j12 = m * ns1
+    j21 = a * c1
+    j22 = m * c1
+    knee_rate = dq_thigh + dq_calf
+    # The foot velocity J dq row by row, in column order.
+    return ((0.0, j01, j02, pz_neg, j11, j12, py_rel, j21, j22),
+            (hip_x - a, py_rel + hip_y, -pz_neg,
+             j01 * dq_thigh + j02 * dq_calf,
+             (pz_neg * dq_hip + j11 * dq_thigh) + j12 * dq_calf,
+             (py_rel * dq_hip + j21 * dq_thigh) + j22 * dq_calf,
+             dq_hip, c1 * knee_rate, s1 * knee_rate))
 
 
 class Go2Kinematics:
@@ -137,9 +181,11 @@ class Go2Kinematics:
         self._l2 = math.hypot(g.foot_x, g.calf_length)
         self._beta = math.atan2(-g.foot_x, g.calf_length)
         self._links = np.array([0.0, self._l1, self._l2])
+        # One buffer behind the Jacobians and the leg states, so update() writes both with one pack of floats.
+        self._buf = np.zeros(36 + 36)
         #: (4, 9) per leg [pos | foot_vel | calf_omega], written by :meth:`update`; the three attributes below are
         #: views of it, so a weighted sum over legs of all three is one product.
-        self.leg_state = np.zeros((4, 9))
+        self.leg_state = self._buf[36:].reshape(4, 9)
         #: (4, 3) foot sphere centres (m), body frame.
         self.pos = self.leg_state[:, 0:3]
         #: (4, 3) foot centre velocities relative to the trunk, J dq (m/s), body frame.
@@ -147,37 +193,54 @@ class Go2Kinematics:
         #: (4, 3) calf angular velocity relative to the trunk (rad/s), body frame.
         self.calf_omega = self.leg_state[:, 6:9]
         #: (4, 3, 3) d pos / d (hip, thigh, calf) (m/rad), written by :meth:`update`.
-        self.jac = np.zeros((4, 3, 3))
-        self._q = np.zeros((4, 3))
-        self._q_flat = self._q.reshape(12)
-        self._dq = np.zeros((4, 3))
-        self._dq_flat = self._dq.reshape(12)
-        self._dq_col = self._dq[:, :, None]
-        self._vel_col = self.foot_vel[:, :, None]
-        self._dq_hip, self._dq_thigh, self._dq_calf = self._dq[:, 0], self._dq[:, 1], self._dq[:, 2]
-        self._om_x, self._om_y, self._om_z = self.calf_omega[:, 0], self.calf_omega[:, 1], self.calf_omega[:, 2]
-        self._knee_rate = np.zeros(4)
-        self._plan = _Plan(self._q, self.pos, self.jac)
+        self.jac = self._buf[:36].reshape(4, 3, 3)
+        self._pack = struct.Struct("72d").pack_into
+        # Per leg what _leg needs besides its joints.
+        self._legs_const = [(self._l1, self._l2, -self._l2, self._beta, float(hx), float(hy), float(y0))
+                            for hx, hy, y0 in zip(self._hip_x, self._hip_y, self.y0, strict=True)]
 
     # ---- control-loop path ------------------------------------------------------------------------
     def update(self, q: np.ndarray, dq: np.ndarray) -> None:
         """Compute :attr:`pos`, :attr:`jac`, :attr:`foot_vel` and :attr:`calf_omega` for one robot.
 
+        On Python floats (a numpy call costs more than a dozen float operations on these few numbers), with the
+        operations of :meth:`forward` and :meth:`jacobian` in the same order, so the two agree to the bit (NaNs
+        included). No array is allocated, but for a sample with an infinite angle.
+
         Args:
             q: (12,) joint positions (rad), SDK order.
             dq: (12,) joint velocities (rad/s), SDK order.
         """
-        self._q_flat[:] = q
-        self._dq_flat[:] = dq
-        plan = self._plan
-        self._core(plan)
-        np.matmul(self.jac, self._dq_col, out=self._vel_col)
-        # Relative calf rate: hip axis x * dq_hip + (the y axis turned by the hip) * (dq_thigh + dq_calf).
-        w = self._knee_rate
-        np.add(self._dq_thigh, self._dq_calf, out=w)
-        self._om_x[:] = self._dq_hip
-        np.multiply(plan.c1, w, out=self._om_y)
-        np.multiply(plan.s1, w, out=self._om_z)
+        q0, q1, q2, q3, q4, q5, q6, q7, q8, q9, q10, q11 = qs = q.tolist()
+        d0, d1, d2, d3, d4, d5, d6, d7, d8, d9, d10, d11 = ds = dq.tolist()
+        k0, k1, k2, k3 = self._legs_const
+        try:
+            j0, g0 = _leg(q0, q1, q2, d0, d1, d2, k0)
+            j1, g1 = _leg(q3, q4, q5, d3, d4, d5, k1)
+            j2, g2 = _leg(q6, q7, q8, d6, d7, d8, k2)
+            j3, g3 = _leg(q9, q10, q11, d9, d10, d11, k3)
+        except ValueError:
+            # math.sin of an infinite angle raises where numpy's gives NaN: make those angles NaN (a thigh angle too
+            # where thigh + calf is infinite; its leg's a and b are NaN either way) and start again.
+            qs = [v if math.isfinite(v) else math.nan for v in qs]
+            for i in (1, 4, 7, 10):
+                if not math.isfinite(qs[i] + qs[i + 1]):
+                    qs[i] = math.nan
+            self.update(np.array(qs), dq)
+            return
+        self._pack(self._buf, 0, *j0, *j1, *j2, *j3, *g0, *g1, *g2, *g3)
+        if not math.isfinite(q0 + q3 + q6 + q9 + d0 + d3 + d6 + d9):
+            self._nan_hips(qs, ds)
+
+    def _nan_hips(self, q: list[float], dq: list[float]) -> None:
+        """The NaNs that the zero terms :func:`_leg` leaves out carry in :meth:`forward` and J dq: a non-finite hip
+        angle makes a and b NaN, and with them the foot's x, the thigh column's x and the foot's x velocity; a
+        non-finite hip rate that velocity."""
+        for leg in range(4):
+            if not math.isfinite(q[3 * leg]):
+                self.pos[leg, 0] = self.jac[leg, 0, 1] = math.nan
+            if not (math.isfinite(q[3 * leg]) and math.isfinite(dq[3 * leg])):
+                self.foot_vel[leg, 0] = math.nan
 
     # ---- batch API ----------------------------------------------------------------------------------
     def forward(self, q: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -254,10 +317,11 @@ class Go2Kinematics:
         p.ang_sum += self._beta
         np.sin(p.ang, out=p.sin)
         np.cos(p.ang, out=p.cos)
-        # In the leg plane the foot is at (-a, y0, -b); the hip turns that about x.
+        # In the leg plane the foot is at (-a, y0, -b); the hip turns that about x. a and b are summed term by term
+        # in order, (0 * s1 + l1 * s2) + l2 * s23, as update() sums them (the zero term only carries a NaN).
         a, b, tmp = p.a, p.b, p.tmp
-        np.matmul(p.sin, self._links, out=a)
-        np.matmul(p.cos, self._links, out=b)
+        np.multiply(p.trig, self._links, out=p.terms)
+        np.add.reduce(p.terms, axis=-1, out=p.ab)
         s1, c1, ns1 = p.s1, p.c1, p.ns1
         np.negative(s1, out=ns1)
         np.subtract(self._hip_x, a, out=p.px)

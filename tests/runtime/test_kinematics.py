@@ -209,6 +209,25 @@ def test_update_matches_batch_api_and_allocates_no_arrays(kin: Go2Kinematics) ->
     assert peak < 2048
 
 
+def test_update_of_a_corrupt_sample_gives_the_batch_apis_nans(kin: Go2Kinematics) -> None:
+    # update() works on Python floats: a NaN or infinite joint must neither raise (math.sin(inf) does) nor give
+    # other NaNs than forward(), jacobian() and J dq give.
+    q0 = np.asarray(ROBOT.joints.default_pos)
+    dq0 = np.random.default_rng(9).normal(size=12)
+    with np.errstate(invalid="ignore"):
+        for i in range(12):
+            for bad in (np.nan, np.inf, -np.inf):
+                for angle in (True, False):
+                    q, dq = q0.copy(), dq0.copy()
+                    (q if angle else dq)[i] = bad
+                    kin.update(q, dq)
+                    jac = kin.jacobian(q)
+                    np.testing.assert_array_equal(kin.pos, kin.forward(q))
+                    np.testing.assert_array_equal(kin.jac, jac)
+                    want = np.einsum("lij,lj->li", jac, dq.reshape(4, 3))
+                    np.testing.assert_array_equal(np.isnan(kin.foot_vel), np.isnan(want))
+
+
 def test_rejects_bad_shapes_and_leg_names() -> None:
     k = Go2Kinematics()
     with pytest.raises(ValueError, match="12"):
