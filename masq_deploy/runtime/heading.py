@@ -91,11 +91,13 @@ class HeadingHold:
         if not c.hold or not math.isfinite(yaw):
             self.correction = 0.0
             return wz_cmd
-        if self.reference is None:
-            self.reference = yaw
-        error = wrap_angle(self.reference - yaw)
-        error = min(max(error, -c.leash), c.leash)
-        self.correction = min(max(c.gain * error, -c.max_correction), c.max_correction)
+        ref = yaw if self.reference is None else self.reference
+        # wrap_angle and min(max(...)) written out: the same values (NaN included), without three calls.
+        error = (ref - yaw + math.pi) % (2.0 * math.pi) - math.pi
+        leash = c.leash
+        error = -leash if error < -leash else (leash if error > leash else error)
+        corr, cap = c.gain * error, c.max_correction
+        self.correction = corr = -cap if corr < -cap else (cap if corr > cap else corr)
         # Advance the reference from the bounded error so it never runs more than a leash from the robot.
         self.reference = yaw + error + wz_cmd * self.dt
-        return wz_cmd + self.correction
+        return wz_cmd + corr

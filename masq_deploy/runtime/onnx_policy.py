@@ -30,6 +30,7 @@ FEEDFORWARD_IO = (("obs",), ("actions",))
 #: What :meth:`OnnxPolicy.state` reads for a state the graph does not carry.
 _NO_STATE = np.zeros((0,), np.float32)
 _NO_STATE.flags.writeable = False
+_FLOAT32 = np.dtype(np.float32)
 
 
 def _session(path: Path) -> Any:
@@ -113,6 +114,7 @@ class OnnxPolicy:
                 binding.bind_ortvalue_output(name_out, pair[1 - k])
             self._bindings.append(binding)
         self._expected_obs = (self.num_agents, self.obs_dim)
+        self._run = session.run_with_iobinding
 
     # ---- loading --------------------------------------------------------------------------------------------------
     @classmethod
@@ -172,14 +174,20 @@ class OnnxPolicy:
         Raises:
             ValueError: ``obs`` is not a float32 array of shape [num_agents, obs_dim].
         """
-        if not isinstance(obs, np.ndarray) or obs.dtype != np.float32 or obs.shape != self._expected_obs:
-            got = f"{obs.dtype} {list(obs.shape)}" if isinstance(obs, np.ndarray) else type(obs).__name__
-            raise ValueError(f"obs: expected a float32 array of shape {list(self._expected_obs)}, got {got}")
+        # Identity checks for the common case (a plain float32 array of the right shape); anything else takes the
+        # full check, which lets an ndarray subclass or an equal dtype through.
+        if obs.__class__ is not np.ndarray or obs.dtype is not _FLOAT32 or obs.shape != self._expected_obs:
+            self._check(obs)
         np.copyto(self._obs, obs)
-        self._session.run_with_iobinding(self._bindings[self._k])
+        self._run(self._bindings[self._k])
         if self.recurrent:
             self._k ^= 1
         return self._actions
+
+    def _check(self, obs: object) -> None:
+        if not isinstance(obs, np.ndarray) or obs.dtype != np.float32 or obs.shape != self._expected_obs:
+            got = f"{obs.dtype} {list(obs.shape)}" if isinstance(obs, np.ndarray) else type(obs).__name__
+            raise ValueError(f"obs: expected a float32 array of shape {list(self._expected_obs)}, got {got}")
 
     @property
     def hidden(self) -> np.ndarray:

@@ -106,6 +106,7 @@ class OperatorInput:
         #: Requests dropped (or e-stop reasons not kept) per reason of :data:`DROPS`. The keys are fixed, so a
         #: copy is never taken while another thread adds one.
         self.dropped: dict[str, int] = dict.fromkeys(DROPS, 0)
+        self._snap = (self._vel, OperatorSnapshot(*self._vel, self._gait, self._heard))  # (velocity it was made of, it)
 
     # ---- writers (any thread) ---------------------------------------------------------------------
     def set_velocity(self, vx: float, vy: float, wz: float, now: float | None = None) -> None:
@@ -180,8 +181,14 @@ class OperatorInput:
     # ---- the control loop -------------------------------------------------------------------------
     def snapshot(self) -> OperatorSnapshot:
         """The current wishes, as a value."""
-        vx, vy, wz = self._vel
-        return OperatorSnapshot(vx, vy, wz, self._gait, self._heard)
+        vel, gait, heard = self._vel, self._gait, self._heard
+        made_from, snap = self._snap
+        # Writers replace whole values, so the same three objects mean the same wishes: the last snapshot stands
+        # (the loop asks every tick, and a frozen dataclass costs more to make than to check).
+        if vel is not made_from or gait is not snap.gait or heard is not snap.last_heard:
+            snap = OperatorSnapshot(*vel, gait, heard)
+            self._snap = (vel, snap)  # one assignment: a reader on another thread never sees half of it
+        return snap
 
     def pop_estops(self) -> list[str]:
         """The reasons of the e-stops given since the last call (at most :data:`MAX_ESTOPS`)."""
@@ -243,16 +250,20 @@ class RemoteState:
     ly: float
 
 
+#: The fields of the 40 remote bytes :func:`decode_remote` reads: keys u16 at 2, lx, rx, ry f32 at 4..16, ly f32 at 20.
+_REMOTE = struct.Struct("<2xH3f4xf16x")
+
+
+def _pressed(keys: int) -> frozenset[str]:
+    return frozenset(name for bit, name in enumerate(REMOTE_KEYS) if keys >> bit & 1)
+
+
 def decode_remote(raw: bytes | bytearray | memoryview) -> RemoteState:
     """Decode LowState.wireless_remote: keys u16 at bytes 2..4; lx, rx, ry f32 at 4..16; ly f32 at 20..24."""
     if len(raw) != 40:
         raise ValueError(f"wireless_remote: expected 40 bytes, got {len(raw)}")
-    b = bytes(raw)
-    (keys,) = struct.unpack_from("<H", b, 2)
-    lx, rx, ry = struct.unpack_from("<3f", b, 4)
-    (ly,) = struct.unpack_from("<f", b, 20)
-    pressed = frozenset(name for bit, name in enumerate(REMOTE_KEYS) if keys >> bit & 1)
-    return RemoteState(keys=pressed, lx=lx, rx=rx, ry=ry, ly=ly)
+    keys, lx, rx, ry, ly = _REMOTE.unpack(bytes(raw))
+    return RemoteState(keys=_pressed(keys), lx=lx, rx=rx, ry=ry, ly=ly)
 
 
 def encode_remote(
@@ -290,8 +301,12 @@ class RemoteMapper:
         self.max = (max_vx, max_vy, max_wz)
         self.deadband = deadband
         self._prev: frozenset[str] = frozenset()
+        self._prev_bits = 0  # the key field of self._prev
         self._zero = bytes(40)
         self._active = False  # a frame of a remote in use came since the last all-zero one
+        # The last frame and the velocity it commands (with the scales and deadband it was worked out with): a
+        # remote repeats the same bytes while nothing moves, and the loop feeds every LowState's copy.
+        self._last: tuple = (None, None, None, (0.0, 0.0, 0.0))
 
     def update(self, raw: bytes | bytearray | memoryview, now: float) -> None:
         """Feed one LowState's remote bytes.
@@ -304,20 +319,35 @@ class RemoteMapper:
             if self._active:
                 self._active = False
                 self._prev = frozenset()
+                self._prev_bits = 0
+                self._last = (None, None, None, (0.0, 0.0, 0.0))  # the next frame's held keys count as pressed
                 self.op.set_velocity(0.0, 0.0, 0.0)
             return
         self._active = True
-        rs = decode_remote(b)
-        pressed = rs.keys - self._prev
-        self._prev = rs.keys
+        last_b, last_max, last_deadband, vel = self._last
+        if b != last_b or self.max is not last_max or self.deadband != last_deadband:
+            if len(b) != 40:
+                decode_remote(b)  # raises, with its message
+            keys, lx, rx, ry, ly = _REMOTE.unpack(b)
+            if keys != self._prev_bits:  # the same keys held: nothing pressed
+                self._prev_bits = keys
+                self._keys(_pressed(keys), now)
+            vel = (self._db(ly) * self.max[0], -self._db(lx) * self.max[1], -self._db(rx) * self.max[2])
+            self._last = (b, self.max, self.deadband, vel)
+        self.op.set_velocity(*vel, now=now)
+
+    def _keys(self, held: frozenset[str], now: float) -> None:
+        """Act on the keys pressed since the last frame."""
+        pressed = held - self._prev
+        self._prev = held
         if "select" in pressed:
-            if "L2" in rs.keys:
+            if "L2" in held:
                 self.op.request("reset", "remote L2+select", now=now)
             else:
                 self.op.estop("remote select (e-stop)")
-        if "A" in pressed and "L2" in rs.keys:
+        if "A" in pressed and "L2" in held:
             self.op.request("stand", "remote L2+A", now=now)
-        if "B" in pressed and "L2" in rs.keys:
+        if "B" in pressed and "L2" in held:
             self.op.request("sit", "remote L2+B", now=now)
         if "start" in pressed:
             self.op.request("policy", "remote start", now=now)
@@ -325,8 +355,6 @@ class RemoteMapper:
             if key in pressed:
                 self.op.set_gait(gait)
 
-        def db(v: float) -> float:
-            # A NaN stick would pass the clip as full deflection (min(1.0, nan) is 1.0): it reads as centred.
-            return 0.0 if not math.isfinite(v) or abs(v) < self.deadband else max(-1.0, min(1.0, v))
-
-        self.op.set_velocity(db(rs.ly) * self.max[0], -db(rs.lx) * self.max[1], -db(rs.rx) * self.max[2], now=now)
+    def _db(self, v: float) -> float:
+        # A NaN stick would pass the clip as full deflection (min(1.0, nan) is 1.0): it reads as centred.
+        return 0.0 if not math.isfinite(v) or abs(v) < self.deadband else max(-1.0, min(1.0, v))

@@ -165,3 +165,81 @@ def test_clip_first_clips_the_raw_value_then_scales() -> None:
     x.projected_gravity[:] = [3.0, 0.75, -0.25]
     obs = ObservationBuilder(c, ROBOT).build(x)[0]
     assert np.allclose(obs[:3], [2.0, 1.5, -0.5]) and np.allclose(obs[3:], [1.0, 1.0, -0.5])
+
+
+# ---- the compiled builder against the term-by-term recipe, bit for bit ----------------------------------------------
+def _reference(c: PolicyContract):
+    """The observation built one term at a time (fill, clip, scale, clip; a ring per term; global clip; cast)."""
+    p2s = ROBOT.joint_map.policy_to_sdk if c.policy.joint_order is None else np.array(
+        [ROBOT.robot.joint_names.index(n) for n in c.policy_joint_names()])
+    default, rings = np.array(c.default_pose()), {}
+
+    def raw(name: str, size: int, x: ObsInputs) -> np.ndarray:
+        shape = (c.num_agents, size)
+        if name in ("dof_pos", "dof_vel"):
+            return (x.q[p2s] - default if name == "dof_pos" else x.dq[p2s]).reshape(shape)
+        if name == "commands":
+            return np.broadcast_to(x.commands[:size] * np.array(c.commands.scales[:size]), shape)
+        if name == "agent_id":
+            return np.array(c.policy.agent_ids).reshape(4, 1)
+        if name in ("last_action", "last_last_action", "director"):
+            return getattr(x, name).reshape(shape).astype(np.float64)
+        return np.broadcast_to(getattr(x, name), shape).astype(np.float64)
+
+    def build(x: ObsInputs) -> np.ndarray:
+        parts = []
+        for t in c.observation:
+            v = raw(t.term, t.size, x)
+            if t.clip and t.clip_first:
+                v = np.clip(v, -t.clip, t.clip)
+            v = v * np.array(t.scales())
+            if t.clip and not t.clip_first:
+                v = np.clip(v, -t.clip, t.clip)
+            if t.history > 1:
+                ring = rings.setdefault(t.term, [v if t.history_fill == "first" else np.zeros_like(v)] * t.history)
+                ring.append(v)
+                del ring[0]
+                v = np.concatenate(ring if t.history_order == "oldest_first" else ring[::-1], axis=1)
+            parts.append(v)
+        obs = np.concatenate(parts, axis=1)
+        return (np.clip(obs, -c.obs_clip, c.obs_clip) if c.obs_clip else obs).astype(np.float32)
+
+    return build, rings.clear
+
+
+@pytest.mark.parametrize("spec", [
+    {},
+    _single(),
+    {"obs_clip": 2.0, "observation": [
+        {"term": "dof_vel", "scale": 0.05, "clip": 1.0, "history": 3, "history_order": "newest_first"},
+        {"term": "commands", "size": 5, "scale": [1.0, 2.0, 0.5, 1.0, 3.0], "clip": 1.5, "clip_first": True},
+        {"term": "dof_pos", "history": 2, "history_fill": "zeros"}, {"term": "agent_id"}, {"term": "director"}]},
+    {**_single(joint_order=GROUPED), "obs_clip": 0.0, "observation": [
+        {"term": "base_ang_vel", "scale": 0.25, "history": 4}, {"term": "projected_gravity", "clip": 0.5},
+        {"term": "last_action", "history": 2, "history_order": "newest_first", "history_fill": "zeros"},
+        {"term": "dof_pos", "clip": 0.3, "clip_first": True, "scale": 2.0}, {"term": "last_last_action"}]},
+])
+def test_compiled_builder_matches_the_term_by_term_recipe_bit_for_bit(spec: dict) -> None:
+    c = PolicyContract.from_dict(spec, "t")
+    b = ObservationBuilder(c, ROBOT)
+    ref, ref_reset = _reference(c)
+    x = ObsInputs.zeros(c)
+    rng = np.random.default_rng(11)
+    for step in range(60):
+        if step in (17, 18, 40):
+            b.reset()
+            ref_reset()
+        for v in (x.q, x.dq, x.projected_gravity, x.base_ang_vel, x.base_lin_vel, x.commands, x.director,
+                  x.last_action, x.last_last_action):
+            v[...] = rng.normal(size=v.shape) * 3.0
+        x.dq[rng.integers(12)] = [np.nan, np.inf, -np.inf, -0.0][step % 4]
+        assert b.build(x).tobytes() == ref(x).tobytes(), f"step {step}"
+
+
+def test_action_decoder_clips_in_place_whatever_the_actions_layout() -> None:
+    c = PolicyContract(policy=PolicySection(kind="single_agent"))
+    c.action.clip = 1.0
+    d = ActionDecoder(c, ROBOT)
+    for a in (np.full((1, 12), 3.0, np.float32), np.full(12, 3.0), np.full(24, 3.0)[::2]):
+        q = d.decode(a).copy()
+        assert np.all(a == 1.0) and np.allclose(q, d.default_pos_sdk + 0.25)

@@ -97,6 +97,38 @@ def test_remote_switched_off_means_zero_velocity_not_the_last_one() -> None:
     assert op.pop_requests() == [("policy", "remote start")]
 
 
+def test_a_repeated_remote_frame_still_commands_and_a_frame_after_off_presses_again() -> None:
+    op = OperatorInput()
+    remote = RemoteMapper(op)
+    frame = encode_remote({"L2", "A"}, ly=0.5)
+    remote.update(frame, now=1.0)
+    op.nudge(0.3)  # another source in between: the remote's next frame, the same bytes, sets its velocity again
+    remote.update(frame, now=1.1)
+    snap = op.snapshot()
+    assert snap.vx == pytest.approx(0.5) and snap.last_heard == 1.1
+    assert op.pop_requests() == [("stand", "remote L2+A")]
+    remote.update(bytes(40), now=1.2)
+    remote.update(frame, now=1.3)  # the same frame once the remote is back on: L2+A is a new press
+    assert op.pop_requests() == [("stand", "remote L2+A")]
+    remote.max = (2.0, 0.3, 1.0)  # new scales apply to the same frame
+    remote.update(frame, now=1.4)
+    assert op.snapshot().vx == pytest.approx(1.0)
+
+
+def test_a_snapshot_follows_every_write() -> None:
+    op = OperatorInput()
+    first = op.snapshot()
+    assert op.snapshot() is first  # nothing written: the same value
+    op.set_velocity(0.1, 0.0, 0.0)
+    op.heartbeat(2.0)
+    op.set_gait("pace")
+    snap = op.snapshot()
+    assert (snap.vx, snap.gait, snap.last_heard) == (0.1, "pace", 2.0) and first.vx == 0.0
+    op.set_velocity(0.0, 0.0, 0.0)
+    op.set_velocity(float("nan"), 0.0, 0.0)  # zero again, as the same constant
+    assert op.snapshot().vx == 0.0
+
+
 def test_keyboard_keys() -> None:
     op = OperatorInput()
     for key in ["1", "2", "w", "w", "d", "q", "b"]:
