@@ -7,6 +7,7 @@ POLICY) -> safety -> write -> telemetry. Each section is timed; a summary is pri
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -170,11 +171,12 @@ class ControlLoop:
         x.commands[:] = self.commands.values
         x.director[:] = self.gait.director()
         obs = self.builder.build(x)
-        if not np.isfinite(obs).all():
+        # A sum in float64 is NaN or Inf exactly when an element is (float32 values cannot overflow it).
+        if not math.isfinite(obs.sum(dtype=np.float64)):
             self._policy_ok = False
             return
         actions = self.policy.step(obs)
-        if not np.isfinite(actions).all():
+        if not math.isfinite(actions.sum(dtype=np.float64)):
             self._policy_ok = False
             return
         self._policy_ok = True
@@ -182,7 +184,8 @@ class ControlLoop:
         self.policy_steps += 1
         self._actions[:] = actions
         self.q_policy = self.decoder.decode(self._actions)  # clips self._actions, which is then fed back
-        x.last_last_action[:] = x.last_action
+        # The previous action becomes the one before it by swapping the two arrays (nothing keeps either).
+        x.last_last_action, x.last_action = x.last_action, x.last_last_action
         x.last_action[:] = self._actions
         self.gait.advance()
 
