@@ -5,8 +5,9 @@ for ``--rounds`` pairs, so both sides meet the same host load. Each run's last l
 (``loop_p99_period_error_us 212.0 us ratio 9.1``); the table gives every run's figures and the median of each side.
 With ``--out`` the table goes to a Markdown file with the command, the commits and the machine.
 
-Usage: ``python benchmarks/ab_commits.py --base REV [--rounds 2] [--out FILE] BENCH.py [BENCH ARGS...]`` (its own
-options before BENCH.py; everything after it goes to the benchmark)
+Usage: ``python benchmarks/ab_commits.py --base REV [--rounds 2] [--out FILE] [--bench-from-head] BENCH.py [BENCH
+ARGS...]`` (its own options before BENCH.py; everything after it goes to the benchmark). With ``--bench-from-head``
+both sides run this checkout's copy of ``benchmarks/``, for a benchmark newer than the base commit.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -52,6 +54,8 @@ def main() -> int:
     parser.add_argument("bench", help="a script in benchmarks/, e.g. loop_jitter.py")
     parser.add_argument("--rounds", type=int, default=2, help="ABBA pairs (default 2)")
     parser.add_argument("--out", type=Path, default=None, help="also write the table to this Markdown file")
+    parser.add_argument("--bench-from-head", action="store_true",
+                        help="measure both commits with this checkout's benchmarks/ (for a benchmark the base lacks)")
     parser.add_argument("args", nargs=argparse.REMAINDER, help="after --: the benchmark's own arguments")
     opts = parser.parse_args()
     if opts.rounds < 1:
@@ -66,6 +70,10 @@ def main() -> int:
         subprocess.run(["git", "worktree", "add", "--detach", str(base_tree), base_sha], cwd=REPO, check=True,
                        capture_output=True)
         try:
+            if opts.bench_from_head:
+                # The same measuring code on both sides: only the package under test differs.
+                for script in (REPO / "benchmarks").glob("*.py"):
+                    shutil.copyfile(script, base_tree / "benchmarks" / script.name)
             order = [("base", base_tree), ("head", REPO), ("head", REPO), ("base", base_tree)] * opts.rounds
             for side, tree in order:
                 name, value, ratio = run(tree, opts.bench, bench_args)
