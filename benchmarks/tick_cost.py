@@ -34,9 +34,7 @@ from results import provenance, publish  # noqa: E402
 from vendor_style import vendor_style_sim_driver  # noqa: E402
 
 from masq_deploy.config import load_robot_config  # noqa: E402
-from masq_deploy.drivers.base import RobotState  # noqa: E402
 from masq_deploy.drivers.go2.codec import FrameFilter, LowStateBuffer  # noqa: E402
-from masq_deploy.drivers.go2.fastpath import StateGather  # noqa: E402
 from masq_deploy.drivers.mujoco_sim.process import SimProcess, claim_domain  # noqa: E402
 from masq_deploy.drivers.mujoco_sim.simtime import sim_time_driver  # noqa: E402
 from masq_deploy.runtime.preflight import RunOptions  # noqa: E402
@@ -109,7 +107,7 @@ def measure(variant: str, seconds: float, work: Path, *, pin: bool) -> dict:
 
 
 def host_cold_factor(pin: bool, n: int = 1000) -> tuple[float, float]:
-    """The driver's read of one LowState (CRC check and gather), timed back to back and 2 ms apart (us, p50).
+    """The driver's check of one LowState frame (length, header, CRC), timed back to back and 2 ms apart (us, p50).
 
     A tick runs once per 2 ms, and a virtual machine's CPU caches and predictors do not keep its code warm in between:
     this says how much slower the same code runs here when it runs at the loop's rate.
@@ -118,7 +116,6 @@ def host_cold_factor(pin: bool, n: int = 1000) -> tuple[float, float]:
     src.quaternion[:] = (1.0, 0.0, 0.0, 0.0)
     frame = bytes(src.encode())
     frames = FrameFilter(LowStateBuffer, Counter(), ("received", "bad_frame", "bad_crc", "valid"))
-    gather, state = StateGather(frames.latest), RobotState()
     everyone = os.sched_getaffinity(0)
     _pin({0} if pin else None)
     out = {}
@@ -130,7 +127,6 @@ def host_cold_factor(pin: bool, n: int = 1000) -> tuple[float, float]:
                     time.sleep(pause)
                 t0 = time.perf_counter()
                 frames.feed([frame])
-                gather.fill(state)
                 samples[i] = time.perf_counter() - t0
             out[pause] = float(np.median(samples) * 1e6)
     finally:
@@ -204,8 +200,9 @@ def main() -> None:
         f"Budget: whole tick p50 <= {BUDGET_P50_US:g} us and p99 <= {BUDGET_P99_US:g} us: "
         + ("met" if met else "NOT met") + f" (p50 {p50:.1f} us, p99 {p99:.1f} us).",
         "",
-        f"This host at the loop's rate: the driver's read of one LowState (CRC check and gather) costs {hot:.1f} us "
-        f"back to back and {cold:.1f} us when 2 ms apart ({cold / hot:.1f} x), the same code on the same CPU.",
+        f"This host at the loop's rate: the driver's check of one LowState frame (length, header, CRC) costs "
+        f"{hot:.1f} us back to back and {cold:.1f} us when 2 ms apart ({cold / hot:.1f} x), the same code on the "
+        "same CPU.",
         "",
     ]
     publish("\n".join(lines), args.out)
