@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+from open_loop_trot import trot_feet
 
 from masq_deploy.config import RobotConfig, load_robot_config
 from masq_deploy.drivers.base import RobotState
@@ -48,17 +49,7 @@ def _record(seconds: float) -> list[RobotState]:
     kp, kd, zero = np.full(12, 80.0), np.full(12, 2.0), np.zeros(12)
     states = []
     for i in range(round(seconds / sim.physics_dt)):
-        t = i * sim.physics_dt
-        feet = feet0.copy()
-        half = 0.25 * 0.4 * min(t, 1.0) / 2.5
-        for leg, offset in enumerate((0.0, 0.5, 0.5, 0.0)):
-            phase = (2.5 * t + offset) % 1.0
-            if phase < 0.5:
-                feet[leg, 0] += half * (1.0 - 4.0 * phase)
-            else:
-                s = 2.0 * phase - 1.0
-                feet[leg, 0] += half * (2.0 * s - 1.0)
-                feet[leg, 2] += 0.08 * np.sin(np.pi * s)
+        feet = trot_feet(feet0, i * sim.physics_dt)
         sim.set_command(kin.inverse(feet).reshape(12), zero, kp, kd, zero)
         sim.step(1)
         s = sim.state()

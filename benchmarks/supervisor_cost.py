@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+from open_loop_trot import trot_feet
 
 from masq_deploy.config import RobotConfig, load_robot_config
 from masq_deploy.drivers.base import JointCommand, RobotState
@@ -59,17 +60,7 @@ def record(stand_s: float, step_s: float, seed: int = 0) -> tuple[list[RobotStat
     n_stand = round(stand_s / sim.physics_dt)
     for i in range(n_stand + round(step_s / sim.physics_dt)):
         if i >= n_stand and (i - n_stand) % DECIMATION == 0:
-            t = (i - n_stand) * sim.physics_dt
-            feet = feet0.copy()
-            half = 0.25 * 0.4 * min(t, 1.0) / 2.5
-            for leg, offset in enumerate((0.0, 0.5, 0.5, 0.0)):
-                phase = (2.5 * t + offset) % 1.0
-                if phase < 0.5:
-                    feet[leg, 0] += half * (1.0 - 4.0 * phase)
-                else:
-                    s = 2.0 * phase - 1.0
-                    feet[leg, 0] += half * (2.0 * s - 1.0)
-                    feet[leg, 2] += 0.08 * np.sin(np.pi * s)
+            feet = trot_feet(feet0, (i - n_stand) * sim.physics_dt)
             target = kin.inverse(feet).reshape(12)
         sim.set_command(target, zero, kp, kd, zero)
         sim.step(1)

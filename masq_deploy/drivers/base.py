@@ -90,19 +90,24 @@ _STATE_ARRAYS = frozenset([n for n, _ in STATE_FLOAT_FIELDS if n not in _STATE_S
                           + [n for n, _ in STATE_U32_FIELDS] + ["wireless_remote"])
 
 
-class _BufferScalar:
-    """A float field of :class:`RobotState` that lives in its buffer: read as a Python float, set in place."""
+class BufferFloat:
+    """A float field that lives in a numpy buffer of its object: read as a Python float, set in place.
 
-    def __init__(self, at: int) -> None:
-        self.at = at
+    Args:
+        buffer: The name of the object's attribute that holds the buffer.
+        at: The field's index in it.
+    """
 
-    def __get__(self, obj: RobotState | None, owner: type) -> object:
+    def __init__(self, buffer: str, at: int) -> None:
+        self.buffer, self.at = buffer, at
+
+    def __get__(self, obj: object | None, owner: type) -> object:
         if obj is None:
             return self
-        return float(obj.f[self.at])
+        return float(getattr(obj, self.buffer)[self.at])
 
-    def __set__(self, obj: RobotState, value: float) -> None:
-        obj.f[self.at] = value
+    def __set__(self, obj: object, value: float) -> None:
+        getattr(obj, self.buffer)[self.at] = value
 
 
 class RobotState:
@@ -135,9 +140,9 @@ class RobotState:
             jumps by more than 1 says how many samples arrived since the last read (only the newest is kept).
     """
 
-    power_v = _BufferScalar(STATE_FLOAT_SLICES["power_v"].start)
-    power_a = _BufferScalar(STATE_FLOAT_SLICES["power_a"].start)
-    battery_soc = _BufferScalar(STATE_FLOAT_SLICES["battery_soc"].start)
+    power_v = BufferFloat("f", STATE_FLOAT_SLICES["power_v"].start)
+    power_a = BufferFloat("f", STATE_FLOAT_SLICES["power_a"].start)
+    battery_soc = BufferFloat("f", STATE_FLOAT_SLICES["battery_soc"].start)
 
     def __init__(self, **fields: object) -> None:
         object.__setattr__(self, "f", np.zeros(sum(n for _, n in STATE_FLOAT_FIELDS)))

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from masq_deploy.drivers.base import STATE_FLOAT_FIELDS, STATE_U32_FIELDS
+from masq_deploy.drivers.base import STATE_FLOAT_FIELDS, STATE_U32_FIELDS, BufferFloat
 
 if TYPE_CHECKING:
     from masq_deploy.drivers.base import JointCommand, RobotState
@@ -91,21 +91,6 @@ _STATE_U = slice(_STATE_F.stop, _STATE_F.stop + sum(n for _, n in STATE_U32_FIEL
 _CMD = slice(_SNAPSHOT_SLICES["q_des"].start, _SNAPSHOT_SLICES["tau_ff"].stop)
 
 
-class _RowScalar:
-    """A scalar of a snapshot's state copy, read as a Python float."""
-
-    def __init__(self, at: int) -> None:
-        self.at = at
-
-    def __get__(self, obj: TickSnapshot | None, owner: type) -> Any:
-        if obj is None:
-            return self
-        return float(obj.row[self.at])
-
-    def __set__(self, obj: TickSnapshot, value: float) -> None:
-        obj.row[self.at] = value
-
-
 class TickSnapshot:
     """One control tick, copied. Joint arrays are SDK order, leg arrays SDK leg order (FR, FL, RR, RL).
 
@@ -138,9 +123,9 @@ class TickSnapshot:
         health_level: The health monitors' level (0 OK, 1 WARN, 2 SIT, 3 DAMPING).
     """
 
-    power_v = _RowScalar(_SNAPSHOT_SLICES["power_v"].start)
-    power_a = _RowScalar(_SNAPSHOT_SLICES["power_a"].start)
-    battery_soc = _RowScalar(_SNAPSHOT_SLICES["battery_soc"].start)
+    power_v = BufferFloat("row", _SNAPSHOT_SLICES["power_v"].start)
+    power_a = BufferFloat("row", _SNAPSHOT_SLICES["power_a"].start)
+    battery_soc = BufferFloat("row", _SNAPSHOT_SLICES["battery_soc"].start)
 
     def __init__(self, **fields: Any) -> None:
         object.__setattr__(self, "row", np.zeros(SNAPSHOT_WIDTH))
