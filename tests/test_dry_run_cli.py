@@ -215,11 +215,15 @@ def _entered_policy(runs: Path) -> bool:
     return any("STAND -> POLICY" in events.read_text() for events in runs.glob("*/events.jsonl"))
 
 
+def _halting(runs: Path) -> bool:
+    return any('"kind": "stopping"' in events.read_text() for events in runs.glob("*/events.jsonl"))
+
+
 def _interrupted_dry_run(
     runs: Path, policy: Path, signum: int = signal.SIGINT, then: int | None = None
 ) -> tuple[subprocess.Popen, str, str]:
-    """A dry run (simulated time, the Go2's config) sent ``signum`` once it walks, and ``then`` 0.3 s later when
-    given; returns the process and its output."""
+    """A dry run (simulated time, the Go2's config) sent ``signum`` once it walks, and ``then`` once it has begun to
+    halt when given; returns the process and its output."""
     runs.mkdir(parents=True, exist_ok=True)
     proc = subprocess.Popen(
         _cli("dry-run", "--policy", str(policy), "--auto", "--runs", str(runs)),
@@ -243,7 +247,11 @@ def _interrupted_dry_run(
         time.sleep(1.0)
         proc.send_signal(signum)
         if then is not None:
-            time.sleep(0.3)
+            # As soon as the walk is halting: the halt lasts 1 s of the loop's clock, and on simulated time that can
+            # pass in a fraction of a second of the host's (a fixed wait of 0.3 s once let the sit begin first).
+            deadline = time.monotonic() + 20
+            while not _halting(runs) and proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.005)
             proc.send_signal(then)
         out, err = proc.communicate(timeout=30)
     finally:
