@@ -6,6 +6,8 @@ import numpy as np
 
 from masq_deploy.contract import PolicyContract
 
+_TWO_PI = 2.0 * np.pi
+
 #: Command names that a gait sets, and the GaitSpec attribute each comes from.
 _GAIT_COMMANDS = {
     "gait_frequency": "frequency",
@@ -50,8 +52,11 @@ class GaitClock:
         self._refresh()
 
     def _refresh(self) -> None:
-        p = self.phases_now
+        p, d = self.phases_now, self._director
         np.add(self._offsets, self._clock, out=p)
+        # The director of the unwrapped phase, as sin(2 pi (g + Delta_i)) reads.
+        np.multiply(p, _TWO_PI, out=d)
+        np.sin(d, out=d)
         np.remainder(p, 1.0, out=p)
         np.less(p, self.duration, out=self.stance_now)
 
@@ -80,8 +85,8 @@ class GaitClock:
         return self.phases_now.copy()
 
     def director(self) -> np.ndarray:
-        """(4,) temporal director values, policy leg order; the returned array is reused."""
-        np.sin(2.0 * np.pi * (self.clock + self._offsets), out=self._director)
+        """(4,) temporal director values, policy leg order; the returned array is reused (worked out with the phases,
+        when the clock or the gait changes)."""
         return self._director
 
     def expected_stance(self) -> np.ndarray:
