@@ -98,7 +98,7 @@ def measure(variant: str, seconds: float, work: Path, *, pin: bool) -> dict:
     timing = held[0].timing
     n = min(timing.ticks, timing.capacity)
     mask = walking[:n]
-    out = {"ticks": n, "walking_ticks": int(mask.sum())}
+    out = {"ticks": n, "walking_ticks": int(mask.sum()), "policy": result.timing.get("policy", {})}
     for name in (*SECTIONS, "compute"):
         arr = (timing.compute if name == "compute" else timing.sections[name])[:n] * 1e6
         out[name] = arr[mask]
@@ -181,6 +181,16 @@ def main() -> None:
     base = np.concatenate([r["compute"] for r in runs["vendor-style"]])
     (p50, p99), (b50, _) = _stats(ours), _stats(base)
     met = p50 <= BUDGET_P50_US and p99 <= BUDGET_P99_US
+    po = [r["policy"] for r in runs["masq-deploy"]]
+    if all(p.get("thread") for p in po):
+        # Off the control thread, but the figure a slower computer must fit in a tick: a step on its own thread.
+        step = "; ".join("p50 {p50:.0f}, p99 {p99:.0f}, max {max:.0f}".format(**p["thread_step_us"]) for p in po)
+        thread_line = ("The policy ran on its own thread (the run path's default): the control thread's policy "
+                       "section is the observation handed over on a policy tick and the actions decoded on the tick "
+                       f"after. A step on that thread took {step} us (per run); on the wall clock one longer than a "
+                       "tick (2000 us) would be late, and lockstep waits for it outside the measured tick.")
+    else:
+        thread_line = "The policy ran inline, on the control thread."
     cmd = "python benchmarks/tick_cost.py" + (f" --seconds {args.seconds:g}" if args.seconds != 10 else "") + (
         f" --repeats {args.repeats}" if args.repeats != 1 else "") + (" --no-pin" if args.no_pin else "")
     lines = [
@@ -196,6 +206,8 @@ def main() -> None:
         "style (generic cyclonedds serialization, per-field Python): `benchmarks/vendor_style.py`.",
         "",
         *table(runs),
+        "",
+        thread_line,
         "",
         f"Budget: whole tick p50 <= {BUDGET_P50_US:g} us and p99 <= {BUDGET_P99_US:g} us: "
         + ("met" if met else "NOT met") + f" (p50 {p50:.1f} us, p99 {p99:.1f} us).",

@@ -94,10 +94,12 @@ def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_p
     out = _walked("--policy", str(example_policy_path), "--duration", "8", "--runs", str(tmp_path), timeout=180)
     assert "overruns 0 (0.0 %)" in out
     # The 8 s run is 2 s of STAND and 6 s of walking, then 1 s at zero velocity before SIT: 7 s of POLICY at 50 Hz.
-    # Every one of those 350 policy steps' targets reached the fake robot's motors on the tick of the state it was
-    # computed from (its command log joined with what the loop sent).
+    # Every one of those 350 policy steps' targets reached the fake robot's motors on the tick after the state it was
+    # computed from (the policy thread's), the first on that state's own tick (its command log joined with what the
+    # loop sent); so does the 'policy' line of the summary.
     line, counted = _latency(out)
-    assert line.endswith("median 0, p95 0, max 0 ticks over 350 policy steps"), line
+    assert line.endswith("median 1, p95 1, max 1 ticks over 350 policy steps"), line
+    assert "policy        350 steps on its own thread, actions one tick after the observation; 0 late" in out
     run_dir = _run_dir(out)
     # 11 s of simulated time (STAND 2 s, POLICY 7 s, SIT 2 s) in 2 ms ticks, and the two ticks that ask for STAND
     # (it starts on the next) and that find SIT done; every tick started on its deadline and read a fresh state.
@@ -205,9 +207,21 @@ def test_on_sim_time_a_stalled_fake_robot_pauses_the_clock_and_the_dry_run_finis
                   "--no-record", "--sim-arg=--fault=6:stall:0.4", timeout=120)
     assert _sim_summary(out).fault_count("stall") == 1
     assert "state_timeout" not in json.loads((_run_dir(out) / "summary.json").read_text())["events"]
-    # 2 s of STAND, 8 s walking and 1 s stopping: 9 s of POLICY, 450 policy steps, every one on its own tick.
+    # 2 s of STAND, 8 s walking and 1 s stopping: 9 s of POLICY, 450 policy steps, every one on the tick after its
+    # state's (the policy thread's).
     line, _ = _latency(out)
-    assert line.endswith("median 0, p95 0, max 0 ticks over 450 policy steps"), line
+    assert line.endswith("median 1, p95 1, max 1 ticks over 450 policy steps"), line
+
+
+def test_policy_inline_puts_each_step_out_on_its_own_states_tick(tmp_path: Path, example_policy_path: Path) -> None:
+    out = _walked("--policy", str(example_policy_path), "--duration", "3", "--runs", str(tmp_path), "--no-record",
+                  "--policy-inline", timeout=120)
+    # 2 s of STAND, 1 s walking and 1 s stopping: 100 steps, each computed and sent on the tick of the state it
+    # observed.
+    line, _ = _latency(out)
+    assert line.endswith("median 0, p95 0, max 0 ticks over 100 policy steps"), line
+    assert "policy        100 steps inline; 0 late" in out
+    assert json.loads((_run_dir(out) / "options.json").read_text())["policy_thread"] is False
 
 
 def _entered_policy(runs: Path) -> bool:

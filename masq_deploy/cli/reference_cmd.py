@@ -88,6 +88,9 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
                    help="HIL: sim (default), the fake robot's simulated clock, in lockstep over DDS, so the host's "
                         "timing changes nothing; wall: real time, as on the robot")
     p.add_argument("--no-rt", action="store_true", help="HIL with --clock wall: do not ask for real-time priority")
+    p.add_argument("--policy-inline", action="store_true",
+                   help="HIL: step the policy on the control thread, its actions out the same tick (default: on its "
+                        "own thread, as 'run' does)")
     p.add_argument("--robot", default="go2", help="robot config name or .toml path (default go2)")
     p.add_argument("--model", type=Path, default=None, metavar="MJCF",
                    help="run the fake robot on another Go2 MuJoCo model (joints matched by name, as 'masq-deploy "
@@ -183,6 +186,9 @@ def evaluate(args: argparse.Namespace) -> int:
     draw, noise_seed = _dynamics_draw(args)
     if args.clock != "sim" and not args.hil:
         raise ConfigError("--clock: only HIL (--hil) has a choice of clocks; lockstep runs on its own")
+    if args.policy_inline and (not args.hil or args.trials is not None):
+        raise ConfigError("--policy-inline: only a HIL table (--hil) runs the policy on a thread; the lockstep rig "
+                          "steps it inline, its latency drawn or set per scenario")
     if draw is not None and args.hil:
         raise ConfigError("--dynamics: lockstep only for now; 'masq-deploy sim --dynamics FILE' runs a drawn robot "
                           "over DDS")
@@ -206,7 +212,7 @@ def evaluate(args: argparse.Namespace) -> int:
     if args.hil:
         report = evaluate_hil(policy, scenarios, robot_name=args.robot, robot=robot, realtime=not args.no_rt,
                               run_root=args.runs, progress=progress, start_pose=args.start_pose, clock=args.clock,
-                              model=args.model)
+                              model=args.model, policy_thread=not args.policy_inline)
         if args.model is not None:
             report.notes.append(model_note(args.model))
     else:

@@ -74,6 +74,12 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", type=Path, default=Path("runs"), help="where run directories go (default runs/)")
     p.add_argument("--no-rt", action="store_true", help="do not ask for real-time priority")
     p.add_argument("--cpu", type=argtypes.cpu, default=None, help="pin the control thread to this CPU")
+    p.add_argument(
+        "--policy-inline",
+        action="store_true",
+        help="step the policy on the control thread, its actions out the same tick (default: on a thread of its "
+        "own, one tick later, so the control tick does not carry the network)",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="print every logged event (run.log has them all)")
     p.add_argument(
         "--view",
@@ -188,6 +194,7 @@ def _options(args: argparse.Namespace, *, interface: str | None, domain: int | N
         shadow=args.shadow,
         kp=args.kp,
         kd=args.kd,
+        policy_thread=not args.policy_inline,
     )
 
 
@@ -333,7 +340,8 @@ def dry_run(args: argparse.Namespace) -> int:
             latency = None
             print(f"command latency: {exc}", file=sys.stderr)
         if latency is not None:
-            print(f"command latency (LowState tick to motors, in ticks; 0 in lockstep): {latency.summary()}")
+            lockstep = "1 in lockstep with the policy thread, 0 inline"
+            print(f"command latency (LowState tick to motors, in ticks; {lockstep}): {latency.summary()}")
         logs.cleanup()
         if claim is not None:
             claim.close()

@@ -91,7 +91,7 @@ class _Attempt:
 
 def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract: Any, policy_path: Path,
                   entry: float, realtime: bool, root: Path, tmp: Path, start_pose: str, clock: str,
-                  model: Path | None, extra_sim_args: Sequence[str] = ()) -> _Attempt:
+                  model: Path | None, extra_sim_args: Sequence[str] = (), policy_thread: bool = True) -> _Attempt:
     wall0 = time.perf_counter()
     domain, claim = claim_domain()
     profile = tmp / f"{sc.name}.toml"
@@ -128,7 +128,7 @@ def _run_scenario(sc: Scenario, *, robot: RobotConfig, robot_name: str, contract
 
         opts = RunOptions(robot=robot_name, policy=policy_path, interface="lo", domain=domain, auto=True,
                           profile=profile, run_root=root, realtime=realtime and clock == "wall", keyboard=False,
-                          use_remote=False, clock=clock)
+                          use_remote=False, clock=clock, policy_thread=policy_thread)
         with quiet_supervisor():
             result = run_session(opts, robot=robot, install_signals=False, on_tick=on_tick)
         attempt.exit_code, attempt.reason, attempt.fault = result.exit_code, result.reason, result.fault
@@ -177,7 +177,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
                  robot: RobotConfig | None = None, realtime: bool = True, run_root: Path | None = None,
                  stall_reruns: int = 1, progress: Callable[[str], None] | None = None,
                  start_pose: str = START_POSE, clock: str = "sim", model: str | Path | None = None,
-                 sim_args: Sequence[str] = ()) -> EvalReport:
+                 sim_args: Sequence[str] = (), policy_thread: bool = True) -> EvalReport:
     """The scenario table over DDS: ``masq-deploy sim`` in its own process, the run path here.
 
     Per scenario: start the fake robot on a fresh loopback domain (a push scenario schedules its push there, at
@@ -207,6 +207,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
         clock: "sim", the fake robot's simulated clock (lockstep), or "wall", real time.
         model: Another Go2 MJCF for the fake robot (``masq-deploy sim --model``), or None for the bundled one.
         sim_args: More flags for every scenario's fake robot (``masq-deploy sim``), e.g. ``--foot-sensor=go2``.
+        policy_thread: Step the policy on its own thread, as ``run`` does (False: inline, ``--policy-inline``).
 
     Returns:
         The report. A push scenario adds the push's measured start after POLICY entry (``push_at_s``). Each
@@ -248,7 +249,7 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
                 att = _run_scenario(sc, robot=robot, robot_name=robot_name, contract=contract,
                                     policy_path=policy_path, entry=entry, realtime=realtime, root=root,
                                     tmp=Path(tmp), start_pose=start_pose, clock=clock, model=model,
-                                    extra_sim_args=sim_args)
+                                    extra_sim_args=sim_args, policy_thread=policy_thread)
                 wall += att.wall_s
                 stall = host_stall(att, robot.safety.state_timeout_s) if clock == "wall" else None
                 if stall is None or len(stalls) >= stall_reruns:
@@ -291,6 +292,6 @@ def evaluate_hil(policy_path: str | Path, scenarios: Sequence[Scenario] = HIL_SC
         every = CommandLatency(ticks=np.concatenate([lat.ticks for lat in latency.values()]),
                                unmatched=sum(lat.unmatched for lat in latency.values()))
         notes.append(f"command latency over DDS (state tick to motors, {1e3 / robot.rates.command_hz:g} ms ticks; "
-                     f"lockstep is 0): {every.summary()}")
+                     f"lockstep is 1 with the policy thread, 0 inline): {every.summary()}")
     return EvalReport(mode="hil", rows=rows, walls=walls, policy=str(policy_path), traces=traces, notes=notes,
                       latency=latency, entry_offsets=offsets, host_stall_ms=host_stalls)

@@ -25,7 +25,11 @@ LOCKSTEP_ANSWER_TIMEOUT_S = 1.0
 
 
 class Clock(Protocol):
-    """Time for the control loop (s, monotonic)."""
+    """Time for the control loop (s, monotonic).
+
+    A clock with a true ``wall`` attribute is the wall clock, on which the loop never waits for anything but its
+    deadline; any other clock is simulated (lockstep, a test's), and the loop may wait on it for its own threads.
+    """
 
     def now(self) -> float:
         """Current time (s)."""
@@ -41,6 +45,9 @@ class MonotonicClock:
         spin_s: How long before the deadline to stop sleeping and spin (s). The kernel's sleep overshoots
             by tens of microseconds; spinning the last part hits the deadline within a few.
     """
+
+    #: The wall clock: see :class:`Clock`.
+    wall = True
 
     def __init__(self, spin_s: float = 0.0003) -> None:
         self.spin_s = spin_s

@@ -25,11 +25,14 @@ from masq_deploy.runtime.gait import Commands, GaitClock
 from masq_deploy.runtime.heading import HeadingHold, gaits_unknown, observes_yaw_command
 from masq_deploy.runtime.observation import ActionDecoder, ObservationBuilder, ObsInputs
 from masq_deploy.runtime.operator import OperatorInput, RemoteMapper
+from masq_deploy.runtime.policy_thread import PolicyThread
 from masq_deploy.runtime.timing import LoopTiming
 from masq_deploy.safety.supervisor import Mode, Supervisor
 from masq_deploy.telemetry.tap import TickRecord
 
 log = logging.getLogger(__name__)
+#: On a simulated clock, the longest a tick waits for the policy thread's step (wall s) before it counts as late.
+POLICY_WAIT_S = 5.0
 
 
 class Policy(Protocol):
@@ -61,6 +64,9 @@ class ControlLoop:
         use_remote: Decode the Go2's wireless remote from LowState into operator input.
         on_tick: Called after each tick with the loop (for the autopilot and tests).
         halt_s: After :meth:`soft_stop` in POLICY, how long the policy walks at zero velocity before SIT (s).
+        policy_thread: Step the policy on this started :class:`~masq_deploy.runtime.policy_thread.PolicyThread`
+            (over ``policy``): its actions go out one tick after the observation (the first step after entering
+            POLICY runs inline, so the supervisor has a target at once). None: inline, the same tick.
     """
 
     def __init__(
@@ -77,11 +83,21 @@ class ControlLoop:
         use_remote: bool = False,
         on_tick: Callable[[ControlLoop], None] | None = None,
         halt_s: float = 1.0,
+        policy_thread: PolicyThread | None = None,
     ) -> None:
         self.driver, self.robot, self.sup, self.estimator = driver, robot, supervisor, estimator
         self.policy = policy
+        if policy_thread is not None and policy_thread.policy is not policy:
+            raise ValueError("policy_thread must step the loop's own policy")
+        self.worker = policy_thread
+        #: Policy steps whose actions were not back on the tick after their observation, and the ticks they were
+        #: late by in all (wall clock only: on a simulated clock the loop waits for them).
+        self.policy_late_steps = 0
+        self.policy_late_ticks = 0
         self.operator = operator or OperatorInput()
         self.clock = clock or MonotonicClock()
+        # Only a wall clock's loop must never wait for the policy thread; a simulated clock's waits (lockstep).
+        self._wall = bool(getattr(self.clock, "wall", False))
         self.telemetry = telemetry
         self.on_tick = on_tick
         self.remote = RemoteMapper(self.operator) if use_remote else None
@@ -96,6 +112,9 @@ class ControlLoop:
         self.policy_steps = 0
         #: Whether this tick's policy step produced the targets it sends (for :attr:`on_tick`).
         self.stepped = False
+        #: The LowState ``tick`` the newest applied step observed (with a policy thread, a tick before it went out).
+        self.step_state_tick = -1
+        self._obs_tick = -1
         self.operator_lost = False
         if policy is not None:
             c = policy.contract
@@ -115,6 +134,7 @@ class ControlLoop:
         self._policy_phase = 0
         self._last_seq = -1
         self._policy_ok = True
+        self._late = False
         self._beyond: set[str] = set()
         self.halt_s = halt_s
         #: Why :meth:`soft_stop` was called (None: not stopping), and when the halt at zero velocity began.
@@ -131,7 +151,10 @@ class ControlLoop:
     def _enter_policy(self, tick: int) -> None:
         """Fresh hidden state, zero action history, empty observation history, gait clock at 0, first step on this
         tick."""
-        self.policy.reset()
+        if self.worker is not None:
+            self.worker.discard()
+        if self.worker is None or not self.worker.busy:  # a busy thread is a stalled policy: the step faults
+            self.policy.reset()
         self.builder.reset()
         self.inputs.last_action[:] = 0.0
         self.inputs.last_last_action[:] = 0.0
@@ -142,6 +165,38 @@ class ControlLoop:
         log.info("policy started (hidden state reset)")
 
     def _policy_step(self) -> None:
+        obs = self._observe()
+        if obs is None:
+            return
+        w = self.worker
+        if w is not None and w.busy:
+            self._policy_ok = False
+            self.sup.fault("policy_stall", f"the policy step handed over {self.decimation} ticks ago has not "
+                           "returned", self.state.q)
+            return
+        if w is None or self.q_policy is None:
+            self._act(self.policy.step(obs))
+        else:
+            w.submit(obs)
+
+    def _take_actions(self) -> None:
+        """A policy thread's actions, on the first tick they are back (wall clock) or the tick after the hand-over
+        (simulated clock, which waited for them)."""
+        w = self.worker
+        if self.sup.mode is not Mode.POLICY:
+            w.discard()
+        elif (actions := w.poll()) is not None:
+            self._act(actions)
+        else:
+            self.policy_late_ticks += 1
+            if not self._late:
+                self._late = True
+                self.policy_late_steps += 1
+                self.sup.note("policy_late", "the policy's actions were not back on the tick after their "
+                              "observation: the previous targets hold", throttle=True)
+
+    def _observe(self) -> np.ndarray | None:
+        """This policy step's observation, or None (``_policy_ok`` false) when it holds NaN or Inf."""
         x, est, st = self.inputs, self.estimate, self.state
         snap = self.operator.snapshot()
         if snap.gait and snap.gait != self.gait.gait:
@@ -174,13 +229,20 @@ class ControlLoop:
         # A sum in float64 is NaN or Inf exactly when an element is (float32 values cannot overflow it).
         if not math.isfinite(obs.sum(dtype=np.float64)):
             self._policy_ok = False
-            return
-        actions = self.policy.step(obs)
+            return None
+        self._late = False
+        self._obs_tick = st.tick
+        return obs
+
+    def _act(self, actions: np.ndarray) -> None:
+        """Targets from one step's actions; the action history and the gait clock move on."""
+        x = self.inputs
         if not math.isfinite(actions.sum(dtype=np.float64)):
             self._policy_ok = False
             return
         self._policy_ok = True
         self.stepped = True
+        self.step_state_tick = self._obs_tick
         self.policy_steps += 1
         self._actions[:] = actions
         self.q_policy = self.decoder.decode(self._actions)  # clips self._actions, which is then fed back
@@ -193,6 +255,9 @@ class ControlLoop:
     def tick(self, deadline: float) -> None:
         """Run one tick whose nominal start is ``deadline``."""
         clk, wall = self.clock, time.perf_counter
+        if self.worker is not None and not self._wall and self.worker.busy:
+            # Lockstep: the actions are taken on the tick after their observation, whatever the host's speed.
+            self.worker.wait(POLICY_WAIT_S)
         start = clk.now()
         w0 = wall()
         k = self.tick_count
@@ -232,6 +297,8 @@ class ControlLoop:
             self._advance_stop(start)
 
         self.stepped = False
+        if self.worker is not None and self.worker.pending:
+            self._take_actions()
         if self.policy is not None:
             if self.sup.policy_epoch != self._epoch:
                 self._epoch = self.sup.policy_epoch

@@ -48,6 +48,9 @@ class RunOptions:
     #: ``--kp``/``--kd`` over the contract's gains (:class:`~masq_deploy.runtime.gains.GainSetting`), or None.
     kp: Any = None
     kd: Any = None
+    #: Step the policy on a thread of its own, its actions one tick behind (:mod:`~masq_deploy.runtime.policy_thread`);
+    #: False: on the control thread, the same tick.
+    policy_thread: bool = True
 
 
 def load_policy(path: Path | None) -> Policy:

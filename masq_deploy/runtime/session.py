@@ -33,6 +33,7 @@ from masq_deploy.runtime.logqueue import nonblocking_logging
 from masq_deploy.runtime.loop import ControlLoop, Policy
 from masq_deploy.runtime.observation import ActionDecoder
 from masq_deploy.runtime.operator import OperatorInput
+from masq_deploy.runtime.policy_thread import PolicyThread
 
 # Re-exported: the CLI, the evaluation and the tests start runs through this module.
 from masq_deploy.runtime.preflight import DEFAULT_POLICY as DEFAULT_POLICY
@@ -133,6 +134,7 @@ class Session:
         self.pilot: AutoPilot | None = None
         self.keyboard: KeyboardThread | None = None
         self.timing: dict = {}
+        self.policy_thread: PolicyThread | None = None
         self.counts: dict = {}
         self.stop_requests = 0
         self.previous_handlers: dict[signal.Signals, Any] = {}
@@ -216,6 +218,9 @@ class Session:
             built = [make(self.rundir.path, robot, self.policy.contract) for make in self.sink_factories]
             leg_map = JointMap.build(robot, self.policy.contract).leg_policy_to_sdk
             self.telemetry = TelemetryTap(built, leg_policy_to_sdk=leg_map)
+        if opts.policy_thread:
+            # Before the real-time block too: the network runs at normal priority, never ahead of the control thread.
+            self.policy_thread = PolicyThread(self.policy).start()
         if opts.realtime and self.clock is None:
             # Before the driver opens DDS: the threads CycloneDDS starts inherit the priority, so received
             # states reach the reader on time even when the machine is busy.
@@ -241,6 +246,7 @@ class Session:
             telemetry=self.telemetry.offer if self.telemetry is not None else None,
             use_remote=opts.use_remote,
             on_tick=self.on_tick,
+            policy_thread=self.policy_thread,
         )
         if opts.auto:
             self.pilot = AutoPilot(self.op, self.sup, duration_s=opts.duration, velocity=opts.command,
@@ -279,6 +285,8 @@ class Session:
         if self.driver is not None:
             cleanup.step("damp and close the robot link", self.driver.shutdown)
         cleanup.step("leave real-time priority", self.rt.close)
+        if self.policy_thread is not None:
+            cleanup.step("stop the policy thread", self.policy_thread.close)
         if cleanup.failed:
             # The motors may not have received the damping command: a run that cannot say they did has failed.
             self.reason, self.code = f"{self.reason}; cleanup failed: {', '.join(cleanup.failed)}", 1
@@ -291,6 +299,11 @@ class Session:
             self.timing = cleanup.value("summarise timing", self.loop.timing.summary, {})
             e = self.loop.estimator
             self.timing["states"] = {"used": e.updates, "late": e.late, "unseen": e.unseen, "imu_skipped": e.skipped}
+            self.timing["policy"] = po = {"steps": self.loop.policy_steps, "thread": self.policy_thread is not None,
+                                          "late_steps": self.loop.policy_late_steps,
+                                          "late_ticks": self.loop.policy_late_ticks}
+            if self.policy_thread is not None and self.policy_thread.steps:
+                po["thread_step_us"] = self.policy_thread.step_stats()
         cleanup.step("write timing.json", rundir.write_json, "timing.json", self.timing)
         self.counts = dict(sup.counts)
         summary = {

@@ -108,6 +108,14 @@ class LoopTiming:
             st = s["states"]
             lines.append(f"states        {st['used']} used, {st['late']} after a missed sample ({st['unseen']} samples "
                          f"unseen), {st['imu_skipped']} with a non-finite IMU skipped")
+        if "policy" in s:
+            po = s["policy"]
+            where = "on its own thread, actions one tick after the observation" if po["thread"] else "inline"
+            lines.append(f"policy        {po['steps']} steps {where}; {po['late_steps']} late (by {po['late_ticks']} "
+                         "ticks in all)")
+            if "thread_step_us" in po:
+                t = po["thread_step_us"]
+                lines.append(f"  on its thread p50 {t['p50']:8.1f} us  p99 {t['p99']:8.1f} us  max {t['max']:8.1f} us")
         return "\n".join(lines)
 
     def to_json(self) -> str:

@@ -89,14 +89,15 @@ def test_a_file_that_is_not_a_command_log_is_one_clear_error(tmp_path) -> None:
 
 def test_the_control_side_records_each_policy_steps_frames_in_policy_only() -> None:
     sent = SentCommands()
-    loop = SimpleNamespace(sup=SimpleNamespace(mode=Mode.STAND), stepped=False, state=SimpleNamespace(tick=0),
+    loop = SimpleNamespace(sup=SimpleNamespace(mode=Mode.STAND), stepped=False, step_state_tick=-1,
                            driver=SimpleNamespace(last_crc=0))
     for k, (mode, stepped) in enumerate([(Mode.STAND, False), (Mode.POLICY, False), (Mode.POLICY, True),
                                          (Mode.POLICY, False), (Mode.POLICY, True), (Mode.SIT, False)]):
-        loop.sup.mode, loop.stepped, loop.state.tick, loop.driver.last_crc = mode, stepped, 2 * k, 100 + k
+        # The tick of the state the step observed, not the tick it went out on (a policy thread's is one before).
+        loop.sup.mode, loop.stepped, loop.step_state_tick, loop.driver.last_crc = mode, stepped, 2 * k - 1, 100 + k
         sent.on_tick(loop)
     # Nothing before the first step (no targets of the policy's yet), nothing after POLICY.
-    assert list(sent.step_tick) == [4, 8]
+    assert list(sent.step_tick) == [3, 7]
     assert list(sent.frame_crc) == [102, 103, 104] and list(sent.frame_step) == [0, 0, 1]
 
 

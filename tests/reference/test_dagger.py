@@ -416,14 +416,15 @@ def test_shipped_default_policy_walks_over_dds_measured_from_the_fake_robots_gro
     assert next(r.value for r in report.rows if r.metric == "forward_info") >= 1.2, report.table()
     assert not fell(trace), report.table()
     # Every policy step's targets (4 s of walking and 1 s of stopping at 50 Hz) were found in the fake robot's
-    # command log, each acting on the tick of the state it came from; the table gives the latency per scenario and
-    # in all.
+    # command log. The first acted on the tick of the state it came from (it runs on the control thread, so POLICY
+    # has a target at once), each later one on the tick after (the policy thread's); the table gives the latency per
+    # scenario and in all.
     lat = report.latency["trot_4s"]
-    assert lat.unmatched == 0 and lat.ticks.tolist() == [0.0] * 250, lat.summary()
+    assert lat.unmatched == 0 and lat.ticks.tolist() == [0.0] + [1.0] * 249, lat.summary()
     row = next(r for r in report.rows if r.metric == "cmd_latency")
-    assert row.value == 0.0
-    assert report.notes[1:] == ["command latency over DDS (state tick to motors, 2 ms ticks; lockstep is 0): "
-                                "median 0, p95 0, max 0 ticks over 250 policy steps"]
+    assert row.value == 1.0
+    assert report.notes[1:] == ["command latency over DDS (state tick to motors, 2 ms ticks; lockstep is 1 with the "
+                                "policy thread, 0 inline): median 1, p95 1, max 1 ticks over 250 policy steps"]
     # The fake robot booted lying, and the session's STAND left the hips narrower than the default pose.
     assert report.notes[0].startswith("start pose: lying; at POLICY entry")
     assert (_narrowing(report.entry_offsets["trot_4s"]) > 0.04).all(), report.entry_offsets

@@ -157,8 +157,8 @@ def test_a_hil_sweep_runs_each_trial_on_a_fresh_fake_robot_over_dds() -> None:
     assert [t.index for t in report.trials] == [0, 1] and report.mode == "hil"
     assert all(t.passed and t.draw is None and t.fell_at_s is None for t in report.trials), report.table()
     # Each trial scored its own walk: the latency row of each came from its own fake robot's command log, every
-    # policy step on its own tick.
-    assert all(any(r.metric == "cmd_latency" and r.value == 0.0 for r in t.rows) for t in report.trials)
+    # policy step on the tick after its state's (the policy thread's, as a run steps it).
+    assert all(any(r.metric == "cmd_latency" and r.value == 1.0 for r in t.rows) for t in report.trials)
     # Two fresh fake robots of one seed on simulated time are the same run, to the bit, whatever the host did
     # meanwhile; and no host stall is on record.
     first, second = report.trials

@@ -88,7 +88,7 @@ def test_push_past_the_tilt_limit_damps(tmp_path, example_policy_path) -> None:
     assert result.fault is not None and result.fault.kind == "tilt", result.fault
 
 
-def test_nan_action_damps_on_that_tick_over_dds(tmp_path, example_policy_path) -> None:
+def test_nan_action_damps_on_the_tick_it_comes_back_over_dds(tmp_path, example_policy_path) -> None:
     inner = OnnxPolicy.load(example_policy_path)
 
     class NanAt20:
@@ -107,23 +107,22 @@ def test_nan_action_damps_on_that_tick_over_dds(tmp_path, example_policy_path) -
             return act
 
     probe = NanAt20()
-    seen = {}
+    ticks: dict[int, tuple[str, float, int]] = {}  # tick -> (mode, the loop's instant, steps applied so far)
 
     def on_tick(loop) -> None:
-        # The end of every tick before the one that took the 20th step, then the end of that tick.
-        if probe.steps < 20:
-            seen["before"] = loop.clock.now()
-        elif "mode" not in seen:
-            seen["mode"], seen["t"] = loop.sup.mode.value, loop.clock.now()
+        ticks[loop.tick_count] = (loop.sup.mode.value, loop.clock.now(), loop.policy_steps)
 
     result, stats = _hil(tmp_path, None, policy=probe, on_tick=on_tick)
-    assert seen["mode"] == "DAMPING"
+    # The 19th step's targets went out on tick t19; the 20th, a policy period later (handed to the policy thread one
+    # tick before, as a run steps it), came back NaN: DAMPING on that tick, POLICY on the one before.
+    t19 = min(k for k, (_, _, n) in ticks.items() if n == 19)
+    due = t19 + round(probe.contract.policy.dt / TICK_S)
+    assert [ticks[k][0] for k in (due - 1, due)] == ["POLICY", "DAMPING"]
     ev = next(e for e in _events(result.run_dir) if e["kind"] == "policy_nan")
     # The fault is stamped with its tick's instant, which is the loop's clock for the whole of a tick on simulated
-    # time: that of the tick that took the 20th step, one tick after the one before it (events.jsonl keeps
-    # microseconds).
-    assert ev["t"] == pytest.approx(seen["t"], abs=1e-6), (seen, ev)
-    assert seen["t"] - seen["before"] == pytest.approx(TICK_S, abs=1e-9), seen
+    # time: one tick after the one before it (events.jsonl keeps microseconds).
+    assert ev["t"] == pytest.approx(ticks[due][1], abs=1e-6), (ticks[due], ev)
+    assert ticks[due][1] - ticks[due - 1][1] == pytest.approx(TICK_S, abs=1e-9)
     assert stats.lowcmd_bad_crc == 0
 
 

@@ -169,27 +169,29 @@ def test_preflight_names_where_an_unknown_gait_was_asked_for(example_policy_path
     assert checked.policy is policy and checked.profile is None and not checked.robot.heading.hold
 
 
-def test_nan_action_damps_on_that_tick(example_policy_path, tmp_path) -> None:
+@pytest.mark.parametrize("policy_thread", [False, True], ids=["inline", "thread"])
+def test_nan_action_damps_on_the_tick_it_comes_back(example_policy_path, tmp_path, policy_thread) -> None:
     policy = ProbePolicy(OnnxPolicy.load(example_policy_path), nan_at_step=5)
-    seen = {}
+    ticks: dict[int, tuple[str, float, int]] = {}  # tick -> (mode, its end on the clock, steps applied so far)
 
     def on_tick(loop) -> None:
-        # The end of every tick before the one that took the 5th step, then the end of that tick.
-        if policy.steps < 5:
-            seen["before"] = loop.clock.now()
-        elif "t" not in seen:
-            seen["t"], seen["mode"] = loop.clock.now(), loop.sup.mode.value
+        ticks[loop.tick_count] = (loop.sup.mode.value, loop.clock.now(), loop.policy_steps)
 
-    result, _ = _run(policy, tmp_path, on_tick=on_tick)
+    result, _ = _run(policy, tmp_path, on_tick=on_tick, policy_thread=policy_thread)
     assert result.exit_code == 1 and result.final_mode == "DAMPING"
-    assert seen["mode"] == "DAMPING", "DAMPING must be entered on the tick whose action was NaN"
+    assert result.timing["policy"]["thread"] is policy_thread
+    # The 4th step's targets went out on tick t4. Inline, the 5th step runs a policy period later; on the thread it is
+    # handed over one tick earlier and comes back then: DAMPING on that tick, POLICY until the one before.
+    t4 = min(k for k, (_, _, n) in ticks.items() if n == 4)
+    due = t4 + round(ROBOT.rates.command_hz * policy.contract.policy.dt)
+    assert [ticks[k][0] for k in (due - 1, due)] == ["POLICY", "DAMPING"], "DAMPING on the tick its NaN came back"
     damp = [
         e
         for e in map(json.loads, (result.run_dir / "events.jsonl").read_text().splitlines())
         if e["kind"] == "policy_nan"
     ]
     # Stamped with its tick's start: after the tick before it ended, before its own ended (microseconds kept).
-    assert len(damp) == 1 and seen["before"] - 1e-6 < damp[0]["t"] <= seen["t"] + 1e-6, (seen, damp)
+    assert len(damp) == 1 and ticks[due - 1][1] - 1e-6 < damp[0]["t"] <= ticks[due][1] + 1e-6, damp
 
 
 def test_estop_acts_on_the_next_tick(tmp_path, example_policy_path) -> None:

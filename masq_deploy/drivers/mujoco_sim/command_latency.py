@@ -8,7 +8,8 @@ the robot's message.
 
 A step's latency is the first time any of its frames acted, less its state's tick, in command ticks (2 ms on the
 Go2). A controller stepped in lockstep with the physics has 0: the motors act on each state's command from that
-state on. That is the unit of the lockstep table's ``Scenario.delay_ticks``.
+state on, or 1 with the policy on its own thread (its actions go out on the tick after the state they observed).
+That is the unit of the lockstep table's ``Scenario.delay_ticks``.
 """
 
 from __future__ import annotations
@@ -133,7 +134,7 @@ class SentCommands:
         if loop.sup.mode is not Mode.POLICY or len(self.frame_crc) >= self.limit:
             return
         if loop.stepped:
-            self.step_tick.append(int(loop.state.tick))
+            self.step_tick.append(int(loop.step_state_tick))
         elif not self.step_tick:
             return
         self.frame_crc.append(int(loop.driver.last_crc))

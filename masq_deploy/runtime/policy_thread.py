@@ -1,0 +1,160 @@
+"""A policy stepped on a thread of its own, one control tick behind the loop that feeds it.
+
+On a policy tick the control loop builds the observation and hands it over (:meth:`PolicyThread.submit`: a copy and
+an event); the thread runs the network (ONNX Runtime lets go of the GIL while it does) and the loop takes the
+actions on a later tick (:meth:`PolicyThread.poll`: two integer reads). The network's cost, most of a policy tick's
+and several times larger on a cold cache, leaves the control thread; the actions reach the motors one command tick
+(2 ms at 500 Hz) later than inline, within the command latency the reference policy's training draws (1 to 3 ticks).
+
+One step is in flight at a time. The control thread never waits on a wall clock: actions not back by the tick after
+the hand-over are late (the previous targets hold), and a step still out when the next is due is a stalled policy,
+which the loop damps. On a simulated clock the loop does wait (:meth:`PolicyThread.wait`), so a lockstep run is the
+same whatever the host does.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+#: Steps whose wall time :meth:`PolicyThread.step_times_us` keeps (the newest), about 80 s at 50 Hz.
+STEP_TIMES_KEPT = 4096
+
+
+class PolicyThread:
+    """Steps ``policy`` on its own thread, one step at a time.
+
+    Start it before the control thread takes real-time priority (or a CPU of its own), so the network runs at normal
+    priority wherever the scheduler finds room, never ahead of the control thread.
+
+    Args:
+        policy: The policy (:class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy` or a stand-in with ``contract``,
+            ``reset()`` and ``step(obs)``); from :meth:`start` on only this thread calls it.
+        name: The thread's name.
+
+    Attributes:
+        steps: Steps finished. ``errors``: steps whose policy raised (the loop treats them as a failed step).
+        error: The exception of the newest step, if it raised.
+    """
+
+    def __init__(self, policy: Any, *, name: str = "masq-policy") -> None:
+        c = policy.contract
+        self.policy = policy
+        self.contract = c
+        self._obs = np.zeros((c.num_agents, c.obs_dim), np.float32)
+        self._out = np.zeros((c.num_agents, c.act_dim), np.float32)
+        # Job numbers: the control thread writes _job (and _reset with it), the thread writes _done once _out holds
+        # that job's actions. A job is in flight while they differ; only then does the thread touch _obs or _out.
+        self._job = 0
+        self._done = 0
+        self._taken = 0
+        self._reset = False
+        self.error: BaseException | None = None
+        self.steps = 0
+        self.errors = 0
+        self._times = np.zeros(STEP_TIMES_KEPT)
+        self._wake = threading.Event()
+        self._finished = threading.Event()
+        self._closing = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    # ---- the control thread's side ---------------------------------------------------------------------------------
+    def start(self) -> PolicyThread:
+        """Start the thread (idle until the first :meth:`submit`)."""
+        self._thread.start()
+        return self
+
+    @property
+    def busy(self) -> bool:
+        """True while a step is in flight."""
+        return self._job != self._done
+
+    @property
+    def pending(self) -> bool:
+        """True from :meth:`submit` until its actions are taken by :meth:`poll` (or dropped by :meth:`discard`)."""
+        return self._job != self._taken
+
+    def submit(self, obs: np.ndarray, *, reset: bool = False) -> None:
+        """Hand over one observation (copied); ``reset`` first forgets the policy's hidden state.
+
+        Raises:
+            RuntimeError: a step is still in flight (check :attr:`busy` first).
+        """
+        if self._job != self._done:
+            raise RuntimeError("a policy step is still in flight")
+        np.copyto(self._obs, obs)
+        self._reset = reset
+        self._finished.clear()
+        self._job += 1
+        self._wake.set()
+
+    def poll(self) -> np.ndarray | None:
+        """The newest submitted step's actions once it is done (an internal buffer, valid until the next
+        :meth:`submit`), once; None while it runs or when there is nothing to take. A step whose policy raised gives
+        actions of NaN, which the loop treats as a failed step."""
+        done = self._done
+        if done == self._taken or done != self._job:
+            return None
+        self._taken = done
+        return self._out
+
+    def discard(self) -> None:
+        """Drop the step in flight, if any: its actions will not be given by :meth:`poll`."""
+        self._taken = self._job
+
+    def wait(self, timeout_s: float) -> bool:
+        """Block until no step is in flight, at most ``timeout_s`` (only on a simulated clock). True when idle."""
+        if self._job == self._done:
+            return True
+        return self._finished.wait(timeout_s) and self._job == self._done
+
+    def step_times_us(self) -> np.ndarray:
+        """Wall time of each kept step on the thread, from the hand-over seen to the actions written (us)."""
+        n = min(self.steps, STEP_TIMES_KEPT)
+        return self._times[:n] * 1e6
+
+    def step_stats(self) -> dict[str, float]:
+        """p50, p99 and max of :meth:`step_times_us` (us, one decimal); empty before the first step."""
+        us = self.step_times_us()
+        if not us.size:
+            return {}
+        p50, p99 = np.percentile(us, [50, 99])
+        return {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "max": round(float(us.max()), 1)}
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Stop the thread once its current step (if any) is done."""
+        self._closing = True
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+
+    # ---- the thread -----------------------------------------------------------------------------------------------
+    def _run(self) -> None:
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            if self._closing:
+                return
+            job = self._job
+            if job == self._done:
+                continue
+            t0 = time.perf_counter()
+            try:
+                if self._reset:
+                    self.policy.reset()
+                np.copyto(self._out, self.policy.step(self._obs))
+                self.error = None
+            except Exception as exc:  # a failed step is the loop's to act on (it damps), not this thread's end
+                self.errors += 1
+                self.error = exc
+                self._out.fill(np.nan)
+                log.error("policy step failed: %s: %s", exc.__class__.__name__, exc)
+            self._times[self.steps % STEP_TIMES_KEPT] = time.perf_counter() - t0
+            self.steps += 1
+            self._done = job
+            self._finished.set()
