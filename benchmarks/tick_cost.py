@@ -98,7 +98,7 @@ def measure(variant: str, seconds: float, work: Path, *, pin: bool) -> dict:
     timing = held[0].timing
     n = min(timing.ticks, timing.capacity)
     mask = walking[:n]
-    out = {"ticks": n, "walking_ticks": int(mask.sum()), "policy": result.timing.get("policy", {})}
+    out = {"ticks": n, "walking_ticks": int(mask.sum()), "policy_run": result.timing.get("policy", {})}
     for name in (*SECTIONS, "compute"):
         arr = (timing.compute if name == "compute" else timing.sections[name])[:n] * 1e6
         out[name] = arr[mask]
@@ -181,7 +181,7 @@ def main() -> None:
     base = np.concatenate([r["compute"] for r in runs["vendor-style"]])
     (p50, p99), (b50, _) = _stats(ours), _stats(base)
     met = p50 <= BUDGET_P50_US and p99 <= BUDGET_P99_US
-    po = [r["policy"] for r in runs["masq-deploy"]]
+    po = [r["policy_run"] for r in runs["masq-deploy"]]
     if all(p.get("thread") for p in po):
         # Off the control thread, but the figure a slower computer must fit in a tick: a step on its own thread.
         step = "; ".join("p50 {p50:.0f}, p99 {p99:.0f}, max {max:.0f}".format(**p["thread_step_us"]) for p in po)
