@@ -12,7 +12,7 @@ In the same run, the baseline does the same work with the driver's I/O in the ro
     python benchmarks/tick_cost.py [--seconds 10] [--repeats 1] [--out docs/results/tick_cost.md]
 
 The budget: p50 <= 150 us and p99 <= 400 us for the whole tick on this machine. The last line printed is the
-headline: ``tick_p50_us <ours> us ratio <baseline p50 / ours>``.
+headline: ``tick_p50_us <ours> us ratio <baseline p50 / ours>`` (``--headline p99``: the same for p99).
 """
 
 from __future__ import annotations
@@ -158,6 +158,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="write the results file here (default: print it)")
     parser.add_argument("--no-pin", action="store_true",
                         help="leave every thread on every CPU (default: the control thread alone on CPU 0)")
+    parser.add_argument("--headline", choices=("p50", "p99"), default="p50",
+                        help="the whole tick's percentile the last line gives (for ab_commits.py)")
     args = parser.parse_args()
     if args.seconds <= 0 or args.repeats < 1:
         parser.error("--seconds must be > 0 and --repeats >= 1")
@@ -179,7 +181,7 @@ def main() -> None:
     hot, cold = host_cold_factor(pin=not args.no_pin)
     ours = np.concatenate([r["compute"] for r in runs["masq-deploy"]])
     base = np.concatenate([r["compute"] for r in runs["vendor-style"]])
-    (p50, p99), (b50, _) = _stats(ours), _stats(base)
+    (p50, p99), (b50, b99) = _stats(ours), _stats(base)
     met = p50 <= BUDGET_P50_US and p99 <= BUDGET_P99_US
     po = [r["policy_run"] for r in runs["masq-deploy"]]
     if all(p.get("thread") for p in po):
@@ -218,7 +220,10 @@ def main() -> None:
         "",
     ]
     publish("\n".join(lines), args.out)
-    print(f"tick_p50_us {p50:.1f} us ratio {b50 / p50:.2f}")
+    if args.headline == "p99":
+        print(f"tick_p99_us {p99:.1f} us ratio {b99 / p99:.2f}")
+    else:
+        print(f"tick_p50_us {p50:.1f} us ratio {b50 / p50:.2f}")
 
 
 if __name__ == "__main__":
