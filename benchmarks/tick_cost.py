@@ -12,7 +12,8 @@ In the same run, the baseline does the same work with the driver's I/O in the ro
     python benchmarks/tick_cost.py [--seconds 10] [--repeats 1] [--out docs/results/tick_cost.md]
 
 The budget: p50 <= 150 us and p99 <= 400 us for the whole tick on this machine. The last line printed is the
-headline: ``tick_p50_us <ours> us ratio <baseline p50 / ours>`` (``--headline p99``: the same for p99).
+headline: ``tick_p50_us <ours> us ratio <baseline p50 / ours>`` (``--headline p99``: the same for p99;
+``--headline policy-p99``: the p99 of the ticks that carry policy work).
 """
 
 from __future__ import annotations
@@ -73,13 +74,21 @@ def measure(variant: str, seconds: float, work: Path, *, pin: bool) -> dict:
     domain, claim = claim_domain()
     sim = SimProcess(domain, interface="lo", args=["--clock=sim"], duration=seconds + 60.0)
     walking = np.zeros(1 << 17, dtype=bool)
+    # The ticks that carry policy work: inline, the step itself; with the policy thread, the hand-over of the
+    # observation and the tick its actions are taken and decoded on.
+    policy_work = np.zeros(1 << 17, dtype=bool)
     held = []
+    was_pending = [False]
 
     def note(loop) -> None:
         if not held:
             held.append(loop)
             _pin({0} if pin else None)
-        walking[loop.tick_count] = loop.sup.mode is Mode.POLICY
+        k = loop.tick_count
+        walking[k] = loop.sup.mode is Mode.POLICY
+        pending = bool(getattr(loop, "worker", None) is not None and loop.worker.pending)
+        policy_work[k] = loop.stepped or (pending and not was_pending[0])
+        was_pending[0] = pending
 
     try:
         sim.start()
@@ -103,6 +112,8 @@ def measure(variant: str, seconds: float, work: Path, *, pin: bool) -> dict:
         arr = (timing.compute if name == "compute" else timing.sections[name])[:n] * 1e6
         out[name] = arr[mask]
         out[f"{name}_all"] = arr
+    out["compute_policy_work"] = out["compute_all"][mask & policy_work[:n]]
+    out["compute_other"] = out["compute_all"][mask & ~policy_work[:n]]
     return out
 
 
@@ -139,13 +150,15 @@ def table(runs: dict[str, list[dict]]) -> list[str]:
     names = list(runs)
     head = "| section | " + " | ".join(f"{v} p50 | {v} p99" for v in names) + " | p50 ratio |"
     rows = [head, "|" + "---|" * (2 + 2 * len(names))]
-    for name in (*SECTIONS, "compute", "compute_all"):
+    for name in (*SECTIONS, "compute", "compute_policy_work", "compute_other", "compute_all"):
         cells, p50s = [], []
         for v in names:
             p50, p99 = _stats(np.concatenate([r[name] for r in runs[v]]))
             cells.append(f"{p50:.1f} | {p99:.1f}")
             p50s.append(p50)
-        label = {"compute": "**whole tick (walking)**", "compute_all": "whole tick (all ticks)"}.get(name, name)
+        label = {"compute": "**whole tick (walking)**", "compute_all": "whole tick (all ticks)",
+                 "compute_policy_work": "whole tick (walking, ticks with policy work)",
+                 "compute_other": "whole tick (walking, the other ticks)"}.get(name, name)
         ratio = p50s[-1] / p50s[0] if p50s[0] > 0 else float("nan")
         rows.append(f"| {label} | " + " | ".join(cells) + f" | {ratio:.2f} |")
     return rows
@@ -158,8 +171,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="write the results file here (default: print it)")
     parser.add_argument("--no-pin", action="store_true",
                         help="leave every thread on every CPU (default: the control thread alone on CPU 0)")
-    parser.add_argument("--headline", choices=("p50", "p99"), default="p50",
-                        help="the whole tick's percentile the last line gives (for ab_commits.py)")
+    parser.add_argument("--headline", choices=("p50", "p99", "policy-p99"), default="p50",
+                        help="what the last line gives (for ab_commits.py): the whole tick's p50 or p99, or the p99 "
+                        "of the ticks with policy work")
     args = parser.parse_args()
     if args.seconds <= 0 or args.repeats < 1:
         parser.error("--seconds must be > 0 and --repeats >= 1")
@@ -220,7 +234,11 @@ def main() -> None:
         "",
     ]
     publish("\n".join(lines), args.out)
-    if args.headline == "p99":
+    if args.headline == "policy-p99":
+        _, w99 = _stats(np.concatenate([r["compute_policy_work"] for r in runs["masq-deploy"]]))
+        _, v99 = _stats(np.concatenate([r["compute_policy_work"] for r in runs["vendor-style"]]))
+        print(f"policy_tick_p99_us {w99:.1f} us ratio {v99 / w99:.2f}")
+    elif args.headline == "p99":
         print(f"tick_p99_us {p99:.1f} us ratio {b99 / p99:.2f}")
     else:
         print(f"tick_p50_us {p50:.1f} us ratio {b50 / p50:.2f}")
