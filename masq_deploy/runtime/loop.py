@@ -90,10 +90,13 @@ class ControlLoop:
         if policy_thread is not None and policy_thread.policy is not policy:
             raise ValueError("policy_thread must step the loop's own policy")
         self.worker = policy_thread
-        #: Policy steps whose actions were not back on the tick after their observation, and the ticks they were
-        #: late by in all (wall clock only: on a simulated clock the loop waits for them).
+        #: Policy steps whose actions were not back on the tick after their observation, the ticks they were late
+        #: by in all, and the steps not taken because the one before was still out (wall clock only: on a
+        #: simulated clock the loop waits for them).
         self.policy_late_steps = 0
         self.policy_late_ticks = 0
+        self.policy_skipped_steps = 0
+        self._handed_at = 0.0
         self.operator = operator or OperatorInput()
         self.clock = clock or MonotonicClock()
         # Only a wall clock's loop must never wait for the policy thread; a simulated clock's waits (lockstep).
@@ -153,7 +156,7 @@ class ControlLoop:
         tick."""
         if self.worker is not None:
             self.worker.discard()
-        if self.worker is None or not self.worker.busy:  # a busy thread is a stalled policy: the step faults
+        if self.worker is None or not self.worker.busy:  # a busy thread's step is skipped, or faults as a stall
             self.policy.reset()
         self.builder.reset()
         self.inputs.last_action[:] = 0.0
@@ -164,24 +167,26 @@ class ControlLoop:
         self.q_policy = None
         log.info("policy started (hidden state reset)")
 
-    def _policy_step(self) -> None:
-        obs = self._observe()
-        if obs is None:
-            return
+    def _policy_step(self, now: float) -> None:
         w = self.worker
         if w is not None and w.busy:
-            self._policy_ok = False
-            self.sup.fault("policy_stall", f"the policy step handed over {self.decimation} ticks ago has not "
-                           "returned", self.state.q)
+            # The step before is still out (within the state timeout, or it would have faulted): this one is not
+            # taken, and the previous targets hold until that one is back.
+            self.policy_skipped_steps += 1
+            return
+        obs = self._observe()
+        if obs is None:
             return
         if w is None or self.q_policy is None:
             self._act(self.policy.step(obs))
         else:
             w.submit(obs)
+            self._handed_at = now
 
-    def _take_actions(self) -> None:
+    def _take_actions(self, now: float) -> None:
         """A policy thread's actions, on the first tick they are back (wall clock) or the tick after the hand-over
-        (simulated clock, which waited for them)."""
+        (simulated clock, which waited for them). A step out for longer than the state timeout is a stalled policy:
+        the robot would walk on targets older than the loop allows its states to be."""
         w = self.worker
         if self.sup.mode is not Mode.POLICY:
             w.discard()
@@ -194,6 +199,11 @@ class ControlLoop:
                 self.policy_late_steps += 1
                 self.sup.note("policy_late", "the policy's actions were not back on the tick after their "
                               "observation: the previous targets hold", throttle=True)
+            # A microsecond of slack: the clock's instants are sums of float periods.
+            if (age := now - self._handed_at) > self.robot.safety.state_timeout_s + 1e-6:
+                self._policy_ok = False
+                self.sup.fault("policy_stall", f"the policy step handed over {age * 1e3:.1f} ms ago has not "
+                               f"returned (limit {self.robot.safety.state_timeout_s * 1e3:.0f} ms)", self.state.q)
 
     def _observe(self) -> np.ndarray | None:
         """This policy step's observation, or None (``_policy_ok`` false) when it holds NaN or Inf."""
@@ -298,13 +308,13 @@ class ControlLoop:
 
         self.stepped = False
         if self.worker is not None and self.worker.pending:
-            self._take_actions()
+            self._take_actions(start)
         if self.policy is not None:
             if self.sup.policy_epoch != self._epoch:
                 self._epoch = self.sup.policy_epoch
                 self._enter_policy(k)
             if self.sup.mode is Mode.POLICY and (k - self._policy_phase) % self.decimation == 0:
-                self._policy_step()
+                self._policy_step(start)
         t3 = wall()
 
         cmd = self.sup.tick(

@@ -21,7 +21,12 @@ from typing import Any
 
 import numpy as np
 
+from masq_deploy.runtime.clock import set_realtime
+
 log = logging.getLogger(__name__)
+#: The policy thread's SCHED_FIFO priority on the robot: one below the control thread's (50), above everything
+#: else, so the network runs as soon as a CPU is free and never ahead of the control thread on its CPU.
+POLICY_PRIORITY = 49
 #: Steps whose wall time :meth:`PolicyThread.step_times_us` keeps (the newest), about 80 s at 50 Hz.
 STEP_TIMES_KEPT = 4096
 
@@ -29,22 +34,24 @@ STEP_TIMES_KEPT = 4096
 class PolicyThread:
     """Steps ``policy`` on its own thread, one step at a time.
 
-    Start it before the control thread takes real-time priority (or a CPU of its own), so the network runs at normal
-    priority wherever the scheduler finds room, never ahead of the control thread.
+    Start it before the control thread takes a CPU of its own (``--cpu``), so it runs on the others.
 
     Args:
         policy: The policy (:class:`~masq_deploy.runtime.onnx_policy.OnnxPolicy` or a stand-in with ``contract``,
             ``reset()`` and ``step(obs)``); from :meth:`start` on only this thread calls it.
         name: The thread's name.
+        priority: SCHED_FIFO priority the thread asks for as it starts (:data:`POLICY_PRIORITY` on the robot's
+            clock), or None for the normal scheduler. Refused, it runs on at normal priority and says so once.
 
     Attributes:
         steps: Steps finished. ``errors``: steps whose policy raised (the loop treats them as a failed step).
         error: The exception of the newest step, if it raised.
     """
 
-    def __init__(self, policy: Any, *, name: str = "masq-policy") -> None:
+    def __init__(self, policy: Any, *, name: str = "masq-policy", priority: int | None = None) -> None:
         c = policy.contract
         self.policy = policy
+        self.priority = priority
         self.contract = c
         self._obs = np.zeros((c.num_agents, c.obs_dim), np.float32)
         self._out = np.zeros((c.num_agents, c.act_dim), np.float32)
@@ -135,6 +142,8 @@ class PolicyThread:
 
     # ---- the thread -----------------------------------------------------------------------------------------------
     def _run(self) -> None:
+        if self.priority is not None:
+            set_realtime(self.priority)  # what is refused is logged
         while True:
             self._wake.wait()
             self._wake.clear()

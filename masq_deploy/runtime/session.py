@@ -33,7 +33,7 @@ from masq_deploy.runtime.logqueue import nonblocking_logging
 from masq_deploy.runtime.loop import ControlLoop, Policy
 from masq_deploy.runtime.observation import ActionDecoder
 from masq_deploy.runtime.operator import OperatorInput
-from masq_deploy.runtime.policy_thread import PolicyThread
+from masq_deploy.runtime.policy_thread import POLICY_PRIORITY, PolicyThread
 
 # Re-exported: the CLI, the evaluation and the tests start runs through this module.
 from masq_deploy.runtime.preflight import DEFAULT_POLICY as DEFAULT_POLICY
@@ -219,8 +219,10 @@ class Session:
             leg_map = JointMap.build(robot, self.policy.contract).leg_policy_to_sdk
             self.telemetry = TelemetryTap(built, leg_policy_to_sdk=leg_map)
         if opts.policy_thread:
-            # Before the real-time block too: the network runs at normal priority, never ahead of the control thread.
-            self.policy_thread = PolicyThread(self.policy).start()
+            # Before the real-time block too, so it does not inherit the control thread's CPU: on the robot's clock
+            # it asks for a real-time priority of its own, one below the control thread's.
+            wall = opts.realtime and self.clock is None
+            self.policy_thread = PolicyThread(self.policy, priority=POLICY_PRIORITY if wall else None).start()
         if opts.realtime and self.clock is None:
             # Before the driver opens DDS: the threads CycloneDDS starts inherit the priority, so received
             # states reach the reader on time even when the machine is busy.
@@ -301,7 +303,8 @@ class Session:
             self.timing["states"] = {"used": e.updates, "late": e.late, "unseen": e.unseen, "imu_skipped": e.skipped}
             self.timing["policy"] = po = {"steps": self.loop.policy_steps, "thread": self.policy_thread is not None,
                                           "late_steps": self.loop.policy_late_steps,
-                                          "late_ticks": self.loop.policy_late_ticks}
+                                          "late_ticks": self.loop.policy_late_ticks,
+                                          "skipped_steps": self.loop.policy_skipped_steps}
             if self.policy_thread is not None and self.policy_thread.steps:
                 po["thread_step_us"] = self.policy_thread.step_stats()
         cleanup.step("write timing.json", rundir.write_json, "timing.json", self.timing)

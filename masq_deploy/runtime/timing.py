@@ -112,7 +112,7 @@ class LoopTiming:
             po = s["policy"]
             where = "on its own thread, actions one tick after the observation" if po["thread"] else "inline"
             lines.append(f"policy        {po['steps']} steps {where}; {po['late_steps']} late (by {po['late_ticks']} "
-                         "ticks in all)")
+                         f"ticks in all), {po.get('skipped_steps', 0)} skipped behind a late one")
             if "thread_step_us" in po:
                 t = po["thread_step_us"]
                 lines.append(f"  on its thread p50 {t['p50']:8.1f} us  p99 {t['p99']:8.1f} us  max {t['max']:8.1f} us")

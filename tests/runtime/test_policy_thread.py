@@ -137,25 +137,34 @@ def test_late_actions_hold_the_previous_targets_on_a_wall_clock(example_policy_p
     assert len(_events(result, "policy_late")) == 1 and not _events(result, "policy_stall")
 
 
-def test_a_step_still_out_when_the_next_is_due_damps(example_policy_path, tmp_path) -> None:
+def test_a_step_not_back_within_the_state_timeout_damps(example_policy_path, tmp_path) -> None:
     policy = GatedPolicy(OnnxPolicy.load(example_policy_path), gate_from=4)
     modes: list[str] = []
+    handed: list[int] = []  # the ticks a step was handed to the thread on
+    was_pending = [False]
 
     def on_tick(loop) -> None:
         modes.append(loop.sup.mode.value)
+        pending = loop.worker.pending
+        if pending and not was_pending[0]:
+            handed.append(loop.tick_count)
+        was_pending[0] = pending
         if loop.sup.mode.value == "DAMPING":
             policy.gate.set()  # let the thread finish, so the run can close it
-        if policy.steps < 4:
+        elif len(handed) < 3:
             assert loop.worker.wait(5.0)  # the steps before the gate are back before the next tick
 
     result, driver = _run(policy, tmp_path, WallFake(50.0), on_tick=on_tick)
     assert result.exit_code == 1 and result.final_mode == "DAMPING"
     assert result.fault.kind == "policy_stall", result.fault
-    (stall,) = _events(result, "transition")[-1:]
-    assert stall["to"] == "DAMPING" and "policy_stall" in stall["reason"]
-    # From POLICY to DAMPING with nothing in between, and the motors got damping from that tick on.
+    assert "limit 20 ms" in result.fault.reason, result.fault
+    # The 4th step (the 3rd handed over) waits at the gate. The 5th falls due 20 ms later, not yet past the Go2's
+    # 20 ms state timeout: it is skipped and the 4th's targets hold. The tick after, the 4th is 22 ms out: DAMPING,
+    # straight from POLICY, and the motors got damping from that tick on.
     first = modes.index("DAMPING")
+    assert first == handed[2] + 11, (handed, first)
     assert modes[first - 1] == "POLICY" and set(modes[first:]) == {"DAMPING"}
+    assert result.timing["policy"]["skipped_steps"] == 1
     assert driver._sent.kp.max() == 0.0
 
 
@@ -188,3 +197,25 @@ def test_the_thread_takes_one_step_at_a_time(example_policy_path) -> None:
     finally:
         w.close()
     assert not w._thread.is_alive()
+
+
+def test_the_thread_asks_for_its_own_real_time_priority(example_policy_path, caplog) -> None:
+    import os
+
+    from masq_deploy.runtime.policy_thread import POLICY_PRIORITY
+
+    policy = GatedPolicy(OnnxPolicy.load(example_policy_path))
+    w = PolicyThread(policy, priority=POLICY_PRIORITY).start()
+    try:
+        w.submit(np.zeros((policy.contract.num_agents, policy.contract.obs_dim), np.float32))
+        assert w.wait(5.0)
+        tid = w._thread.native_id
+        if any("real-time priority not permitted" in r.getMessage() for r in caplog.records):
+            assert os.sched_getscheduler(tid) != os.SCHED_FIFO  # refused, said so, and runs on
+        else:
+            assert os.sched_getscheduler(tid) == os.SCHED_FIFO
+            assert os.sched_getparam(tid).sched_priority == POLICY_PRIORITY == 49
+        # The thread that started it keeps its own scheduler.
+        assert os.sched_getscheduler(0) != os.SCHED_FIFO
+    finally:
+        w.close()
