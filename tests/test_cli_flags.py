@@ -125,3 +125,15 @@ def test_the_sim_help_names_every_fault_the_fake_robot_knows() -> None:
     from masq_deploy.drivers.mujoco_sim.fault_injection import ScheduledFault
 
     assert FAULT_KINDS.split(", ") == list(ScheduledFault.KINDS)
+
+
+@pytest.mark.parametrize("argv", [["dry-run", "--dur", "3"], ["run", "--policy-inlin"], ["evaluate", "--scen", "zero"],
+                                  ["sim", "--dom", "5"]])
+def test_a_flag_is_taken_whole_never_by_its_beginning(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    # argparse would take '--dur' for '--duration': a command line kept in a service unit or a script could then
+    # change meaning when a later version adds a flag with the same beginning.
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"unrecognized arguments: {argv[1]}" in err, err

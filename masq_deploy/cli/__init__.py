@@ -10,6 +10,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Callable
+from typing import Any
 
 from masq_deploy import __version__
 from masq_deploy.errors import MasqDeployError
@@ -48,7 +49,16 @@ def command(name: str, help: str, add_arguments: Callable[[argparse.ArgumentPars
 
 
 class _Parser(argparse.ArgumentParser):
-    """An argparse parser whose errors are one line naming the verb and pointing at --help."""
+    """An argparse parser whose errors are one line naming the verb and pointing at --help.
+
+    Flags are taken whole only: argparse's prefix matching would let ``--dur`` stand for ``--duration``, and a
+    command line kept somewhere (a service unit, a script) could change meaning when a later version adds a flag
+    with the same beginning.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
