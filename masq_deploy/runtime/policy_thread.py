@@ -7,9 +7,9 @@ and several times larger on a cold cache, leaves the control thread; the actions
 (2 ms at 500 Hz) later than inline, within the command latency the reference policy's training draws (1 to 3 ticks).
 
 One step is in flight at a time. The control thread never waits on a wall clock: actions not back by the tick after
-the hand-over are late (the previous targets hold), and a step still out when the next is due is a stalled policy,
-which the loop damps. On a simulated clock the loop does wait (:meth:`PolicyThread.wait`), so a lockstep run is the
-same whatever the host does.
+the hand-over are late (the previous targets hold), a step due meanwhile is skipped, and a step out longer than the
+robot config's state timeout is a stalled policy, which the loop damps. On a simulated clock the loop does wait
+(:meth:`PolicyThread.wait`), so a lockstep run is the same whatever the host does.
 """
 
 from __future__ import annotations
