@@ -94,7 +94,11 @@ def quiet_gc() -> None:
     gc.freeze()
 
 
-def set_realtime(priority: int | None = 50, cpu: int | None = None) -> list[str]:
+#: The control thread's SCHED_FIFO priority (1-99); the threads that must never run ahead of it take less.
+CONTROL_PRIORITY = 50
+
+
+def set_realtime(priority: int | None = CONTROL_PRIORITY, cpu: int | None = None) -> list[str]:
     """Ask for SCHED_FIFO and CPU affinity for the calling thread.
 
     Args:
@@ -121,7 +125,7 @@ def set_realtime(priority: int | None = 50, cpu: int | None = None) -> list[str]
 
 
 @contextlib.contextmanager
-def realtime(priority: int | None = 50, cpu: int | None = None) -> Iterator[list[str]]:
+def realtime(priority: int | None = CONTROL_PRIORITY, cpu: int | None = None) -> Iterator[list[str]]:
     """:func:`set_realtime` for the calling thread, put back as it was on exit.
 
     Threads started inside the block (CycloneDDS's receive threads among them) inherit the priority.

@@ -21,12 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from masq_deploy.runtime.clock import set_realtime
+from masq_deploy.runtime.clock import CONTROL_PRIORITY, set_realtime
 
 log = logging.getLogger(__name__)
-#: The policy thread's SCHED_FIFO priority on the robot: one below the control thread's (50), above everything
-#: else, so the network runs as soon as a CPU is free and never ahead of the control thread on its CPU.
-POLICY_PRIORITY = 49
+#: The policy thread's SCHED_FIFO priority on the robot: one below the control thread's, above everything else, so
+#: the network runs as soon as a CPU is free and never ahead of the control thread on its CPU.
+POLICY_PRIORITY = CONTROL_PRIORITY - 1
 #: Steps whose wall time :meth:`PolicyThread.step_times_us` keeps (the newest), about 80 s at 50 Hz.
 STEP_TIMES_KEPT = 4096
 

@@ -218,12 +218,12 @@ class Session:
             built = [make(self.rundir.path, robot, self.policy.contract) for make in self.sink_factories]
             leg_map = JointMap.build(robot, self.policy.contract).leg_policy_to_sdk
             self.telemetry = TelemetryTap(built, leg_policy_to_sdk=leg_map)
+        rt = opts.realtime and self.clock is None
         if opts.policy_thread:
             # Before the real-time block too, so it does not inherit the control thread's CPU: on the robot's clock
             # it asks for a real-time priority of its own, one below the control thread's.
-            wall = opts.realtime and self.clock is None
-            self.policy_thread = PolicyThread(self.policy, priority=POLICY_PRIORITY if wall else None).start()
-        if opts.realtime and self.clock is None:
+            self.policy_thread = PolicyThread(self.policy, priority=POLICY_PRIORITY if rt else None).start()
+        if rt:
             # Before the driver opens DDS: the threads CycloneDDS starts inherit the priority, so received
             # states reach the reader on time even when the machine is busy.
             for w in self.rt.enter_context(realtime(cpu=opts.cpu)):
