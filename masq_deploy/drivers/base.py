@@ -74,7 +74,8 @@ STATE_U32_FIELDS: tuple[tuple[str, int], ...] = (("motor_lost", NUM_JOINTS), ("m
 COMMAND_FIELDS: tuple[str, ...] = ("q", "dq", "kp", "kd", "tau")
 
 
-def _slices(fields: tuple[tuple[str, int], ...]) -> dict[str, slice]:
+def field_slices(fields: tuple[tuple[str, int], ...]) -> dict[str, slice]:
+    """Each field's slice of a flat buffer that holds ``(name, size)`` fields one after the other."""
     out, at = {}, 0
     for name, n in fields:
         out[name] = slice(at, at + n)
@@ -83,8 +84,8 @@ def _slices(fields: tuple[tuple[str, int], ...]) -> dict[str, slice]:
 
 
 #: Where each field lies in :attr:`RobotState.f` and :attr:`RobotState.u`.
-STATE_FLOAT_SLICES = _slices(STATE_FLOAT_FIELDS)
-STATE_U32_SLICES = _slices(STATE_U32_FIELDS)
+STATE_FLOAT_SLICES = field_slices(STATE_FLOAT_FIELDS)
+STATE_U32_SLICES = field_slices(STATE_U32_FIELDS)
 _STATE_SCALARS = ("power_v", "power_a", "battery_soc")
 _STATE_ARRAYS = frozenset([n for n, _ in STATE_FLOAT_FIELDS if n not in _STATE_SCALARS]
                           + [n for n, _ in STATE_U32_FIELDS] + ["wireless_remote"])
@@ -110,7 +111,27 @@ class BufferFloat:
         getattr(obj, self.buffer)[self.at] = value
 
 
-class RobotState:
+class BufferViews:
+    """A record whose named arrays are views into its buffers: assigning one copies into the view, so the buffers
+    never move. A subclass names its arrays in ``_ARRAYS``."""
+
+    _ARRAYS: frozenset[str] = frozenset()
+
+    def __setattr__(self, name: str, value: object) -> None:
+        if name in self._ARRAYS:
+            getattr(self, name)[:] = value
+        else:
+            object.__setattr__(self, name, value)
+
+    def _assign(self, fields: dict[str, object]) -> None:
+        """Set each of ``fields``; a name the record does not have is a TypeError."""
+        for name, value in fields.items():
+            if not hasattr(self, name):
+                raise TypeError(f"{type(self).__name__} has no field {name!r}")
+            setattr(self, name, value)
+
+
+class RobotState(BufferViews):
     """One state sample in SI units, joints in SDK order.
 
     Every number lives in three preallocated buffers, so copying a sample is three copies and a driver fills it with
@@ -140,6 +161,7 @@ class RobotState:
             jumps by more than 1 says how many samples arrived since the last read (only the newest is kept).
     """
 
+    _ARRAYS = _STATE_ARRAYS
     power_v = BufferFloat("f", STATE_FLOAT_SLICES["power_v"].start)
     power_a = BufferFloat("f", STATE_FLOAT_SLICES["power_a"].start)
     battery_soc = BufferFloat("f", STATE_FLOAT_SLICES["battery_soc"].start)
@@ -157,16 +179,7 @@ class RobotState:
         self.stamp = 0.0
         self.tick = 0
         self.seq = 0
-        for name, value in fields.items():
-            if not hasattr(self, name):
-                raise TypeError(f"RobotState has no field {name!r}")
-            setattr(self, name, value)
-
-    def __setattr__(self, name: str, value: object) -> None:
-        if name in _STATE_ARRAYS:
-            getattr(self, name)[:] = value
-        else:
-            object.__setattr__(self, name, value)
+        self._assign(fields)
 
     def __repr__(self) -> str:
         return f"RobotState(seq={self.seq}, tick={self.tick}, stamp={self.stamp}, q={self.q.tolist()})"
@@ -187,7 +200,7 @@ class RobotState:
         return out
 
 
-class JointCommand:
+class JointCommand(BufferViews):
     """One command for the 12 motors, SDK order: tau = tau_ff + kp (q - q_m) + kd (dq - dq_m).
 
     The five arrays are the rows of one (5, 12) float64 buffer :attr:`buf` (:data:`COMMAND_FIELDS` order), so a copy
@@ -201,6 +214,8 @@ class JointCommand:
         tau: (12,) feed-forward torque (N m).
     """
 
+    _ARRAYS = frozenset(COMMAND_FIELDS)
+
     def __init__(self, **fields: object) -> None:
         object.__setattr__(self, "buf", np.zeros((len(COMMAND_FIELDS), NUM_JOINTS)))
         for i, name in enumerate(COMMAND_FIELDS):
@@ -209,12 +224,6 @@ class JointCommand:
             if name not in COMMAND_FIELDS:
                 raise TypeError(f"JointCommand has no field {name!r}")
             setattr(self, name, value)
-
-    def __setattr__(self, name: str, value: object) -> None:
-        if name in COMMAND_FIELDS:
-            getattr(self, name)[:] = value
-        else:
-            object.__setattr__(self, name, value)
 
     def __repr__(self) -> str:
         return "JointCommand(" + ", ".join(f"{n}={getattr(self, n).tolist()}" for n in COMMAND_FIELDS) + ")"

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from masq_deploy.drivers.base import STATE_FLOAT_FIELDS, STATE_U32_FIELDS, BufferFloat
+from masq_deploy.drivers.base import STATE_FLOAT_FIELDS, STATE_U32_FIELDS, BufferFloat, BufferViews, field_slices
 
 if TYPE_CHECKING:
     from masq_deploy.drivers.base import JointCommand, RobotState
@@ -75,15 +75,7 @@ _SNAPSHOT_SCALARS = frozenset(("power_v", "power_a", "battery_soc"))
 _SNAPSHOT_ARRAYS = frozenset(n for n, _ in SNAPSHOT_FIELDS) - _SNAPSHOT_SCALARS
 
 
-def _slices() -> dict[str, slice]:
-    out, at = {}, 0
-    for name, n in SNAPSHOT_FIELDS:
-        out[name] = slice(at, at + n)
-        at += n
-    return out
-
-
-_SNAPSHOT_SLICES = _slices()
+_SNAPSHOT_SLICES = field_slices(SNAPSHOT_FIELDS)
 #: Floats in a snapshot's row.
 SNAPSHOT_WIDTH = _SNAPSHOT_SLICES["battery"].stop
 _STATE_F = slice(0, sum(n for _, n in STATE_FLOAT_FIELDS))
@@ -91,7 +83,7 @@ _STATE_U = slice(_STATE_F.stop, _STATE_F.stop + sum(n for _, n in STATE_U32_FIEL
 _CMD = slice(_SNAPSHOT_SLICES["q_des"].start, _SNAPSHOT_SLICES["tau_ff"].stop)
 
 
-class TickSnapshot:
+class TickSnapshot(BufferViews):
     """One control tick, copied. Joint arrays are SDK order, leg arrays SDK leg order (FR, FL, RR, RL).
 
     Every array is a view into one float64 row (:attr:`row`, :data:`SNAPSHOT_FIELDS` order); assigning one copies
@@ -123,6 +115,7 @@ class TickSnapshot:
         health_level: The health monitors' level (0 OK, 1 WARN, 2 SIT, 3 DAMPING).
     """
 
+    _ARRAYS = _SNAPSHOT_ARRAYS
     power_v = BufferFloat("row", _SNAPSHOT_SLICES["power_v"].start)
     power_a = BufferFloat("row", _SNAPSHOT_SLICES["power_a"].start)
     battery_soc = BufferFloat("row", _SNAPSHOT_SLICES["battery_soc"].start)
@@ -136,16 +129,7 @@ class TickSnapshot:
         self.t, self.tick, self.mode, self.gait, self.health_level = 0.0, 0, "", "", 0
         #: Whether the tick came with a gait schedule (the loop runs a policy).
         self.scheduled = False
-        for name, value in fields.items():
-            if not hasattr(self, name):
-                raise TypeError(f"TickSnapshot has no field {name!r}")
-            setattr(self, name, value)
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name in _SNAPSHOT_ARRAYS:
-            getattr(self, name)[:] = value
-        else:
-            object.__setattr__(self, name, value)
+        self._assign(fields)
 
     def __repr__(self) -> str:
         return f"TickSnapshot(t={self.t}, tick={self.tick}, mode={self.mode!r}, gait={self.gait!r})"
