@@ -9,7 +9,10 @@ loop itself (``LoopTiming``). The figures are over the ticks spent walking (POLI
 In the same run, the baseline does the same work with the driver's I/O in the robot vendor's own Python style
 (generic cyclonedds serialization, per-field Python: ``vendor_style.py``) against a fresh fake robot.
 
-    python benchmarks/tick_cost.py [--seconds 10] [--repeats 1] [--out docs/results/tick_cost.md]
+    python benchmarks/tick_cost.py [--seconds 10] [--repeats 1] [--idle-states] [--out docs/results/tick_cost.md]
+
+As ``run`` does on the robot, the benchmark holds the CPUs out of their idle states for its runs
+(:func:`~masq_deploy.runtime.clock.wake_latency`, where permitted); ``--idle-states`` leaves them alone.
 
 The budget: p50 <= 150 us and p99 <= 400 us for the whole tick on this machine. The last line printed is the
 headline: ``tick_p50_us <ours> us ratio <baseline p50 / ours>`` (``--headline p99``: the same for p99;
@@ -19,6 +22,7 @@ headline: ``tick_p50_us <ours> us ratio <baseline p50 / ours>`` (``--headline p9
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import tempfile
@@ -38,6 +42,7 @@ from masq_deploy.config import load_robot_config  # noqa: E402
 from masq_deploy.drivers.go2.codec import FrameFilter, LowStateBuffer  # noqa: E402
 from masq_deploy.drivers.mujoco_sim.process import SimProcess, claim_domain  # noqa: E402
 from masq_deploy.drivers.mujoco_sim.simtime import sim_time_driver  # noqa: E402
+from masq_deploy.runtime.clock import wake_latency  # noqa: E402
 from masq_deploy.runtime.preflight import RunOptions  # noqa: E402
 from masq_deploy.runtime.session import run_session  # noqa: E402
 from masq_deploy.runtime.timing import SECTIONS  # noqa: E402
@@ -171,6 +176,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="write the results file here (default: print it)")
     parser.add_argument("--no-pin", action="store_true",
                         help="leave every thread on every CPU (default: the control thread alone on CPU 0)")
+    parser.add_argument("--idle-states", action="store_true",
+                        help="let idle CPUs halt (default: hold them out of idle states, as run does on the robot)")
     parser.add_argument("--headline", choices=("p50", "p99", "policy-p99"), default="p50",
                         help="what the last line gives (for ab_commits.py): the whole tick's p50 or p99, or the p99 "
                         "of the ticks with policy work")
@@ -178,6 +185,17 @@ def main() -> None:
     if args.seconds <= 0 or args.repeats < 1:
         parser.error("--seconds must be > 0 and --repeats >= 1")
 
+    with contextlib.ExitStack() as held:
+        refused = [] if args.idle_states else held.enter_context(wake_latency())
+        runs, hot, cold = _measure_all(args)
+    idle = ("Idle CPUs were left to halt (`--idle-states`). " if args.idle_states else
+            "Idle CPUs were not held out of their idle states (no write access to the PM QoS device). " if refused else
+            "Idle CPUs were held out of their idle states (polling), as `run` does on the robot. ")
+    report(args, runs, hot, cold, idle)
+
+
+def _measure_all(args: argparse.Namespace) -> tuple[dict[str, list[dict]], float, float]:
+    """Every run of both variants, alternating, then the host's cold factor."""
     with tempfile.TemporaryDirectory(prefix="masq-tick-cost-") as tmp:
         work = Path(tmp)
         for xdg in ("XDG_CACHE_HOME", "XDG_DATA_HOME", "XDG_CONFIG_HOME", "XDG_STATE_HOME"):
@@ -193,6 +211,11 @@ def main() -> None:
                       flush=True)
 
     hot, cold = host_cold_factor(pin=not args.no_pin)
+    return runs, hot, cold
+
+
+def report(args: argparse.Namespace, runs: dict[str, list[dict]], hot: float, cold: float, idle: str) -> None:
+    """Print (or write) the results file and the headline line."""
     ours = np.concatenate([r["compute"] for r in runs["masq-deploy"]])
     base = np.concatenate([r["compute"] for r in runs["vendor-style"]])
     (p50, p99), (b50, b99) = _stats(ours), _stats(base)
@@ -208,7 +231,8 @@ def main() -> None:
     else:
         thread_line = "The policy ran inline, on the control thread."
     cmd = "python benchmarks/tick_cost.py" + (f" --seconds {args.seconds:g}" if args.seconds != 10 else "") + (
-        f" --repeats {args.repeats}" if args.repeats != 1 else "") + (" --no-pin" if args.no_pin else "")
+        f" --repeats {args.repeats}" if args.repeats != 1 else "") + (" --no-pin" if args.no_pin else "") + (
+        " --idle-states" if args.idle_states else "")
     lines = [
         "# Control tick cost",
         "",
@@ -218,7 +242,7 @@ def main() -> None:
         f"{args.seconds:g} s per run, {args.repeats} run(s) per variant. Microseconds of wall time per 2 ms tick, "
         "over the walking ticks. " + ("The control thread runs alone on CPU 0, everything else on the other CPUs. "
                                       if not args.no_pin else "Every thread may run on every CPU. ")
-        + "The baseline is the same loop with the driver's I/O in the robot vendor's Python "
+        + idle + "The baseline is the same loop with the driver's I/O in the robot vendor's Python "
         "style (generic cyclonedds serialization, per-field Python): `benchmarks/vendor_style.py`.",
         "",
         *table(runs),

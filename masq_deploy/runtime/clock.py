@@ -9,6 +9,7 @@ import contextlib
 import gc
 import logging
 import os
+import struct
 import time
 from collections.abc import Iterator
 from typing import Protocol
@@ -124,11 +125,59 @@ def set_realtime(priority: int | None = CONTROL_PRIORITY, cpu: int | None = None
     return warnings
 
 
+#: The kernel's CPU wake-up latency request (PM QoS): while a process keeps it open with a value written, no CPU
+#: enters an idle state that takes longer than that (us) to leave.
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
 @contextlib.contextmanager
-def realtime(priority: int | None = CONTROL_PRIORITY, cpu: int | None = None) -> Iterator[list[str]]:
-    """:func:`set_realtime` for the calling thread, put back as it was on exit.
+def wake_latency(us: int = 0, device: str = CPU_LATENCY_DEVICE) -> Iterator[list[str]]:
+    """Hold every CPU out of idle states slower than ``us`` to leave, for the block (released on exit).
+
+    A CPU that goes idle between two ticks and halts comes back late and with its caches cold: on a virtual
+    machine a halted CPU is handed back to the hypervisor, which runs other work on the core; a Jetson's deeper idle
+    states power parts of the core down. With 0 an idle CPU polls instead, so the next tick starts at once and its
+    code runs warmer. The price is power: no core sleeps while the block runs. The request is the system's, not the
+    thread's; it needs root (``cyclictest`` holds the same one).
+
+    Args:
+        us: Longest exit latency allowed (us); 0 keeps idle CPUs polling.
+        device: The PM QoS device (a test's file stands in for it).
+
+    Yields:
+        One-line warnings for what was not permitted (also logged); empty when the request is held.
+    """
+    warnings = []
+    fd = None
+    try:
+        fd = os.open(device, os.O_WRONLY)
+        os.write(fd, struct.pack("i", us))
+    except OSError as exc:
+        if fd is not None:
+            os.close(fd)
+            fd = None
+        warnings.append(f"CPU idle states not held ({device}: {exc.strerror or exc}); ticks may start later and "
+                        "run slower")
+    for w in warnings:
+        log.warning(w)
+    try:
+        yield warnings
+    finally:
+        if fd is not None:
+            os.close(fd)
+
+
+@contextlib.contextmanager
+def realtime(priority: int | None = CONTROL_PRIORITY, cpu: int | None = None,
+             wake_latency_us: int | None = 0) -> Iterator[list[str]]:
+    """:func:`set_realtime` for the calling thread, and :func:`wake_latency` for every CPU, put back as they were
+    on exit.
 
     Threads started inside the block (CycloneDDS's receive threads among them) inherit the priority.
+
+    Args:
+        priority, cpu: As :func:`set_realtime`.
+        wake_latency_us: As :func:`wake_latency`'s ``us``; None leaves the CPUs' idle states alone.
 
     Yields:
         The warnings for what was not permitted.
@@ -137,7 +186,11 @@ def realtime(priority: int | None = CONTROL_PRIORITY, cpu: int | None = None) ->
     param = os.sched_getparam(0)
     affinity = os.sched_getaffinity(0)
     try:
-        yield set_realtime(priority, cpu)
+        with contextlib.ExitStack() as idle:
+            warnings = set_realtime(priority, cpu)
+            if wake_latency_us is not None:
+                warnings += idle.enter_context(wake_latency(wake_latency_us))
+            yield warnings
     finally:
         with contextlib.suppress(OSError):
             os.sched_setscheduler(0, policy, param)
