@@ -15,6 +15,8 @@ from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
 
 from masq_deploy.cli import main
 from masq_deploy.config import load_robot_config
+from masq_deploy.drivers.go2.go2 import Go2Driver
+from masq_deploy.drivers.mujoco_sim.command_latency import load_command_log
 from masq_deploy.runtime.onnx_policy import OnnxPolicy
 from masq_deploy.runtime.operator import OperatorInput
 from masq_deploy.runtime.session import RunOptions, run_session
@@ -112,7 +114,8 @@ def test_nan_action_damps_on_the_tick_it_comes_back_over_dds(tmp_path, example_p
     def on_tick(loop) -> None:
         ticks[loop.tick_count] = (loop.sup.mode.value, loop.clock.now(), loop.policy_steps)
 
-    result, stats = _hil(tmp_path, None, policy=probe, on_tick=on_tick)
+    log_path = tmp_path / "applied.npz"
+    result, stats = _hil(tmp_path, None, policy=probe, on_tick=on_tick, sim_args=[f"--command-log={log_path}"])
     # The 19th step's targets went out on tick t19; the 20th, a policy period later (handed to the policy thread one
     # tick before, as a run steps it), came back NaN: DAMPING on that tick, POLICY on the one before.
     t19 = min(k for k, (_, _, n) in ticks.items() if n == 19)
@@ -124,6 +127,17 @@ def test_nan_action_damps_on_the_tick_it_comes_back_over_dds(tmp_path, example_p
     assert ev["t"] == pytest.approx(ticks[due][1], abs=1e-6), (ticks[due], ev)
     assert ticks[due][1] - ticks[due - 1][1] == pytest.approx(TICK_S, abs=1e-9)
     assert stats.lowcmd_bad_crc == 0
+    # What the fake robot's motors acted on, from its own log of the frames that reached them (by CRC): the walking
+    # targets up to the fault's instant, and from that instant to the end of the run only the damping frame
+    # (kp 0, the config's damping kd, nothing measured in it), the one the driver's watchdog would send.
+    applied = load_command_log(log_path)
+    damping_crc = Go2Driver(ROBOT).watchdog_crc
+    fault_ms = round(ticks[due][1] * 1e3)
+    before = applied.crc[applied.applied_ms < fault_ms]
+    after = applied.crc[applied.applied_ms >= fault_ms]
+    assert before.size > 100 and damping_crc not in before.tolist()
+    assert after.size >= 1 and set(after.tolist()) == {damping_crc}, (after[:5], damping_crc)
+    assert applied.applied_ms[applied.applied_ms >= fault_ms][0] == fault_ms
 
 
 def test_estop_damps_on_the_next_tick_over_dds(tmp_path, example_policy_path) -> None:
