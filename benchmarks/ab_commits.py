@@ -8,8 +8,8 @@ With ``--out`` the table goes to a Markdown file with the command, the commits a
 Usage: ``python benchmarks/ab_commits.py --base REV [--rounds 2] [--out FILE] [--bench-from-head] BENCH.py [BENCH
 ARGS...]`` (its own options before BENCH.py; everything after it goes to the benchmark). With ``--bench-from-head``
 both sides run this checkout's copy of ``benchmarks/``, for a benchmark newer than the base commit. With
-``--base-args "ARGS"`` the base side's runs get these benchmark arguments too: ``--base HEAD --base-args
-"--idle-states"`` compares one setting against another on the same code.
+``--base-args=ARGS`` the base side's runs get these benchmark arguments too (with ``=``, as they begin with a dash):
+``--base HEAD --base-args=--idle-states`` compares one setting against another on the same code.
 """
 
 from __future__ import annotations
