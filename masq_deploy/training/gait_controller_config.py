@@ -163,12 +163,17 @@ class GaitControllerConfig:
         shortened from 1.0 m to 0.06 m in 10 s on the model while the rest kept it on its feet). Over the probes
         of 14 robots (damping 0.05-2.0, armature 0.005-0.04, friction loss 0.05-0.7, motor strength 0.85-1.1,
         payload -0.5-2.5 kg) by 6 scenarios it walked 75 of 84 against the plain controller's 59.
+
+        Its bound lifts its feet as high as a trot does (:data:`PRIVILEGED_BOUND`), and its pace levels the trunk
+        harder (:data:`PRIVILEGED_PACE`).
         """
         cfg = cls(swing_vel_ff=1.0, damping_ff=1.0, friction_ff=1.0, privileged=True, ground_follow=GROUND_FOLLOW)
         overrides = {gait: dict(fields) for gait, fields in cfg.gait_overrides.items()}
         overrides["trot"]["swing_vel_ff"] = 0.5
         overrides["trot"]["passive_fade_vx"] = TROT_PASSIVE_FADE_VX
         overrides["bound"]["swing_vel_ff"] = 0.0
+        overrides["bound"].update(PRIVILEGED_BOUND)
+        overrides["pace"].update(PRIVILEGED_PACE)
         return dataclasses.replace(cfg, gait_overrides=overrides)
 
 
@@ -195,6 +200,16 @@ _TUNABLE = {f.name for f in dataclasses.fields(GaitControllerConfig)} - {"kp", "
 #: the wide set, all of it at 1.0 m/s made 18 of them fall in trot_1.0 (4 with none), while none of it at 0.5 m/s
 #: left 21 short of 4.0 m in trot_0.5 (5 with all of it); fading from 0.5 to 1.0 m/s fell in 4 and left 5 short.
 TROT_PASSIVE_FADE_VX = (0.5, 1.0)
+
+#: The privileged teacher's bound: its feet rise 0.08 m, not the plain bound's 0.05. In bound_0.3 on 30 robots of the
+#: wide set (``evaluate --gauntlet --expert privileged``) it fell on 4 and passed 20 (seed 0; 0.05 m: fell on 20,
+#: passed 9) and fell on 8, passed 14 (seed 1; 0.05 m: 20 and 7), and both held-out robots passed (0.05 m: one).
+#: 0.07 m passed 13 and 0.09 m 21 (seed 0).
+PRIVILEGED_BOUND = {"swing_height": 0.08}
+#: The privileged teacher's pace: the stance legs over-correct the tilt 2.5 times with 0.15 s of rate, not 2 and
+#: 0.1. In pace_0.3 on the same robots it fell on 6, passed 24 (seed 0; before: 14 and 16) and fell on 11, passed 19
+#: (seed 1; before: 14 and 16); a gain of 1.5 passed 4, 3.0 passed 18.
+PRIVILEGED_PACE = {"tilt_gain": 2.5, "tilt_rate_gain": 0.15}
 
 #: The privileged teacher's ground following (:attr:`GaitControllerConfig.ground_follow`).
 GROUND_FOLLOW = 0.02
