@@ -164,8 +164,8 @@ class GaitControllerConfig:
         of 14 robots (damping 0.05-2.0, armature 0.005-0.04, friction loss 0.05-0.7, motor strength 0.85-1.1,
         payload -0.5-2.5 kg) by 6 scenarios it walked 75 of 84 against the plain controller's 59.
 
-        Its bound lifts its feet as high as a trot does (:data:`PRIVILEGED_BOUND`), and its pace levels the trunk
-        harder (:data:`PRIVILEGED_PACE`).
+        Its bound lifts its feet as high as a trot does and steps with a firmer hold on its speed
+        (:data:`PRIVILEGED_BOUND`), and its pace levels the trunk harder (:data:`PRIVILEGED_PACE`).
         """
         cfg = cls(swing_vel_ff=1.0, damping_ff=1.0, friction_ff=1.0, privileged=True, ground_follow=GROUND_FOLLOW)
         overrides = {gait: dict(fields) for gait, fields in cfg.gait_overrides.items()}
@@ -204,8 +204,11 @@ TROT_PASSIVE_FADE_VX = (0.5, 1.0)
 #: The privileged teacher's bound: its feet rise 0.08 m, not the plain bound's 0.05. In bound_0.3 on 30 robots of the
 #: wide set (``evaluate --gauntlet --expert privileged``) it fell on 4 and passed 20 (seed 0; 0.05 m: fell on 20,
 #: passed 9) and fell on 8, passed 14 (seed 1; 0.05 m: 20 and 7), and both held-out robots passed (0.05 m: one).
-#: 0.07 m passed 13 and 0.09 m 21 (seed 0).
-PRIVILEGED_BOUND = {"swing_height": 0.08}
+#: 0.07 m passed 13 and 0.09 m 21 (seed 0). Most of the rest drifted backward on slippery feet, not fell: a Raibert
+#: gain of 0.2 (not 0.3) with a sweep correction of up to 0.4 m/s (not 0.2) then passed 22 and 21 (seeds 0 and 1),
+#: falling on 3 of each.
+#: The gain alone passed 15 and fell on 1; 0.2 m/s with an integral gain of 4 passed 14 (seed 0).
+PRIVILEGED_BOUND = {"swing_height": 0.08, "raibert_gain": 0.2, "vel_max": 0.4}
 #: The privileged teacher's pace: the stance legs over-correct the tilt 2.5 times with 0.15 s of rate, not 2 and
 #: 0.1. In pace_0.3 on the same robots it fell on 6, passed 24 (seed 0; before: 14 and 16) and fell on 11, passed 19
 #: (seed 1; before: 14 and 16); a gain of 1.5 passed 4, 3.0 passed 18.
