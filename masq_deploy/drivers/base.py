@@ -113,9 +113,10 @@ class BufferFloat:
 
 class BufferViews:
     """A record whose named arrays are views into its buffers: assigning one copies into the view, so the buffers
-    never move. A subclass names its arrays in ``_ARRAYS``."""
+    never move. A subclass names its arrays in ``_ARRAYS``, and every field its constructor takes in ``_FIELDS``."""
 
     _ARRAYS: frozenset[str] = frozenset()
+    _FIELDS: frozenset[str] = frozenset()
 
     def __setattr__(self, name: str, value: object) -> None:
         if name in self._ARRAYS:
@@ -124,9 +125,10 @@ class BufferViews:
             object.__setattr__(self, name, value)
 
     def _assign(self, fields: dict[str, object]) -> None:
-        """Set each of ``fields``; a name the record does not have is a TypeError."""
+        """Set each of ``fields``; a name that is not one of the record's fields (its buffers and methods are not) is
+        a TypeError."""
         for name, value in fields.items():
-            if not hasattr(self, name):
+            if name not in self._FIELDS:
                 raise TypeError(f"{type(self).__name__} has no field {name!r}")
             setattr(self, name, value)
 
@@ -162,6 +164,7 @@ class RobotState(BufferViews):
     """
 
     _ARRAYS = _STATE_ARRAYS
+    _FIELDS = _STATE_ARRAYS | frozenset((*_STATE_SCALARS, "stamp", "tick", "seq"))
     power_v = BufferFloat("f", STATE_FLOAT_SLICES["power_v"].start)
     power_a = BufferFloat("f", STATE_FLOAT_SLICES["power_a"].start)
     battery_soc = BufferFloat("f", STATE_FLOAT_SLICES["battery_soc"].start)
@@ -214,16 +217,13 @@ class JointCommand(BufferViews):
         tau: (12,) feed-forward torque (N m).
     """
 
-    _ARRAYS = frozenset(COMMAND_FIELDS)
+    _ARRAYS = _FIELDS = frozenset(COMMAND_FIELDS)
 
     def __init__(self, **fields: object) -> None:
         object.__setattr__(self, "buf", np.zeros((len(COMMAND_FIELDS), NUM_JOINTS)))
         for i, name in enumerate(COMMAND_FIELDS):
             object.__setattr__(self, name, self.buf[i])
-        for name, value in fields.items():
-            if name not in COMMAND_FIELDS:
-                raise TypeError(f"JointCommand has no field {name!r}")
-            setattr(self, name, value)
+        self._assign(fields)
 
     def __repr__(self) -> str:
         return "JointCommand(" + ", ".join(f"{n}={getattr(self, n).tolist()}" for n in COMMAND_FIELDS) + ")"

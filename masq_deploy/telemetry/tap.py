@@ -116,6 +116,8 @@ class TickSnapshot(BufferViews):
     """
 
     _ARRAYS = _SNAPSHOT_ARRAYS
+    _FIELDS = _SNAPSHOT_ARRAYS | _SNAPSHOT_SCALARS | frozenset(
+        ("t", "tick", "mode", "gait", "health_level", "scheduled"))
     power_v = BufferFloat("row", _SNAPSHOT_SLICES["power_v"].start)
     power_a = BufferFloat("row", _SNAPSHOT_SLICES["power_a"].start)
     battery_soc = BufferFloat("row", _SNAPSHOT_SLICES["battery_soc"].start)

@@ -6,6 +6,7 @@ import pytest
 from masq_deploy.drivers.base import JointCommand, RobotState
 from masq_deploy.drivers.go2.codec import LowCmdBuffer, LowStateBuffer
 from masq_deploy.drivers.go2.fastpath import CommandScatter, StateGather, element_index
+from masq_deploy.telemetry.tap import TickSnapshot
 
 
 def _random_lowstate(seed: int) -> LowStateBuffer:
@@ -80,6 +81,14 @@ def test_state_fields_are_views_of_its_buffers_and_assignment_copies():
     np.testing.assert_array_equal(other.f, st.f)
     with pytest.raises(TypeError, match="no field 'bogus'"):
         RobotState(bogus=1)
+
+
+@pytest.mark.parametrize(("record", "name"), [(RobotState, "f"), (RobotState, "copy_from"), (JointCommand, "buf"),
+                                              (TickSnapshot, "row"), (TickSnapshot, "tau_pred_x")])
+def test_a_constructor_refuses_a_buffer_or_a_method_as_a_field(record, name):
+    # Taken as a field, a buffer would be replaced under the views that point into it.
+    with pytest.raises(TypeError, match=f"{record.__name__} has no field '{name}'"):
+        record(**{name: np.zeros(3)})
 
 
 def test_command_finiteness_and_damping_on_the_one_buffer():
