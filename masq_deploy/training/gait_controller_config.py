@@ -206,8 +206,7 @@ TROT_PASSIVE_FADE_VX = (0.5, 1.0)
 #: passed 9) and fell on 8, passed 14 (seed 1; 0.05 m: 20 and 7), and both held-out robots passed (0.05 m: one).
 #: 0.07 m passed 13 and 0.09 m 21 (seed 0). Most of the rest drifted backward on slippery feet, not fell: a Raibert
 #: gain of 0.2 (not 0.3) with a sweep correction of up to 0.4 m/s (not 0.2) then passed 22 and 21 (seeds 0 and 1),
-#: falling on 3 of each.
-#: The gain alone passed 15 and fell on 1; 0.2 m/s with an integral gain of 4 passed 14 (seed 0).
+#: falling on 3 of each. The gain alone passed 15 and fell on 1; 0.2 m/s with an integral gain of 4 passed 14 (seed 0).
 PRIVILEGED_BOUND = {"swing_height": 0.08, "raibert_gain": 0.2, "vel_max": 0.4}
 #: The privileged teacher's pace: the stance legs over-correct the tilt 2.5 times with 0.15 s of rate, not 2 and
 #: 0.1. In pace_0.3 on the same robots it fell on 6, passed 24 (seed 0; before: 14 and 16) and fell on 11, passed 19
