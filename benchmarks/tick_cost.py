@@ -185,8 +185,7 @@ def main() -> None:
     if args.seconds <= 0 or args.repeats < 1:
         parser.error("--seconds must be > 0 and --repeats >= 1")
 
-    with contextlib.ExitStack() as held:
-        refused = [] if args.idle_states else held.enter_context(wake_latency())
+    with contextlib.nullcontext([]) if args.idle_states else wake_latency() as refused:
         runs, hot, cold = _measure_all(args)
     idle = ("Idle CPUs were left to halt (`--idle-states`). " if args.idle_states else
             "Idle CPUs were not held out of their idle states (no write access to the PM QoS device). " if refused else
