@@ -14,6 +14,9 @@ from pathlib import Path
 import pytest
 from dds_helpers import patient_config_file
 
+from masq_deploy.config import load_robot_config
+from masq_deploy.drivers.go2.go2 import Go2Driver
+from masq_deploy.drivers.mujoco_sim.command_latency import load_command_log
 from masq_deploy.drivers.mujoco_sim.sim_summary import SimSummary
 
 REPO = Path(__file__).resolve().parent.parent
@@ -117,9 +120,10 @@ def test_dry_run_auto_stands_walks_sits_and_exits_zero(tmp_path: Path, example_p
 
 def test_a_dry_run_prints_its_mode_changes_and_a_fault_but_no_detail(tmp_path: Path) -> None:
     # A joint reads NaN 3 s in, while walking: the run damps and exits 1, and the console says so.
+    applied = tmp_path / "applied.npz"
     proc = subprocess.run(
         _cli("dry-run", "--auto", "--duration", "8", "--runs", str(tmp_path), "--no-record",
-             "--sim-arg=--fault=3:nan_joint:4"),
+             "--sim-arg=--fault=3:nan_joint:4", f"--sim-arg=--command-log={applied}"),
         capture_output=True, text=True, timeout=180, cwd=REPO,
     )
     assert proc.returncode == 1, proc.stdout + proc.stderr
@@ -139,6 +143,14 @@ def test_a_dry_run_prints_its_mode_changes_and_a_fault_but_no_detail(tmp_path: P
     # Every record at INFO and up is in run.log, the limits' detail too.
     log = (run_dir / "run.log").read_text()
     assert "rate_limit: target change limited per tick" in log and "bad_state: q holds NaN or Inf" in log
+    # The command log asked of the fake robot is the one the dry run read (its latency line) and it is kept: from
+    # the fault's instant on, its motors acted only on the driver's damping frame.
+    assert "command latency (LowState tick to motors" in proc.stdout, proc.stdout
+    log = load_command_log(applied)
+    fault_ms = round(next(e for e in events if e["kind"] == "bad_state")["t"] * 1e3)
+    after = log.crc[log.applied_ms >= fault_ms]
+    assert after.size >= 1 and set(after.tolist()) == {Go2Driver(load_robot_config("go2")).watchdog_crc}
+    assert log.crc[log.applied_ms < fault_ms].size > 100
 
 
 @pytest.mark.realtime

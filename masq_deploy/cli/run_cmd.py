@@ -271,6 +271,16 @@ def run(args: argparse.Namespace) -> int:
     return _session(args, opts, checked, truth=args.shadow).exit_code
 
 
+def _asked_command_log(sim_args: list[str]) -> Path | None:
+    """The ``--command-log`` file given to the fake robot among ``--sim-arg`` values, if one is."""
+    for i, arg in enumerate(sim_args):
+        if arg.startswith("--command-log="):
+            return Path(arg.partition("=")[2])
+        if arg == "--command-log" and i + 1 < len(sim_args):
+            return Path(sim_args[i + 1])
+    return None
+
+
 @command(
     "dry-run", help="the run path against the fake robot, started here over DDS on loopback", add_arguments=_add_dry
 )
@@ -299,8 +309,12 @@ def dry_run(args: argparse.Namespace) -> int:
 
         dynamics = resolve_dynamics(args.dynamics)
     logs = tempfile.TemporaryDirectory(prefix="masq-dry-run-")
-    command_log = Path(logs.name) / "commands.npz"
-    sim_args = [f"--clock={args.clock}", *args.sim_arg, f"--command-log={command_log}"]
+    # A log asked for with --sim-arg is the one read, and it stays; else one in a directory that goes at the end.
+    command_log = _asked_command_log(args.sim_arg)
+    sim_args = [f"--clock={args.clock}", *args.sim_arg]
+    if command_log is None:
+        command_log = Path(logs.name) / "commands.npz"
+        sim_args.append(f"--command-log={command_log}")
     if dynamics is not None:
         (Path(logs.name) / "dynamics.json").write_text(json.dumps(dynamics.to_dict(), indent=2) + "\n")
         sim_args.append(f"--dynamics={Path(logs.name) / 'dynamics.json'}")
