@@ -8,7 +8,7 @@ driver's own, so the two loops differ only in how a frame becomes numbers and nu
 
 The CRC is the one thing the baseline does not do the vendor's way: its pure-Python word loop would cost
 milliseconds. It packs every field into the C struct in Python (the SDK's ``struct.pack`` of each field) and runs
-masq-deploy's CRC over the result, which flatters the baseline.
+masq-deploy's CRC (compiled where it was built) over the result, which flatters the baseline.
 """
 
 from __future__ import annotations

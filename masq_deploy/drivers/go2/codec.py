@@ -29,6 +29,7 @@ import numpy as np
 from cyclonedds.idl import IdlStruct
 
 from masq_deploy.drivers.base import NO_POSITION
+from masq_deploy.drivers.go2 import compiled
 from masq_deploy.drivers.go2.cdr_layout import (
     CDR_LE,
     ENCAPSULATION_SIZE,
@@ -97,6 +98,10 @@ class _Frame:
         if lay.has_crc:
             self._crc = WordCrc(self._c_words.size - 1)
             self._crc_src = self._c_u8[:-4]
+        # The compiled codec, where it was loaded (see compiled.py): the same copies, mask and CRC in one call each.
+        self._wire = compiled.WIRE
+        self._plan = np.array(lay.runs, dtype=np.int64).tobytes()
+        self._mask_u8 = lay.pad_mask.view(np.uint8)
 
     # -- wire side ------------------------------------------------------------------------------
 
@@ -110,6 +115,9 @@ class _Frame:
             Read-only view of the full serialized sample (header included), valid until the next
             ``encode`` of this buffer; ``bytes(...)`` it to keep it.
         """
+        if self._wire is not None:
+            self._wire.pack(self._c_u8, self._frame, self._plan, self._mask_u8, fill_crc and self.layout.has_crc)
+            return self._frame_ro
         w = self._c_words
         np.bitwise_and(w, self._mask, out=w)
         if fill_crc and self.layout.has_crc:
@@ -132,6 +140,31 @@ class _Frame:
             FrameError: ``data`` is not little-endian plain CDR or has the wrong length; the record is then
                 left as it was.
         """
+        src = self._frame_bytes(data)
+        if self._wire is not None:
+            self._wire.unpack(src, self._c_u8, self._plan, self._mask_u8, False)
+            return self
+        c = self._c_mv
+        for c_slice, f_slice in self._runs:
+            c[c_slice] = src[f_slice]
+        w = self._c_words
+        np.bitwise_and(w, self._mask, out=w)
+        return self
+
+    def update_checked(self, data: bytes | bytearray | memoryview | np.ndarray) -> bool:
+        """:meth:`update`, then :meth:`crc_ok`: whether the decoded record's CRC holds (LowCmd and LowState).
+
+        Raises:
+            FrameError: as :meth:`update`.
+        """
+        if not self.layout.has_crc:
+            raise TypeError(f"{self.layout.name} has no crc field")
+        if self._wire is None:
+            return self.update(data).crc_ok()
+        return self._wire.unpack(self._frame_bytes(data), self._c_u8, self._plan, self._mask_u8, True)
+
+    def _frame_bytes(self, data: bytes | bytearray | memoryview | np.ndarray) -> memoryview:
+        """``data`` as bytes, once its header and length are what this type's frames have (else FrameError)."""
         lay = self.layout
         src = memoryview(data)
         if src.format != "B" or src.ndim != 1:
@@ -147,12 +180,7 @@ class _Frame:
             raise FrameError(f"{lay.name} frame: expected encapsulation header 00 01 (little-endian CDR), got {got}")
         if n != lay.frame_size:
             raise FrameError(f"{lay.name} frame: expected {lay.frame_size} bytes, got {n}")
-        c = self._c_mv
-        for c_slice, f_slice in self._runs:
-            c[c_slice] = src[f_slice]
-        w = self._c_words
-        np.bitwise_and(w, self._mask, out=w)
-        return self
+        return src
 
     def crc_ok(self) -> bool:
         """Whether the record's ``crc`` matches its content (LowCmd and LowState; other types raise TypeError)."""
@@ -412,11 +440,11 @@ class FrameFilter:
         for frame in frames:
             stats[self._received] += 1
             try:
-                scratch.update(frame)
+                ok = scratch.update_checked(frame)
             except FrameError:
                 stats[self._bad_frame] += 1
                 continue
-            if not scratch.crc_ok():
+            if not ok:
                 stats[self._bad_crc] += 1
                 continue
             valid += 1

@@ -10,6 +10,9 @@ polynomial in C, but reflected: it takes each byte least significant bit first a
 bit-reversed. So the message goes in with every byte's bits reversed (``bytes.translate``), the register starts
 at all ones (zlib's ``value=0``, which it inverts), and zlib's result is inverted back (it xors all ones on the way
 out) and bit-reversed. With the words' byte reversal that is four C calls, a few microseconds for either message.
+
+Where the compiled wire codec was built (:mod:`~masq_deploy.drivers.go2.compiled`), it computes the same CRC in one
+call, a word at a time through four tables; what is here is then the reference it is tested against.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ from __future__ import annotations
 import zlib
 
 import numpy as np
+
+from masq_deploy.drivers.go2 import compiled
 
 POLY = 0x04C11DB7
 """CRC-32 generator polynomial (MSB-first form)."""
@@ -45,7 +50,8 @@ def _crc_of_big_endian_words(data: bytes) -> int:
 class WordCrc:
     """The CRC of fixed-length word messages, with its own scratch array (no allocation but the bytes zlib reads).
 
-    One instance is not thread-safe; give each thread (each frame buffer) its own.
+    One instance is not thread-safe; give each thread (each frame buffer) its own. It computes through the compiled
+    codec where that was loaded when the instance was made, through zlib otherwise.
 
     Args:
         n_words: Number of uint32 words each call covers.
@@ -57,6 +63,7 @@ class WordCrc:
         self.n_words = n_words
         """Words covered per call."""
         self._big_endian = np.empty(n_words, dtype=">u4")
+        self._wire = compiled.WIRE
 
     def of_bytes(self, data: np.ndarray) -> int:
         """CRC of ``4 * n_words`` bytes holding little-endian words.
@@ -67,6 +74,10 @@ class WordCrc:
         Returns:
             The CRC, 0 <= crc < 2**32.
         """
+        if self._wire is not None:
+            if data.size != 4 * self.n_words:
+                raise ValueError(f"expected {4 * self.n_words} bytes, got {data.size}")
+            return self._wire.crc(data)
         # The copy into a big-endian array reverses each word's bytes on the way.
         np.copyto(self._big_endian, data.view("<u4"))
         return _crc_of_big_endian_words(self._big_endian.tobytes())
@@ -76,6 +87,8 @@ def _crc_of_bytes(data: np.ndarray) -> int:
     """CRC of a uint8 array of little-endian words (length a multiple of 4)."""
     if data.size == 0:
         return INIT
+    if compiled.WIRE is not None:
+        return compiled.WIRE.crc(np.ascontiguousarray(data))
     return _crc_of_big_endian_words(np.ascontiguousarray(data).view("<u4").astype(">u4").tobytes())
 
 

@@ -5,6 +5,9 @@ RobotState keeps them in three flat buffers (:data:`~masq_deploy.drivers.base.ST
 by field costs a numpy call per field, about 1 us each on a small computer. Here the element indices of every field
 are worked out once from the record's own layout, so a state is filled by one gather per source type (float32,
 int16, uint8, uint32) and a command goes out by one scatter.
+
+Where the compiled wire codec was loaded (:mod:`~masq_deploy.drivers.go2.compiled`), the float fields are one gather
+call over a plan of (element, byte offset, type), and a command one call that also checks it and clamps its torque.
 """
 
 from __future__ import annotations
@@ -19,7 +22,11 @@ from masq_deploy.drivers.base import (
     JointCommand,
     RobotState,
 )
+from masq_deploy.drivers.go2 import compiled
 from masq_deploy.drivers.go2.codec import LowCmdBuffer, LowStateBuffer
+
+#: The compiled gather's type codes, by the numpy type the record holds.
+_KINDS = {np.dtype("<f4"): 0, np.dtype("<i2"): 1, np.dtype(np.uint8): 2, np.dtype("<u4"): 3}
 
 
 def element_index(base: np.ndarray, view: np.ndarray, itemsize: int) -> np.ndarray:
@@ -85,6 +92,16 @@ class StateGather:
         self._tick_at = int(element_index(rec, c["tick"], 4)[0])
         remote = element_index(rec, frame.wireless_remote, 1)
         self._remote = slice(int(remote[0]), int(remote[-1]) + 1)
+        self._wire = compiled.WIRE
+        # The same float copies as one plan for the compiled gather: (element of f, byte offset, type).
+        plan = []
+        for dst, index, dtype in ((self._f32_to, self._f32_index, self._f32.dtype),
+                                  (self._force_to, self._force_index, self._i16.dtype),
+                                  (self._u8_to, self._u8_index, self._u8.dtype)):
+            elements = range(dst.start, dst.start + index.size)
+            plan += [(i, int(at) * dtype.itemsize, _KINDS[dtype]) for i, at in zip(elements, index, strict=True)]
+        self._plan = np.array(plan, dtype=np.int64).tobytes()
+        self._rec_u8 = self._u8
 
     def tick(self) -> int:
         """The record's ``tick`` (ms)."""
@@ -93,9 +110,12 @@ class StateGather:
     def fill(self, state: RobotState) -> None:
         """Copy the record's numbers into ``state`` (everything but ``stamp`` and ``seq``)."""
         f = state.f
-        f[self._f32_to] = self._f32[self._f32_index]
-        f[self._force_to] = self._i16[self._force_index]
-        f[self._u8_to] = self._u8[self._u8_index]
+        if self._wire is not None:
+            self._wire.gather_f64(self._rec_u8, f, self._plan)
+        else:
+            f[self._f32_to] = self._f32[self._f32_index]
+            f[self._force_to] = self._i16[self._force_index]
+            f[self._u8_to] = self._u8[self._u8_index]
         state.u[:] = self._u32[self._u32_index]
         state.wireless_remote[:] = self._u8[self._remote]
         state.tick = int(self._u32[self._tick_at])
@@ -106,13 +126,38 @@ class CommandScatter:
 
     Args:
         frame: The record commands are written into.
+        tau_max: (12,) torque limits (N m) that :meth:`send` clamps to; None: 0 (only :meth:`put` is used).
     """
 
-    def __init__(self, frame: LowCmdBuffer) -> None:
+    def __init__(self, frame: LowCmdBuffer, tau_max: np.ndarray | None = None) -> None:
         rec = frame._record
         self._f32 = rec.view("<f4").reshape(-1)
         self._index = np.stack([element_index(rec, getattr(frame, name)[:NUM_JOINTS], 4) for name in COMMAND_FIELDS])
+        self._wire = compiled.WIRE
+        self._rec_u8 = rec.view(np.uint8).reshape(-1)
+        self._index_i64 = self._index.astype(np.int64).reshape(-1)
+        self._tau_row = COMMAND_FIELDS.index("tau")
+        self._tau_max = np.zeros(NUM_JOINTS) if tau_max is None else np.array(tau_max, dtype=np.float64)
+        if self._tau_max.shape != (NUM_JOINTS,) or not (self._tau_max >= 0.0).all():
+            raise ValueError(f"tau_max: expected {NUM_JOINTS} limits >= 0, got {tau_max!r}")
+        self._neg_tau_max = -self._tau_max
 
     def put(self, cmd: JointCommand) -> None:
         """Write ``cmd``'s q, dq, kp, kd and tau into the record (as float32)."""
         self._f32[self._index] = cmd.buf
+
+    def send(self, cmd: JointCommand, sent: JointCommand) -> bool:
+        """What the driver sends for ``cmd``: False, with nothing written, when a number in it is NaN or Inf (or their
+        sum overflows); otherwise ``sent`` becomes ``cmd`` with its torque clamped to +-tau_max and goes into the
+        record, and True."""
+        if self._wire is not None:
+            return self._wire.put_command(cmd.buf, sent.buf, self._rec_u8, self._index_i64, self._tau_max,
+                                          self._tau_row)
+        if not cmd.is_finite():
+            return False
+        sent.copy_from(cmd)
+        tau = sent.tau
+        np.minimum(tau, self._tau_max, out=tau)
+        np.maximum(tau, self._neg_tau_max, out=tau)
+        self.put(sent)
+        return True

@@ -20,6 +20,7 @@ import numpy as np
 
 from masq_deploy.config import RobotConfig
 from masq_deploy.drivers.base import NUM_JOINTS, Driver, JointCommand, LifecycleState, RobotState
+from masq_deploy.drivers.go2 import compiled
 from masq_deploy.drivers.go2.codec import FrameFilter, LowCmdBuffer, LowStateBuffer
 from masq_deploy.drivers.go2.fastpath import CommandScatter, StateGather
 from masq_deploy.drivers.go2.transport import DdsTransport, Transport
@@ -130,12 +131,13 @@ class Go2Driver(Driver):
         self._gather = StateGather(self._filter.latest)
         self._state = RobotState()
         self._tx = _lowcmd_buffer()
-        self._scatter = CommandScatter(self._tx)
+        self._tau_max = np.array(robot.joints.tau_max, dtype=np.float64)
+        self._scatter = CommandScatter(self._tx, self._tau_max)
         self._sent = JointCommand()
+        #: Which wire codec this driver's buffers use, in words (compiled, or pure Python and why).
+        self.wire_codec = compiled.describe()
         #: CRC of the last LowCmd published (it identifies the frame on the wire); 0 before the first.
         self.last_crc = 0
-        self._tau_max = np.array(robot.joints.tau_max)
-        self._neg_tau_max = -self._tau_max
         if watchdog_s is None:
             watchdog_s = max(DEFAULT_WATCHDOG_S, robot.safety.state_timeout_s)
         if not watchdog_s >= 0:
@@ -344,14 +346,9 @@ class Go2Driver(Driver):
         return sent
 
     def _send(self, cmd: JointCommand) -> JointCommand:
-        if not cmd.is_finite():
-            raise DriverError("refusing to send a LowCmd with NaN or Inf in it (the supervisor should have damped)")
         tx, sent = self._tx, self._sent
-        sent.copy_from(cmd)
-        tau = sent.tau
-        np.minimum(tau, self._tau_max, out=tau)
-        np.maximum(tau, self._neg_tau_max, out=tau)
-        self._scatter.put(sent)
+        if not self._scatter.send(cmd, sent):
+            raise DriverError("refusing to send a LowCmd with NaN or Inf in it (the supervisor should have damped)")
         self.transport.write_lowcmd(tx.encode())
         self.last_crc = tx.stored_crc()
         self.stats["commands_sent"] += 1

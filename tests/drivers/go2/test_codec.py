@@ -33,6 +33,8 @@ from masq_deploy.drivers.go2.dds_config import UnknownInterfaceError, cyclonedds
 from masq_deploy.drivers.go2.msgs import LowCmd_, LowState_, MotorCmd_, SportModeState_
 from masq_deploy.errors import MasqDeployError
 
+pytestmark = pytest.mark.usefixtures("codec")
+
 NUMPY_OF = {
     "byte": np.uint8,
     "int16": np.int16,

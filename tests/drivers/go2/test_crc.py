@@ -13,6 +13,8 @@ from masq_deploy.drivers.go2.crc import (
     lowstate_crc,
 )
 
+pytestmark = pytest.mark.usefixtures("codec")
+
 
 def bitwise_go2_crc(words: list[int]) -> int:
     """Unitree's formulation: shift the register, xor the polynomial on carry, xor it again per data bit."""

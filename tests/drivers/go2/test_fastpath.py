@@ -8,6 +8,8 @@ from masq_deploy.drivers.go2.codec import LowCmdBuffer, LowStateBuffer
 from masq_deploy.drivers.go2.fastpath import CommandScatter, StateGather, element_index
 from masq_deploy.telemetry.tap import TickSnapshot
 
+pytestmark = pytest.mark.usefixtures("codec")
+
 
 def _random_lowstate(seed: int) -> LowStateBuffer:
     rng = np.random.default_rng(seed)
