@@ -49,6 +49,34 @@ def test_the_tick_of_a_serialized_lowstate_is_read_in_place() -> None:
     assert state_tick(b"\x00\x01\x00\x00") == -1
 
 
+def test_the_read_after_a_wait_that_found_its_state_takes_nothing_more_from_dds() -> None:
+    # The wait's last pump brought the announced state; a second take from DDS in the tick's read could only find
+    # states of later instants, which wait anyway. A read that follows anything else does take.
+    transport = SimTimeTransport(interface="lo", domain=0)  # not opened: the pump below stands in for DDS
+    frames = []
+    for tick in (2, 4):
+        buf = LowStateBuffer()
+        buf.tick = tick
+        frames.append(bytes(buf.encode()))
+    pumps = []
+
+    def pump() -> None:
+        pumps.append(len(pumps))
+        if len(pumps) == 1:  # the clock at 2 ms, announcing the state of tick 2, and that state
+            transport._latest_ns, transport._announced, transport._seen = 2_000_000, 2, 2
+            transport._pending.append(frames[0])
+        elif len(pumps) == 2:  # a state of a later instant
+            transport._pending.append(frames[1])
+            transport._seen = 4
+
+    transport._pump = pump
+    transport.wait_until(0.002)
+    assert len(pumps) == 1
+    assert transport.take_lowstate() == [frames[0]] and len(pumps) == 1
+    assert transport.take_lowstate() == [] and len(pumps) == 2  # the next read pumps, and holds tick 4 back
+    assert transport._pending == [frames[1]]
+
+
 def test_a_claimed_domain_is_no_other_runs_until_it_is_released(tmp_path) -> None:
     held = [claim_domain(tmp_path) for _ in DOMAINS]
     assert sorted(d for d, _ in held) == list(DOMAINS)

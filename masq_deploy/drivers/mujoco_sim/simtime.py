@@ -132,6 +132,8 @@ class SimTimeTransport(DdsTransport):
         #: Simulator time that the last LowCmd answered (ns).
         self._answered_ns = -1
         self._pending: list[bytes] = []
+        #: Whether the last wait's pump brought in the announced LowState, with nothing taken since.
+        self._complete = False
         self._last_clock_wall = time.monotonic()
         #: Counts: clock samples, LowStates waited for in vain, bad clock frames.
         self.sim_stats: Counter[str] = Counter()
@@ -155,8 +157,14 @@ class SimTimeTransport(DdsTransport):
         A state of a later instant (the fake robot steps as soon as the loop has answered) waits for the loop to
         reach it, so what a read sees never depends on how fast the two processes ran: a read between ticks, such
         as the driver's on the way out, sees the same states as the tick before it.
+
+        The first read after a wait that found the announced state takes nothing new from DDS: every state of that
+        instant is already here, and a later one would wait.
         """
-        self._pump()
+        if self._complete:
+            self._complete = False
+        else:
+            self._pump()
         # Tick (ms) and clock (ns) are roundings of one simulator time: half a tick of slack covers both.
         now_ms = (self.time_ns + STATE_SLACK_NS) // 1_000_000
         frames = [f for f in self._pending if state_tick(f) <= now_ms]
@@ -220,6 +228,7 @@ class SimTimeTransport(DdsTransport):
             if self._latest_ns >= target and self._latest_ns > self._answered_ns:
                 self.time_ns = self._latest_ns
                 if self._seen >= self._announced:
+                    self._complete = True
                     return
                 if reached_at is None:
                     reached_at = wall
