@@ -39,6 +39,7 @@ from results import provenance, publish  # noqa: E402
 from vendor_style import vendor_style_sim_driver  # noqa: E402
 
 from masq_deploy.config import load_robot_config  # noqa: E402
+from masq_deploy.drivers.go2 import compiled  # noqa: E402
 from masq_deploy.drivers.go2.codec import FrameFilter, LowStateBuffer  # noqa: E402
 from masq_deploy.drivers.mujoco_sim.process import SimProcess, claim_domain  # noqa: E402
 from masq_deploy.drivers.mujoco_sim.simtime import sim_time_driver  # noqa: E402
@@ -241,7 +242,8 @@ def report(args: argparse.Namespace, runs: dict[str, list[dict]], hot: float, co
         f"{args.seconds:g} s per run, {args.repeats} run(s) per variant. Microseconds of wall time per 2 ms tick, "
         "over the walking ticks. " + ("The control thread runs alone on CPU 0, everything else on the other CPUs. "
                                       if not args.no_pin else "Every thread may run on every CPU. ")
-        + idle + "The baseline is the same loop with the driver's I/O in the robot vendor's Python "
+        + idle + f"The Go2 wire codec: {compiled.describe()}. The baseline is the same loop with the driver's I/O "
+        "in the robot vendor's Python "
         "style (generic cyclonedds serialization, per-field Python): `benchmarks/vendor_style.py`.",
         "",
         *table(runs),

@@ -75,6 +75,8 @@ def test_check_latency_measures_every_cpu_and_gives_a_verdict(
     verdict = lines[-1]
     assert verdict.startswith("ok: " if code == 0 else "FAIL: "), verdict
     assert code in (0, 1)
+    # The figures come with the codec a run on this install would use.
+    assert "  Go2 wire codec: compiled (masq_deploy.drivers.go2._wire)" in lines, out
 
 
 @pytest.mark.parametrize("seconds", ["0", "-1", "nan", "inf", "ten"])

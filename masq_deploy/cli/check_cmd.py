@@ -133,7 +133,8 @@ def print_departures(robot: object) -> None:
 
 
 def _latency(seconds: float, robot: object) -> int:
-    from masq_deploy.runtime import latency  # as in run(): only when the verb runs
+    from masq_deploy.drivers.go2 import compiled  # as in run(): only when the verb runs
+    from masq_deploy.runtime import latency
     from masq_deploy.runtime.clock import wake_latency
 
     period = 1.0 / robot.rates.command_hz
@@ -143,6 +144,7 @@ def _latency(seconds: float, robot: object) -> int:
         print("  CPU idle states: " + ("not held, as a run without root would have them" if refused
                                        else "held out (polling), as run holds them"))
         results = latency.measure(seconds)
+    print(f"  Go2 wire codec: {compiled.describe()}")
     print("  cpu  samples   p50 us   p99 us  p99.9 us    max ms  >1ms  >5ms >20ms  steal ms  worst (s, ms)")
     for r in results:
         steal = "-" if r.steal_ms is None else f"{r.steal_ms:.0f}"

@@ -307,6 +307,8 @@ class Session:
                                           "skipped_steps": self.loop.policy_skipped_steps}
             if self.policy_thread is not None and self.policy_thread.steps:
                 po["thread_step_us"] = self.policy_thread.step_stats()
+            if (codec := getattr(self.driver, "wire_codec", None)) is not None:
+                self.timing["wire_codec"] = codec
         cleanup.step("write timing.json", rundir.write_json, "timing.json", self.timing)
         self.counts = dict(sup.counts)
         summary = {

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from dds_helpers import FakeRobotProcess, free_domain, loopback_dds
 
+from masq_deploy.drivers.go2 import compiled
 from masq_deploy.drivers.go2.codec import FrameError, LowCmdBuffer, LowStateBuffer
 from masq_deploy.drivers.go2.transport import DdsTransport
 from masq_deploy.drivers.mujoco_sim.command_latency import SentCommands
@@ -136,6 +137,26 @@ def test_two_sim_time_runs_with_one_seed_are_the_same_run_over_dds(tmp_path) -> 
     # from, so with states dropped it is that state's age; the dry-run tests assert 0 on a clean link.)
     lat = sent_a.latency(log_a, 0.002)
     assert lat.unmatched == 0 and len(lat.ticks) > 100
+
+
+@pytest.mark.slow
+def test_the_compiled_and_the_pure_python_codec_make_the_same_run_over_dds(tmp_path, monkeypatch) -> None:
+    # The controller's driver on each codec (the fake robot keeps its own): the same trajectory and, frame for frame,
+    # the same LowCmds at the motors, so the two write the same bytes and read the same states.
+    assert compiled.WIRE is not None, compiled.describe()
+    fast = _walk(tmp_path, "compiled")
+    monkeypatch.setattr(compiled, "WIRE", None)
+    slow = _walk(tmp_path, "python")
+    (res_a, _, tr_a, cmd_a, _, _), (res_b, _, tr_b, cmd_b, _, _) = fast, slow
+    assert res_a.exit_code == res_b.exit_code == 0, (res_a.reason, res_b.reason)
+    assert res_a.timing["wire_codec"].startswith("compiled") and res_b.timing["wire_codec"].startswith("pure Python")
+    ticks = res_a.timing["ticks"]
+    assert ticks == res_b.timing["ticks"]
+    for key in ("t", "qpos", "qvel"):
+        assert np.array_equal(tr_a[key][:ticks], tr_b[key][:ticks]), key
+    n = min(len(cmd_a["crc"]), len(cmd_b["crc"]))
+    assert n > 1000 and np.array_equal(cmd_a["crc"][:n], cmd_b["crc"][:n])
+    assert tr_a["qpos"][ticks - 1, 0] - tr_a["qpos"][0, 0] > 0.5
 
 
 @pytest.mark.slow
