@@ -1,6 +1,7 @@
 """One benchmark at two commits, interleaved on this machine: did a change cost the loop anything?
 
-Checks the base commit out into a temporary git worktree and runs ``benchmarks/BENCH`` there and here, in ABBA order
+Checks the base commit out into a temporary git worktree (its compiled modules built in place, as the install builds
+them here) and runs ``benchmarks/BENCH`` there and here, in ABBA order
 for ``--rounds`` pairs, so both sides meet the same host load. Each run's last line names its figure and its value
 (``loop_p99_period_error_us 212.0 us ratio 9.1``); the table gives every run's figures and the median of each side.
 With ``--out`` the table goes to a Markdown file with the command, the commits and the machine.
@@ -30,6 +31,17 @@ from results import commit, machine
 REPO = Path(__file__).resolve().parent.parent
 #: ``name value [unit] ratio value``: the last line every benchmark here prints.
 LAST_LINE = re.compile(r"^(\w+) (\S+)(?: \w+)? ratio (\S+)$")
+
+
+def build_extensions(tree: Path) -> None:
+    """Build a worktree's compiled modules in place, as the install does here (a fresh worktree has none, and its
+    package would quietly run its pure-Python fallbacks); nothing to do at a commit without any."""
+    if not (tree / "masq_deploy" / "drivers" / "go2" / "_wire.c").exists():
+        return
+    proc = subprocess.run([sys.executable, "-c", "from setuptools import setup; setup()", "build_ext", "--inplace"],
+                          cwd=tree, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"building the compiled modules of {tree} failed:\n{proc.stderr[-2000:]}")
 
 
 def run(tree: Path, bench: str, args: list[str]) -> tuple[str, float, float]:
@@ -77,6 +89,7 @@ def main() -> int:
         subprocess.run(["git", "worktree", "add", "--detach", str(base_tree), base_sha], cwd=REPO, check=True,
                        capture_output=True)
         try:
+            build_extensions(base_tree)
             if opts.bench_from_head:
                 # The same measuring code on both sides: only the package under test differs.
                 for script in (REPO / "benchmarks").glob("*.py"):
