@@ -1,7 +1,7 @@
 """A policy stepped on a thread of its own, one control tick behind the loop that feeds it.
 
 On a policy tick the control loop builds the observation and hands it over (:meth:`PolicyThread.submit`: a copy and
-an event); the thread runs the network (ONNX Runtime lets go of the GIL while it does) and the loop takes the
+one lock release); the thread runs the network (ONNX Runtime lets go of the GIL while it does) and the loop takes the
 actions on a later tick (:meth:`PolicyThread.poll`: two integer reads). The network's cost, most of a policy tick's
 and several times larger on a cold cache, leaves the control thread; the actions reach the motors one command tick
 (2 ms at 500 Hz) later than inline, within the command latency the reference policy's training draws (1 to 3 ticks).
@@ -65,7 +65,12 @@ class PolicyThread:
         self.steps = 0
         self.errors = 0
         self._times = np.zeros(STEP_TIMES_KEPT)
-        self._wake = threading.Event()
+        # The hand-over is a lock the thread waits to acquire and the control thread releases, one C call; an Event's
+        # set() is a dozen lines of Python under its condition. It is held except between a release and the thread's
+        # next acquire, and each job is one release (submit needs the step before it done), so it is always held
+        # when submit releases it.
+        self._go = threading.Lock()
+        self._go.acquire()
         self._finished = threading.Event()
         self._closing = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -96,9 +101,8 @@ class PolicyThread:
             raise RuntimeError("a policy step is still in flight")
         np.copyto(self._obs, obs)
         self._reset = reset
-        self._finished.clear()
         self._job += 1
-        self._wake.set()
+        self._go.release()
 
     def poll(self) -> np.ndarray | None:
         """The newest submitted step's actions once it is done (an internal buffer, valid until the next
@@ -116,9 +120,15 @@ class PolicyThread:
 
     def wait(self, timeout_s: float) -> bool:
         """Block until no step is in flight, at most ``timeout_s`` (only on a simulated clock). True when idle."""
-        if self._job == self._done:
-            return True
-        return self._finished.wait(timeout_s) and self._job == self._done
+        deadline = time.monotonic() + timeout_s
+        while self._job != self._done:
+            # Cleared, then the job looked at again, so a step that ended in between is not waited for.
+            self._finished.clear()
+            if self._job == self._done:
+                break
+            if not self._finished.wait(max(0.0, deadline - time.monotonic())):
+                return self._job == self._done
+        return True
 
     def step_times_us(self) -> np.ndarray:
         """Wall time of each kept step on the thread, from the hand-over seen to the actions written (us)."""
@@ -136,7 +146,8 @@ class PolicyThread:
     def close(self, timeout_s: float = 2.0) -> None:
         """Stop the thread once its current step (if any) is done."""
         self._closing = True
-        self._wake.set()
+        if self._go.locked():  # only the control thread releases it, so it is still held when it is seen held
+            self._go.release()
         if self._thread.is_alive():
             self._thread.join(timeout_s)
 
@@ -145,8 +156,7 @@ class PolicyThread:
         if self.priority is not None:
             set_realtime(self.priority)  # what is refused is logged
         while True:
-            self._wake.wait()
-            self._wake.clear()
+            self._go.acquire()  # a close that found it released (a step handed over, not picked up) leaves it so
             if self._closing:
                 return
             job = self._job

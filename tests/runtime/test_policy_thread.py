@@ -219,3 +219,21 @@ def test_the_thread_asks_for_its_own_real_time_priority(example_policy_path, cap
         assert os.sched_getscheduler(0) != os.SCHED_FIFO
     finally:
         w.close()
+
+
+def test_a_close_ends_the_thread_whether_or_not_a_handed_over_step_was_picked_up(example_policy_path) -> None:
+    policy = OnnxPolicy.load(example_policy_path)
+    obs = np.zeros((policy.contract.num_agents, policy.contract.obs_dim), np.float32)
+    # Not picked up: the thread never started, so the hand-over's lock is still released when close comes.
+    idle = PolicyThread(policy)
+    idle.submit(obs)
+    idle.close(timeout_s=1.0)
+    idle.close(timeout_s=1.0)
+    # Picked up and done, then another handed over and closed at once.
+    worker = PolicyThread(policy).start()
+    worker.submit(obs)
+    assert worker.wait(5.0) and worker.poll() is not None
+    worker.submit(obs)
+    worker.close(timeout_s=5.0)
+    assert not worker._thread.is_alive()
+    worker.close(timeout_s=1.0)
