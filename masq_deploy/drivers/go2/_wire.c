@@ -98,85 +98,55 @@ static void and_mask(uint8_t *record, const uint8_t *mask, Py_ssize_t len)
         record[i] &= mask[i];
 }
 
-/* unpack(frame, record, plan, mask, check_crc) -> bool
+/* The two directions of the frame codec, on the same four buffers: the record, the frame, the copy plan and the
+ * padding mask (one byte per record byte).
  *
- * Copy the plan's runs from the frame into the record, zero the record's padding (mask), and, with check_crc, say
- * whether the record's last word is the CRC of the words before it (True without check_crc). The caller has checked
- * the frame's length and header. */
-static PyObject *wire_unpack(PyObject *self, PyObject *args)
+ * unpack(frame, record, plan, mask, check_crc) -> bool
+ *     Copy the plan's runs from the frame into the record, zero the record's padding, and, with check_crc, say
+ *     whether the record's last word is the CRC of the words before it (True without check_crc). The caller has
+ *     checked the frame's length and header.
+ * pack(record, frame, plan, mask, fill_crc) -> int
+ *     Zero the record's padding; with fill_crc, store the CRC of every word but the last in the last; copy the plan's
+ *     runs from the record into the frame. Returns the record's last word (the CRC with fill_crc). */
+static PyObject *frame_codec(PyObject *args, int packing)
 {
-    Py_buffer frame, record, plan, mask;
-    int check_crc;
-    if (!PyArg_ParseTuple(args, "y*w*y*y*p", &frame, &record, &plan, &mask, &check_crc))
-        return NULL;
-    PyObject *result = NULL;
-    plan_t p;
-    if (mask.len != record.len) {
-        PyErr_Format(PyExc_ValueError, "unpack: mask is %zd bytes, the record %zd", mask.len, record.len);
-        goto done;
-    }
-    if (check_crc && (record.len < 4 || record.len % 4 != 0)) {
-        PyErr_Format(PyExc_ValueError, "unpack: a record with a crc is whole words, got %zd bytes", record.len);
-        goto done;
-    }
-    if (plan_check(&plan, record.len, frame.len, &p) < 0)
-        goto done;
-    uint8_t *rec = (uint8_t *)record.buf;
-    const uint8_t *src = (const uint8_t *)frame.buf;
-    for (Py_ssize_t i = 0; i < p.n; i++)
-        memcpy(rec + p.runs[3 * i], src + p.runs[3 * i + 1], (size_t)p.runs[3 * i + 2]);
-    and_mask(rec, (const uint8_t *)mask.buf, record.len);
-    int ok = 1;
-    if (check_crc) {
-        Py_ssize_t n = record.len / 4 - 1;
-        uint32_t stored;
-        memcpy(&stored, rec + 4 * n, 4);
-        ok = crc_words(rec, n) == stored;
-    }
-    result = PyBool_FromLong(ok);
-done:
-    PyBuffer_Release(&frame);
-    PyBuffer_Release(&record);
-    PyBuffer_Release(&plan);
-    PyBuffer_Release(&mask);
-    return result;
-}
-
-/* pack(record, frame, plan, mask, fill_crc) -> int
- *
- * Zero the record's padding (mask); with fill_crc, store the CRC of every word but the last in the last; copy the
- * plan's runs from the record into the frame. Returns the record's last word (the CRC with fill_crc). */
-static PyObject *wire_pack(PyObject *self, PyObject *args)
-{
+    const char *name = packing ? "pack" : "unpack";
     Py_buffer record, frame, plan, mask;
-    int fill_crc;
-    if (!PyArg_ParseTuple(args, "w*w*y*y*p", &record, &frame, &plan, &mask, &fill_crc))
+    int crc;
+    int parsed = packing ? PyArg_ParseTuple(args, "w*w*y*y*p", &record, &frame, &plan, &mask, &crc)
+                         : PyArg_ParseTuple(args, "y*w*y*y*p", &frame, &record, &plan, &mask, &crc);
+    if (!parsed)
         return NULL;
     PyObject *result = NULL;
     plan_t p;
     if (mask.len != record.len) {
-        PyErr_Format(PyExc_ValueError, "pack: mask is %zd bytes, the record %zd", mask.len, record.len);
+        PyErr_Format(PyExc_ValueError, "%s: mask is %zd bytes, the record %zd", name, mask.len, record.len);
         goto done;
     }
     if (record.len < 4 || record.len % 4 != 0) {
-        PyErr_Format(PyExc_ValueError, "pack: expected a record of whole words, got %zd bytes", record.len);
+        PyErr_Format(PyExc_ValueError, "%s: expected a record of whole words, got %zd bytes", name, record.len);
         goto done;
     }
     if (plan_check(&plan, record.len, frame.len, &p) < 0)
         goto done;
-    uint8_t *rec = (uint8_t *)record.buf;
-    uint8_t *dst = (uint8_t *)frame.buf;
-    and_mask(rec, (const uint8_t *)mask.buf, record.len);
+    uint8_t *rec = (uint8_t *)record.buf, *frm = (uint8_t *)frame.buf;
     Py_ssize_t n = record.len / 4 - 1;
     uint32_t last;
-    if (fill_crc) {
+    if (!packing)
+        for (Py_ssize_t i = 0; i < p.n; i++)
+            memcpy(rec + p.runs[3 * i], frm + p.runs[3 * i + 1], (size_t)p.runs[3 * i + 2]);
+    and_mask(rec, (const uint8_t *)mask.buf, record.len);
+    memcpy(&last, rec + 4 * n, 4);
+    if (!packing) {
+        result = PyBool_FromLong(!crc || crc_words(rec, n) == last);
+        goto done;
+    }
+    if (crc) {
         last = crc_words(rec, n);
         memcpy(rec + 4 * n, &last, 4);
-    } else {
-        memcpy(&last, rec + 4 * n, 4);
     }
     for (Py_ssize_t i = 0; i < p.n; i++)
-        memcpy(dst + p.runs[3 * i + 1], rec + p.runs[3 * i], (size_t)p.runs[3 * i + 2]);
+        memcpy(frm + p.runs[3 * i + 1], rec + p.runs[3 * i], (size_t)p.runs[3 * i + 2]);
     result = PyLong_FromUnsignedLong(last);
 done:
     PyBuffer_Release(&record);
@@ -184,6 +154,16 @@ done:
     PyBuffer_Release(&plan);
     PyBuffer_Release(&mask);
     return result;
+}
+
+static PyObject *wire_unpack(PyObject *self, PyObject *args)
+{
+    return frame_codec(args, 0);
+}
+
+static PyObject *wire_pack(PyObject *self, PyObject *args)
+{
+    return frame_codec(args, 1);
 }
 
 /* gather_f64(record, out, plan) -> None
