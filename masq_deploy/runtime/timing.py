@@ -104,6 +104,8 @@ class LoopTiming:
             lines.append(
                 f"  {name:11s} p50 {v['p50_us']:8.1f} us  p99 {v['p99_us']:8.1f} us  max {v['max_us']:8.1f} us"
             )
+        if "wire_codec" in s:
+            lines.append(f"wire codec    {s['wire_codec']}")
         if "states" in s:
             st = s["states"]
             lines.append(f"states        {st['used']} used, {st['late']} after a missed sample ({st['unseen']} samples "

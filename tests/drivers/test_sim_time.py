@@ -30,6 +30,7 @@ from masq_deploy.drivers.mujoco_sim.simtime import (
 )
 from masq_deploy.errors import DriverError, DriverTimeoutError
 from masq_deploy.runtime.session import RunOptions, run_session
+from masq_deploy.runtime.timing import LoopTiming
 
 
 def test_a_clock_sample_round_trips_and_a_foreign_frame_is_refused() -> None:
@@ -150,6 +151,7 @@ def test_the_compiled_and_the_pure_python_codec_make_the_same_run_over_dds(tmp_p
     (res_a, _, tr_a, cmd_a, _, _), (res_b, _, tr_b, cmd_b, _, _) = fast, slow
     assert res_a.exit_code == res_b.exit_code == 0, (res_a.reason, res_b.reason)
     assert res_a.timing["wire_codec"].startswith("compiled") and res_b.timing["wire_codec"].startswith("pure Python")
+    assert "\nwire codec    compiled (masq_deploy.drivers.go2._wire)\n" in LoopTiming.format_dict(res_a.timing)
     ticks = res_a.timing["ticks"]
     assert ticks == res_b.timing["ticks"]
     for key in ("t", "qpos", "qvel"):
