@@ -237,8 +237,8 @@ class GaitController:
 
         Args:
             q: (12,) joint positions (rad), SDK order.
-            dq: (12,) joint velocities (rad/s), SDK order. Not needed by the plan; taken so the signature is the
-                whole of what a policy observes.
+            dq: (12,) joint velocities (rad/s), SDK order. The plan does not use them; only the damping made up
+                for weak drivers (:attr:`GaitControllerConfig.kd_restore`) does.
             projected_gravity: (3,) unit gravity direction, body frame.
             base_ang_vel: (3,) body angular velocity (rad/s), body frame.
             base_lin_vel: (3,) estimated body linear velocity (m/s), body frame.
@@ -372,6 +372,7 @@ class GaitController:
                     f_level[:, :2] = (tau / inertia) * w[:, None] * arm
             forces = f_level @ r_level
             extra -= np.einsum("lij,li->lj", jac, forces)
+        self._dq = np.asarray(dq, dtype=np.float64).reshape(12)
         extra += self._velocity_torques(jac, stance, np.where(stance[:, None], -sweep @ r_stance, path_vel @ r_swing),
                                         cfg)
         np.clip(q_ik.reshape(12) + extra.reshape(12) / self.kp_true, self._pos_min, self._pos_max, out=self.q_des)
@@ -394,10 +395,11 @@ class GaitController:
     def _velocity_torques(self, jac: np.ndarray, stance: np.ndarray, v_body: np.ndarray,
                           cfg: GaitControllerConfig) -> np.ndarray:
         """(4, 3) joint torques (N m) that move the joints at the plan's velocity against the motors' kd and the
-        joints' own damping and friction: ``(c kd_true + c_b b) dq_ref + c_f f tanh(dq_ref / v_f)``.
+        joints' own damping and friction: ``(c kd_true + c_b b) dq_ref + c_f f tanh(dq_ref / v_f)``, plus
+        ``(c_r kd - kd_true)+ (dq_ref - dq)``, the damping about the plan that weak drivers leave out.
 
-        The plain controller has ``c`` (``vel_ff``) on stance legs alone and no ``c_b`` or ``c_f``: its stance
-        sweep's kd drag, as it was tuned. The privileged teacher turns the rest on.
+        The plain controller has ``c`` (``vel_ff``) on stance legs alone and no ``c_b``, ``c_f`` or ``c_r``: its
+        stance sweep's kd drag, as it was tuned. The privileged teacher turns the rest on.
 
         Args:
             jac: (4, 3, 3) leg Jacobians at the planned joint angles.
@@ -409,7 +411,9 @@ class GaitController:
         gain = np.where(stance, cfg.vel_ff, cfg.swing_vel_ff)
         lo, hi = cfg.passive_fade_vx
         fade = 1.0 if hi <= lo else min(1.0, max(0.0, (hi - abs(float(self._cmd[0]))) / (hi - lo)))
-        passive = fade > 0.0 and (cfg.damping_ff != 0.0 or cfg.friction_ff != 0.0)
+        passive = fade > 0.0 and (cfg.damping_ff != 0.0 or cfg.friction_ff != 0.0 or cfg.kd_restore != 0.0)
+        # Damping made up about the plan where the drivers' kd falls short (none in the plain controller).
+        restore = fade * np.maximum(cfg.kd_restore * self.kd - self.kd_true, 0.0) if cfg.kd_restore else None
         for leg in range(4):
             if gain[leg] == 0.0 and not passive:
                 continue  # no term for this leg (the plain controller's swing legs): no solve either
@@ -420,6 +424,8 @@ class GaitController:
             j = slice(3 * leg, 3 * leg + 3)
             out[leg] = (gain[leg] * self.kd_true[j] + fade * cfg.damping_ff * self._damping[j]) * dq_ref
             out[leg] += fade * cfg.friction_ff * self._friction[j] * np.tanh(dq_ref / cfg.friction_vel)
+            if restore is not None:
+                out[leg] += restore[j] * (dq_ref - self._dq[j])
         return out
 
     @staticmethod

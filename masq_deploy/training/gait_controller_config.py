@@ -72,8 +72,12 @@ class GaitControllerConfig:
     #: The same for the joints' friction loss, along a smooth sign of the planned velocity. Off in the plain
     #: controller.
     friction_ff: float = 0.0
-    #: Forward speeds (m/s) over which :attr:`damping_ff` and :attr:`friction_ff` fade out, linearly from all of
-    #: them at the first to none at the second; (0, 0) never fades.
+    #: Where the drivers' true kd falls short of this multiple of the commanded kd, the target makes up the
+    #: difference as damping about the plan: ``(c kd - kd_true)+ (dq_ref - dq)``, every leg. A driver whose velocity
+    #: loop is weak leaves a pace or a bound underdamped; 0 (the plain controller) adds nothing.
+    kd_restore: float = 0.0
+    #: Forward speeds (m/s) over which :attr:`damping_ff`, :attr:`friction_ff` and :attr:`kd_restore` fade out,
+    #: linearly from all of them at the first to none at the second; (0, 0) never fades.
     passive_fade_vx: tuple[float, float] = (0.0, 0.0)
     #: Share per policy step by which the plan follows the ground's gradient, fitted through the legs' latest
     #: stance feet, so that on a slope its feet land on the ground (0: a level plane through the body's height).
@@ -165,9 +169,11 @@ class GaitControllerConfig:
         payload -0.5-2.5 kg) by 6 scenarios it walked 75 of 84 against the plain controller's 59.
 
         Its bound lifts its feet as high as a trot does and steps with a firmer hold on its speed
-        (:data:`PRIVILEGED_BOUND`), and its pace levels the trunk harder (:data:`PRIVILEGED_PACE`).
+        (:data:`PRIVILEGED_BOUND`), its pace levels the trunk harder (:data:`PRIVILEGED_PACE`), and where the
+        drivers' kd is low it makes up the damping about its plan (:data:`PRIVILEGED_KD_RESTORE`).
         """
-        cfg = cls(swing_vel_ff=1.0, damping_ff=1.0, friction_ff=1.0, privileged=True, ground_follow=GROUND_FOLLOW)
+        cfg = cls(swing_vel_ff=1.0, damping_ff=1.0, friction_ff=1.0, privileged=True, ground_follow=GROUND_FOLLOW,
+                  kd_restore=PRIVILEGED_KD_RESTORE)
         overrides = {gait: dict(fields) for gait, fields in cfg.gait_overrides.items()}
         overrides["trot"]["swing_vel_ff"] = 0.5
         overrides["trot"]["passive_fade_vx"] = TROT_PASSIVE_FADE_VX
@@ -212,6 +218,14 @@ PRIVILEGED_BOUND = {"swing_height": 0.08, "raibert_gain": 0.2, "vel_max": 0.4}
 #: 0.1. In pace_0.3 on the same robots it fell on 6, passed 24 (seed 0; before: 14 and 16) and fell on 11, passed 19
 #: (seed 1; before: 14 and 16); a gain of 1.5 passed 4, 3.0 passed 18.
 PRIVILEGED_PACE = {"tilt_gain": 2.5, "tilt_rate_gain": 0.15}
+
+#: The privileged teacher's :attr:`GaitControllerConfig.kd_restore`. Its falls depended most on the drivers' kd: in
+#: pace_0.3 on 30 robots of the wide set every one of the 6 that fell had a kd_scale of 0.89 or less. Restoring the
+#: damping to 1.0, 1.3, 1.6 and 2.0 times the commanded kd passed 26, 28, 27 and 27 (fell on 4, 2, 3, 2; none: 24
+#: and 6), heavy_weak passing from 1.6 on. At 1.6, on every scenario (seed 0): trot_0.5 30/30, yaw_0.5 28, bound_0.3
+#: 27 (none fell), pronk_0.3 30; trot_1.0 fell on 7 where it fell on 4 without it, so in the trot it fades out with
+#: the passive terms (:data:`TROT_PASSIVE_FADE_VX`).
+PRIVILEGED_KD_RESTORE = 1.6
 
 #: The privileged teacher's ground following (:attr:`GaitControllerConfig.ground_follow`).
 GROUND_FOLLOW = 0.02

@@ -432,6 +432,32 @@ def test_passive_compensation_fades_out_over_the_forward_speeds_given(robot: Rob
     assert GaitControllerConfig.privileged_teacher().gait_overrides["trot"]["passive_fade_vx"] == fade
 
 
+def test_weak_drivers_get_their_damping_made_up_about_the_plan(robot: RobotConfig, contract: PolicyContract) -> None:
+    from masq_deploy.training.gait_controller_config import KnownDynamics
+
+    def lead(kd_scale: float, restore: float) -> float:
+        """How far the targets with the damping made up lead those without it, open loop (dq = 0)."""
+        out = []
+        for c in (restore, 0.0):
+            ctl = GaitController(robot, contract, plain_config(kd_restore=c), dynamics=KnownDynamics(kd_scale=kd_scale))
+            out.append(run_open_loop(ctl, robot, contract, (0.3, 0.0, 0.0), steps=40)[2])
+        return float(np.abs(out[0] - out[1]).max())
+
+    assert lead(0.5, 1.6) > 0.005
+    assert lead(2.0, 1.6) == 0.0  # drivers damping more than asked: nothing is added
+    assert lead(0.5, 1.6) == pytest.approx(2.0 * lead(0.5, 1.05), rel=1e-6)  # in proportion to what is missing
+    # About the plan: a joint moving faster than planned is held back by exactly the missing damping.
+    known, cfg, spec = KnownDynamics(kd_scale=0.5), plain_config(kd_restore=1.6), contract.gait.table["trot"]
+    q, v = np.asarray(robot.joints.default_pos, dtype=np.float64), np.array([0.3, 0.0, 0.0])
+    phases = GaitClock(contract, "trot").phases()
+    targets = []
+    for dq in (np.zeros(12), np.full(12, 0.5)):
+        ctl = GaitController(robot, contract, cfg, dynamics=known)
+        targets.append(ctl.act(q, dq, LEVEL, ZERO3, v, (0.3, 0.0, 0.0), phases, spec.duration, spec.frequency).copy())
+    np.testing.assert_allclose(targets[1] - targets[0], -(1.6 * ctl.kd - ctl.kd_true) * 0.5 / ctl.kp_true, atol=1e-12)
+    assert GaitControllerConfig().kd_restore == 0.0 and GaitControllerConfig.privileged_teacher().kd_restore == 1.6
+
+
 def test_the_privileged_teacher_walks_where_the_plain_one_falls_and_leaves_the_plain_one_as_it_was(
         robot: RobotConfig) -> None:
     from masq_deploy.drivers.mujoco_sim.dynamics import SimDynamics
