@@ -170,13 +170,15 @@ class GaitControllerConfig:
 
         Its bound lifts its feet as high as a trot does and steps with a firmer hold on its speed
         (:data:`PRIVILEGED_BOUND`), its pace levels the trunk harder (:data:`PRIVILEGED_PACE`), and where the
-        drivers' kd is low it makes up the damping about its plan (:data:`PRIVILEGED_KD_RESTORE`).
+        drivers' kd is low it makes up the damping about its plan (:data:`PRIVILEGED_KD_RESTORE`, the trot's
+        :data:`PRIVILEGED_TROT_KD_RESTORE`).
         """
         cfg = cls(swing_vel_ff=1.0, damping_ff=1.0, friction_ff=1.0, privileged=True, ground_follow=GROUND_FOLLOW,
                   kd_restore=PRIVILEGED_KD_RESTORE)
         overrides = {gait: dict(fields) for gait, fields in cfg.gait_overrides.items()}
         overrides["trot"]["swing_vel_ff"] = 0.5
         overrides["trot"]["passive_fade_vx"] = TROT_PASSIVE_FADE_VX
+        overrides["trot"]["kd_restore"] = PRIVILEGED_TROT_KD_RESTORE
         overrides["bound"]["swing_vel_ff"] = 0.0
         overrides["bound"].update(PRIVILEGED_BOUND)
         overrides["pace"].update(PRIVILEGED_PACE)
@@ -222,10 +224,14 @@ PRIVILEGED_PACE = {"tilt_gain": 2.5, "tilt_rate_gain": 0.15}
 #: The privileged teacher's :attr:`GaitControllerConfig.kd_restore`. Its falls depended most on the drivers' kd: in
 #: pace_0.3 on 30 robots of the wide set every one of the 6 that fell had a kd_scale of 0.89 or less. Restoring the
 #: damping to 1.0, 1.3, 1.6 and 2.0 times the commanded kd passed 26, 28, 27 and 27 (fell on 4, 2, 3, 2; none: 24
-#: and 6), heavy_weak passing from 1.6 on. At 1.6, on every scenario (seed 0): trot_0.5 30/30, yaw_0.5 28, bound_0.3
-#: 27 (none fell), pronk_0.3 30; trot_1.0 fell on 7 where it fell on 4 without it, so in the trot it fades out with
-#: the passive terms (:data:`TROT_PASSIVE_FADE_VX`).
+#: and 6), heavy_weak passing from 1.6 on. At 1.6 in every gait (seed 0) trot_0.5 passed 30/30, bound_0.3 27 (none
+#: fell) and pronk_0.3 30, but trot_1.0 fell on 7 (4 without it) and the model's own yaw_1.0 fell: above 1.0 the
+#: trot takes damping the model's drivers already have, and it turns worse for it (1.3 fell in yaw_1.0 too).
 PRIVILEGED_KD_RESTORE = 1.6
+#: The trot's: only what weak drivers leave out of the commanded kd, fading out with the passive terms. At 1.0 on the
+#: same robots trot_0.5 passed 27 (none fell), trot_1.0 19 (fell on 3) and yaw_0.5 27 (3), and the model's table
+#: 66/66.
+PRIVILEGED_TROT_KD_RESTORE = 1.0
 
 #: The privileged teacher's ground following (:attr:`GaitControllerConfig.ground_follow`).
 GROUND_FOLLOW = 0.02

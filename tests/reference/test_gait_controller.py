@@ -455,7 +455,9 @@ def test_weak_drivers_get_their_damping_made_up_about_the_plan(robot: RobotConfi
         ctl = GaitController(robot, contract, cfg, dynamics=known)
         targets.append(ctl.act(q, dq, LEVEL, ZERO3, v, (0.3, 0.0, 0.0), phases, spec.duration, spec.frequency).copy())
     np.testing.assert_allclose(targets[1] - targets[0], -(1.6 * ctl.kd - ctl.kd_true) * 0.5 / ctl.kp_true, atol=1e-12)
-    assert GaitControllerConfig().kd_restore == 0.0 and GaitControllerConfig.privileged_teacher().kd_restore == 1.6
+    teacher = GaitControllerConfig.privileged_teacher()
+    assert GaitControllerConfig().kd_restore == 0.0 and teacher.kd_restore == 1.6
+    assert teacher.gait_overrides["trot"]["kd_restore"] == 1.0  # the trot: only what weak drivers leave out
 
 
 def test_the_privileged_teacher_walks_where_the_plain_one_falls_and_leaves_the_plain_one_as_it_was(
