@@ -372,9 +372,8 @@ class GaitController:
                     f_level[:, :2] = (tau / inertia) * w[:, None] * arm
             forces = f_level @ r_level
             extra -= np.einsum("lij,li->lj", jac, forces)
-        self._dq = np.asarray(dq, dtype=np.float64).reshape(12)
         extra += self._velocity_torques(jac, stance, np.where(stance[:, None], -sweep @ r_stance, path_vel @ r_swing),
-                                        cfg)
+                                        np.asarray(dq, dtype=np.float64).reshape(12), cfg)
         np.clip(q_ik.reshape(12) + extra.reshape(12) / self.kp_true, self._pos_min, self._pos_max, out=self.q_des)
         return self.q_des
 
@@ -392,7 +391,7 @@ class GaitController:
         self._grad += cfg.ground_follow * (np.clip(fit, -lim, lim) - self._grad)
         return self._grad
 
-    def _velocity_torques(self, jac: np.ndarray, stance: np.ndarray, v_body: np.ndarray,
+    def _velocity_torques(self, jac: np.ndarray, stance: np.ndarray, v_body: np.ndarray, dq: np.ndarray,
                           cfg: GaitControllerConfig) -> np.ndarray:
         """(4, 3) joint torques (N m) that move the joints at the plan's velocity against the motors' kd and the
         joints' own damping and friction: ``(c kd_true + c_b b) dq_ref + c_f f tanh(dq_ref / v_f)``, plus
@@ -405,6 +404,7 @@ class GaitController:
             jac: (4, 3, 3) leg Jacobians at the planned joint angles.
             stance: (4,) which legs stand.
             v_body: (4, 3) each foot's planned velocity in the body frame (m/s).
+            dq: (12,) measured joint velocities (rad/s), SDK order (the kd_restore term's only use of them).
             cfg: The gait's config (its fractions of each term: ``c`` of the kd term, stance and swing).
         """
         out = np.zeros((4, 3))
@@ -425,7 +425,7 @@ class GaitController:
             out[leg] = (gain[leg] * self.kd_true[j] + fade * cfg.damping_ff * self._damping[j]) * dq_ref
             out[leg] += fade * cfg.friction_ff * self._friction[j] * np.tanh(dq_ref / cfg.friction_vel)
             if restore is not None:
-                out[leg] += restore[j] * (dq_ref - self._dq[j])
+                out[leg] += restore[j] * (dq_ref - dq[j])
         return out
 
     @staticmethod
