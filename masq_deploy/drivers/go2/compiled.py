@@ -17,8 +17,13 @@ PURE_PYTHON_ENV = "MASQ_DEPLOY_PURE_PYTHON"
 """Environment variable: any value but empty or ``0`` keeps the compiled codec out."""
 
 
+def pure_python_asked() -> bool:
+    """Whether the environment keeps the compiled codec out (:data:`PURE_PYTHON_ENV`)."""
+    return os.environ.get(PURE_PYTHON_ENV, "") not in ("", "0")
+
+
 def _load() -> ModuleType | None:
-    if os.environ.get(PURE_PYTHON_ENV, "") not in ("", "0"):
+    if pure_python_asked():
         return None
     try:
         from masq_deploy.drivers.go2 import _wire
@@ -35,6 +40,6 @@ def describe() -> str:
     """The codec in use, in words (for run summaries and benchmark reports)."""
     if WIRE is not None:
         return "compiled (masq_deploy.drivers.go2._wire)"
-    if os.environ.get(PURE_PYTHON_ENV, "") not in ("", "0"):
+    if pure_python_asked():
         return f"pure Python ({PURE_PYTHON_ENV} is set)"
     return "pure Python (the compiled codec was not built at install: no C compiler?)"

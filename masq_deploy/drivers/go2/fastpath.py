@@ -101,7 +101,6 @@ class StateGather:
             elements = range(dst.start, dst.start + index.size)
             plan += [(i, int(at) * dtype.itemsize, _KINDS[dtype]) for i, at in zip(elements, index, strict=True)]
         self._plan = np.array(plan, dtype=np.int64).tobytes()
-        self._rec_u8 = self._u8
 
     def tick(self) -> int:
         """The record's ``tick`` (ms)."""
@@ -111,7 +110,7 @@ class StateGather:
         """Copy the record's numbers into ``state`` (everything but ``stamp`` and ``seq``)."""
         f = state.f
         if self._wire is not None:
-            self._wire.gather_f64(self._rec_u8, f, self._plan)
+            self._wire.gather_f64(self._u8, f, self._plan)
         else:
             f[self._f32_to] = self._f32[self._f32_index]
             f[self._force_to] = self._i16[self._force_index]

@@ -13,7 +13,7 @@ from masq_deploy.drivers.go2.codec import FrameError, LowCmdBuffer, LowStateBuff
 from masq_deploy.drivers.go2.fastpath import CommandScatter, StateGather
 
 wire = compiled.WIRE
-needs_wire = pytest.mark.skipif(wire is None and os.environ.get(compiled.PURE_PYTHON_ENV, "") not in ("", "0"),
+needs_wire = pytest.mark.skipif(wire is None and compiled.pure_python_asked(),
                                 reason=f"{compiled.PURE_PYTHON_ENV} is set")
 
 
