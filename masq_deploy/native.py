@@ -1,0 +1,41 @@
+"""The package's compiled parts, and the one switch that keeps them all out.
+
+Two hot paths of the control tick have a C twin, built from the sources beside them when the package is installed:
+the Go2 wire codec (``masq_deploy.drivers.go2._wire``, see :mod:`~masq_deploy.drivers.go2.compiled`) and the state
+estimator's update (``masq_deploy.runtime._estimate``, see :mod:`~masq_deploy.runtime.estimator`). The Python code
+beside each stays the reference, and the tests compare the two. A part that was not built (no C compiler at install
+time) is replaced by its Python code; so is every part while :data:`PURE_PYTHON_ENV` is set.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from types import ModuleType
+
+PURE_PYTHON_ENV = "MASQ_DEPLOY_PURE_PYTHON"
+"""Environment variable: any value but empty or ``0`` keeps every compiled part out."""
+
+
+def pure_python_asked() -> bool:
+    """Whether the environment keeps the compiled parts out (:data:`PURE_PYTHON_ENV`)."""
+    return os.environ.get(PURE_PYTHON_ENV, "") not in ("", "0")
+
+
+def load(name: str) -> ModuleType | None:
+    """The compiled module ``name``, or None where it was not built or :data:`PURE_PYTHON_ENV` is set."""
+    if pure_python_asked():
+        return None
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        return None
+
+
+def describe(module: ModuleType | None, name: str) -> str:
+    """Which code runs for a part whose compiled module ``name`` is ``module`` (loaded or None), in words."""
+    if module is not None:
+        return f"compiled ({name})"
+    if pure_python_asked():
+        return f"pure Python ({PURE_PYTHON_ENV} is set)"
+    return "pure Python (not built at install: no C compiler?)"
