@@ -44,6 +44,7 @@ from masq_deploy.drivers.go2.codec import FrameFilter, LowStateBuffer  # noqa: E
 from masq_deploy.drivers.mujoco_sim.process import SimProcess, claim_domain  # noqa: E402
 from masq_deploy.drivers.mujoco_sim.simtime import sim_time_driver  # noqa: E402
 from masq_deploy.runtime.clock import wake_latency  # noqa: E402
+from masq_deploy.runtime.estimator import describe_update  # noqa: E402
 from masq_deploy.runtime.preflight import RunOptions  # noqa: E402
 from masq_deploy.runtime.session import run_session  # noqa: E402
 from masq_deploy.runtime.timing import SECTIONS  # noqa: E402
@@ -242,7 +243,8 @@ def report(args: argparse.Namespace, runs: dict[str, list[dict]], hot: float, co
         f"{args.seconds:g} s per run, {args.repeats} run(s) per variant. Microseconds of wall time per 2 ms tick, "
         "over the walking ticks. " + ("The control thread runs alone on CPU 0, everything else on the other CPUs. "
                                       if not args.no_pin else "Every thread may run on every CPU. ")
-        + idle + f"The Go2 wire codec: {compiled.describe()}. The baseline is the same loop with the driver's I/O "
+        + idle + f"The Go2 wire codec: {compiled.describe()}. The estimator update, in both variants: "
+        f"{describe_update()}. The baseline is the same loop with the driver's I/O "
         "in the robot vendor's Python "
         "style (generic cyclonedds serialization, per-field Python): `benchmarks/vendor_style.py`.",
         "",

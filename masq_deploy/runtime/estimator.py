@@ -29,8 +29,9 @@ from typing import Protocol
 
 import numpy as np
 
+from masq_deploy import native
 from masq_deploy.config import EstimatorConfig, RobotConfig
-from masq_deploy.drivers.base import RobotState
+from masq_deploy.drivers.base import STATE_FLOAT_SLICES, RobotState
 from masq_deploy.runtime.contact_estimate import DeadSensorWatch, GaitSchedule, ScheduleContacts
 from masq_deploy.runtime.kinematics import Go2Kinematics, LegGeometry
 
@@ -102,6 +103,17 @@ def projected_gravity(quat: np.ndarray, out: np.ndarray | None = None) -> np.nda
 #: Most command periods one update integrates over (20 ms at 500 Hz); a longer gap counts this many.
 MAX_SPAN = 10
 
+_ESTIMATE_NAME = "masq_deploy.runtime._estimate"
+#: The compiled update's module (built from ``_estimate.c`` at install), or None where the Python update runs.
+_ESTIMATE = native.load(_ESTIMATE_NAME)
+#: Float64 values in a RobotState's buffer (``RobotState.f``).
+STATE_FLOAT_LEN = RobotState().f.size
+
+
+def describe_update() -> str:
+    """Which estimator update runs by default, in words (for run summaries and benchmark reports)."""
+    return native.describe(_ESTIMATE, _ESTIMATE_NAME)
+
 
 class StateEstimator:
     """Estimates what the policy observes about the trunk, once per new state (every command tick).
@@ -118,6 +130,8 @@ class StateEstimator:
         dt: Update period (s): the command tick.
         config: Filter parameters; defaults when omitted.
         geometry: Leg dimensions; the Go2's when omitted.
+        compiled: Run the compiled update (True: it must be there), the Python one (False), or the compiled one
+            where it was built (None, the default; see :mod:`masq_deploy.native`). Both give the same bits.
     """
 
     def __init__(
@@ -127,6 +141,7 @@ class StateEstimator:
         dt: float = 0.002,
         config: EstimatorConfig | None = None,
         geometry: LegGeometry | None = None,
+        compiled: bool | None = None,
     ) -> None:
         if not dt > 0.0:
             raise ValueError(f"StateEstimator: dt must be > 0 s, got {dt}")
@@ -167,7 +182,9 @@ class StateEstimator:
         self.schedule: GaitSchedule | None = None
         self._sup = None
         self._stance_ticks = (0.0, 0.0, 0.0, 0.0)
-        self._sums = np.zeros(9)
+        self._leg_flat = self.kin.leg_state.reshape(-1)
+        # The compiled update (runtime/_estimate.c) on this estimator's own buffers, or None for the Python one.
+        self._core = self._make_core(robot, compiled)
         #: Ticks skipped because the IMU sample was not finite (since construction).
         self.skipped = 0
         #: Updates made (since construction); those that came more than one sample after the last, and the samples
@@ -176,6 +193,36 @@ class StateEstimator:
         self.late = 0
         self.unseen = 0
         self.reset()
+
+    def _make_core(self, robot: RobotConfig, compiled: bool | None) -> object | None:
+        """The compiled update on this estimator's buffers, as ``compiled`` asks (see :meth:`__init__`)."""
+        if compiled is False:
+            return None
+        if _ESTIMATE is None:
+            if compiled:
+                raise RuntimeError(f"StateEstimator(compiled=True): the compiled update is not there: "
+                                   f"{native.describe(None, _ESTIMATE_NAME)}")
+            return None
+        cfg = self.config
+        consts = (self.dt, cfg.gravity, self._qv, self._qb, self._r_leg, cfg.acc_bias_max, self._r_foot, *self._imu,
+                  self._delay_ticks, self._inv_ramp, *self._on, *self._off,
+                  *(v for leg in self.kin.leg_constants for v in leg))
+        offsets = tuple(STATE_FLOAT_SLICES[name].start for name in ("q", "dq", "quat", "gyro", "acc", "foot_force"))
+        #: The compiled update's own state (see _estimate.c): last contacts, stance ticks, velocity, covariance.
+        self._mem = np.zeros(_ESTIMATE.MEM)
+        return _ESTIMATE.Core(consts, offsets, STATE_FLOAT_LEN, self._mem, self._out, self.estimate.contacts,
+                              self.kin.buffer)
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the compiled update runs (else the Python one)."""
+        return self._core is not None
+
+    def describe(self) -> str:
+        """Which update this estimator runs, in words (for run summaries and benchmark reports)."""
+        if self._core is None and _ESTIMATE is not None:
+            return "pure Python (asked for)"
+        return native.describe(_ESTIMATE if self._core is not None else None, _ESTIMATE_NAME)
 
     def bind(self, loop: object) -> None:
         """Follow a control loop's gait schedule (for contacts without sensors) and record where contacts come from
@@ -226,6 +273,10 @@ class StateEstimator:
         self._pbb = cfg.init_bias_std**2
         e.lin_vel_std = math.sqrt(self._pvv)
         self._seq: int | None = None
+        if self._core is not None:
+            m = self._mem
+            m[:] = 0.0
+            m[11], m[13] = self._pvv, self._pbb
 
     def update(self, state: RobotState) -> BodyEstimate:
         """Advance the estimate to a new state: by one period, or by every period since the last update.
@@ -236,6 +287,8 @@ class StateEstimator:
         Returns:
             :attr:`estimate`, updated in place.
         """
+        if self._core is not None:
+            return self._update_compiled(state)
         cfg = self.config
         e = self.estimate
         # Every small vector is handled as Python floats: a numpy call costs more than the arithmetic on them. The
@@ -341,9 +394,12 @@ class StateEstimator:
             # across the legs first and finish on 3-vectors:
             #   v_origin = -(sum w J dq + omega x sum w p - (sum w omega_c) x (r n)) / sum w,
             # omega_c = omega + calf rate relative to the trunk, n = the world's up in the body frame.
-            # (The array method: np.dot costs a dispatch more for the same BLAS product.)
-            e.stance_weight.dot(kin.leg_state, out=self._sums)
-            px, py, pz, fx, fy, fz, cx, cy, cz = sums = self._sums.tolist()
+            # Summed leg by leg in this order, not by a BLAS product, whose order (and fused multiply-adds) depends
+            # on the machine: this way every machine, and the compiled update, gets the same bits.
+            ls = self._leg_flat.tolist()
+            px, py, pz, fx, fy, fz, cx, cy, cz = sums = [
+                w0 * a + w1 * b + w2 * c + w3 * d
+                for a, b, c, d in zip(ls[0:9], ls[9:18], ls[18:27], ls[27:36], strict=True)]
             # A corrupt joint sample (NaN) must not reach the filter state either.
             finite = math.isfinite(sum(sums))
         else:
@@ -392,4 +448,39 @@ class StateEstimator:
         self._pack_out(self._out, 32, -r20, -r21, -r22, wx, wy, wz, r00 * vx + r10 * vy + r20 * vz - ox,
                        r01 * vx + r11 * vy + r21 * vz - oy, r02 * vx + r12 * vy + r22 * vz - oz, bx, by, bz,
                        leg_x, leg_y, leg_z)
+        return e
+
+    def _update_compiled(self, state: RobotState) -> BodyEstimate:
+        """:meth:`update` by the compiled core: the same steps, in the same order, to the bit."""
+        e, core = self.estimate, self._core
+        span = 1 if self._seq is None else state.seq - self._seq
+        clipped = span if span <= MAX_SPAN else MAX_SPAN
+        if clipped < 1:
+            clipped = 1
+        watch = self._watch is not None and self.schedule is not None
+        if not watch and not self._any_sensorless:
+            std = core.step(state.f, clipped)
+            if std < 0.0:
+                self.skipped += 1
+                return e
+        else:
+            up = core.begin(state.f)
+            if up is None:
+                self.skipped += 1
+                return e
+            if watch:
+                found = self._watch.update(state.foot_force, self.schedule, clipped)
+                if found is not None:
+                    self._sensors_dead(found, state.foot_force)
+            override = None
+            if self._any_sensorless:
+                fb = self._fallback.contact_list(self.kin.pos, up, state.tau_est, clipped)
+                override = [b if off else None for b, off in zip(fb, self.sensorless.tolist(), strict=True)]
+            std = core.finish(state.f, clipped, override)
+        self._seq = state.seq
+        self.updates += 1
+        if span > 1:
+            self.late += 1
+            self.unseen += span - 1
+        e.lin_vel_std = std
         return e

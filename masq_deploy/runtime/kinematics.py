@@ -199,6 +199,17 @@ class Go2Kinematics:
         self._legs_const = [(self._l1, self._l2, -self._l2, self._beta, float(hx), float(hy), float(y0))
                             for hx, hy, y0 in zip(self._hip_x, self._hip_y, self.y0, strict=True)]
 
+    @property
+    def buffer(self) -> np.ndarray:
+        """(72,) the buffer :meth:`update` writes: :attr:`jac` (4 x 3 x 3), then :attr:`leg_state` (4 x 9)."""
+        return self._buf
+
+    @property
+    def leg_constants(self) -> list[tuple[float, ...]]:
+        """Per leg what one leg's update needs besides its joints: (l1, l2, -l2, beta, hip x, hip y, signed thigh
+        offset)."""
+        return list(self._legs_const)
+
     # ---- control-loop path ------------------------------------------------------------------------
     def update(self, q: np.ndarray, dq: np.ndarray) -> None:
         """Compute :attr:`pos`, :attr:`jac`, :attr:`foot_vel` and :attr:`calf_omega` for one robot.

@@ -309,6 +309,8 @@ class Session:
                 po["thread_step_us"] = self.policy_thread.step_stats()
             if (codec := getattr(self.driver, "wire_codec", None)) is not None:
                 self.timing["wire_codec"] = codec
+            if (describe := getattr(e, "describe", None)) is not None:
+                self.timing["estimator_update"] = describe()
         cleanup.step("write timing.json", rundir.write_json, "timing.json", self.timing)
         self.counts = dict(sup.counts)
         summary = {

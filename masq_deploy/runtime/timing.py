@@ -106,6 +106,8 @@ class LoopTiming:
             )
         if "wire_codec" in s:
             lines.append(f"wire codec    {s['wire_codec']}")
+        if "estimator_update" in s:
+            lines.append(f"estimator     {s['estimator_update']}")
         if "states" in s:
             st = s["states"]
             lines.append(f"states        {st['used']} used, {st['late']} after a missed sample ({st['unseen']} samples "

@@ -19,6 +19,9 @@ from masq_deploy.runtime.estimator import StateEstimator
 from masq_deploy.runtime.onnx_policy import OnnxPolicy
 from masq_deploy.runtime.session import DEFAULT_POLICY
 
+# Each test runs on the compiled update and on the Python one (conftest.py).
+pytestmark = pytest.mark.usefixtures("estimator_update")
+
 ROBOT = load_robot_config("go2")
 DT = 0.002
 GO2 = Path(__file__).resolve().parents[2] / "firmware_configs" / "go2.toml"
