@@ -11,7 +11,7 @@ ARGS ?=
 
 .PHONY: dry-run test bench example clean
 
-$(STAMP): pyproject.toml constraints.txt masq_deploy/drivers/go2/_wire.c masq_deploy/runtime/_estimate.c
+$(STAMP): pyproject.toml constraints.txt masq_deploy/drivers/go2/_wire.c masq_deploy/runtime/_estimate.c masq_deploy/safety/_limits.c
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[export,import,test]'

@@ -48,6 +48,7 @@ from masq_deploy.runtime.estimator import describe_update  # noqa: E402
 from masq_deploy.runtime.preflight import RunOptions  # noqa: E402
 from masq_deploy.runtime.session import run_session  # noqa: E402
 from masq_deploy.runtime.timing import SECTIONS  # noqa: E402
+from masq_deploy.safety.limits import describe_limits  # noqa: E402
 from masq_deploy.safety.supervisor import Mode  # noqa: E402
 from masq_deploy.telemetry.rerun_sink import rerun_sink_factory  # noqa: E402
 
@@ -243,10 +244,10 @@ def report(args: argparse.Namespace, runs: dict[str, list[dict]], hot: float, co
         f"{args.seconds:g} s per run, {args.repeats} run(s) per variant. Microseconds of wall time per 2 ms tick, "
         "over the walking ticks. " + ("The control thread runs alone on CPU 0, everything else on the other CPUs. "
                                       if not args.no_pin else "Every thread may run on every CPU. ")
-        + idle + f"The Go2 wire codec: {compiled.describe()}. The estimator update, in both variants: "
-        f"{describe_update()}. The baseline is the same loop with the driver's I/O "
-        "in the robot vendor's Python "
-        "style (generic cyclonedds serialization, per-field Python): `benchmarks/vendor_style.py`.",
+        + idle + f"The Go2 wire codec: {compiled.describe()}. In both variants the estimator update: "
+        f"{describe_update()}; the supervisor's limits: {describe_limits()}. The baseline is the same loop with the "
+        "driver's I/O in the robot vendor's Python style (generic cyclonedds serialization, per-field Python): "
+        "`benchmarks/vendor_style.py`.",
         "",
         *table(runs),
         "",

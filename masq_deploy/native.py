@@ -1,10 +1,11 @@
 """The package's compiled parts, and the one switch that keeps them all out.
 
-Two hot paths of the control tick have a C twin, built from the sources beside them when the package is installed:
-the Go2 wire codec (``masq_deploy.drivers.go2._wire``, see :mod:`~masq_deploy.drivers.go2.compiled`) and the state
-estimator's update (``masq_deploy.runtime._estimate``, see :mod:`~masq_deploy.runtime.estimator`). The Python code
-beside each stays the reference, and the tests compare the two. A part that was not built (no C compiler at install
-time) is replaced by its Python code; so is every part while :data:`PURE_PYTHON_ENV` is set.
+Three hot paths of the control tick have a C twin, built from the sources beside them when the package is installed:
+the Go2 wire codec (``masq_deploy.drivers.go2._wire``, see :mod:`~masq_deploy.drivers.go2.compiled`), the state
+estimator's update (``masq_deploy.runtime._estimate``, see :mod:`~masq_deploy.runtime.estimator`) and the
+supervisor's per-tick limits (``masq_deploy.safety._limits``, see :mod:`~masq_deploy.safety.limits`). The Python code
+beside each stays the reference, and the tests compare the two, bit for bit. A part that was not built (no C
+compiler at install time) is replaced by its Python code; so is every part while :data:`PURE_PYTHON_ENV` is set.
 """
 
 from __future__ import annotations

@@ -78,6 +78,7 @@ def test_check_latency_measures_every_cpu_and_gives_a_verdict(
     # The figures come with the codec a run on this install would use.
     assert "  Go2 wire codec: compiled (masq_deploy.drivers.go2._wire)" in lines, out
     assert "  estimator update: compiled (masq_deploy.runtime._estimate)" in lines, out
+    assert "  supervisor limits: compiled (masq_deploy.safety._limits)" in lines, out
 
 
 @pytest.mark.parametrize("seconds", ["0", "-1", "nan", "inf", "ten"])

@@ -63,16 +63,17 @@ def test_the_cli_installed_from_the_wheel_resolves_the_go2_by_name(wheel: Path, 
 def test_the_wheel_carries_the_compiled_parts_and_they_load_from_there(wheel: Path, tmp_path: Path) -> None:
     with zipfile.ZipFile(wheel) as z:
         names = z.namelist()
-        for part in ("masq_deploy/drivers/go2/_wire", "masq_deploy/runtime/_estimate"):
+        for part in ("masq_deploy/drivers/go2/_wire", "masq_deploy/runtime/_estimate", "masq_deploy/safety/_limits"):
             built = [n for n in names if n.startswith(part) and n.endswith((".so", ".pyd"))]
             assert len(built) == 1, sorted(n for n in names if n.endswith((".so", ".pyd", ".c")))
         z.extractall(tmp_path / "site")
     env = {**os.environ, "PYTHONPATH": str(tmp_path / "site")}
     env.pop("MASQ_DEPLOY_PURE_PYTHON", None)
     code = ("from masq_deploy.drivers.go2 import compiled; from masq_deploy.runtime import estimator; "
-            "print(compiled.WIRE.__file__); print(estimator._ESTIMATE.__file__)")
+            "from masq_deploy.safety import limits; "
+            "print(compiled.WIRE.__file__); print(estimator._ESTIMATE.__file__); print(limits._LIMITS.__file__)")
     where = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path,
                            env=env)
     assert where.returncode == 0, where.stderr
     files = where.stdout.split()
-    assert len(files) == 2 and all(Path(f).is_relative_to(tmp_path / "site") for f in files), files
+    assert len(files) == 3 and all(Path(f).is_relative_to(tmp_path / "site") for f in files), files

@@ -137,6 +137,7 @@ def _latency(seconds: float, robot: object) -> int:
     from masq_deploy.runtime import latency
     from masq_deploy.runtime.clock import wake_latency
     from masq_deploy.runtime.estimator import describe_update
+    from masq_deploy.safety.limits import describe_limits
 
     period = 1.0 / robot.rates.command_hz
     print(f"host wake-up latency: a SCHED_FIFO process per CPU sleeping 1 ms, {seconds:g} s")
@@ -147,6 +148,7 @@ def _latency(seconds: float, robot: object) -> int:
         results = latency.measure(seconds)
     print(f"  Go2 wire codec: {compiled.describe()}")
     print(f"  estimator update: {describe_update()}")
+    print(f"  supervisor limits: {describe_limits()}")
     print("  cpu  samples   p50 us   p99 us  p99.9 us    max ms  >1ms  >5ms >20ms  steal ms  worst (s, ms)")
     for r in results:
         steal = "-" if r.steal_ms is None else f"{r.steal_ms:.0f}"

@@ -311,6 +311,7 @@ class Session:
                 self.timing["wire_codec"] = codec
             if (describe := getattr(e, "describe", None)) is not None:
                 self.timing["estimator_update"] = describe()
+            self.timing["safety_limits"] = self.loop.sup.limits.describe()
         cleanup.step("write timing.json", rundir.write_json, "timing.json", self.timing)
         self.counts = dict(sup.counts)
         summary = {

@@ -108,6 +108,8 @@ class LoopTiming:
             lines.append(f"wire codec    {s['wire_codec']}")
         if "estimator_update" in s:
             lines.append(f"estimator     {s['estimator_update']}")
+        if "safety_limits" in s:
+            lines.append(f"limits        {s['safety_limits']}")
         if "states" in s:
             st = s["states"]
             lines.append(f"states        {st['used']} used, {st['late']} after a missed sample ({st['unseen']} samples "

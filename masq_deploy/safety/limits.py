@@ -1,9 +1,12 @@
 """Per-tick limits on joint targets: position clamp, rate limit and predicted-torque clamp.
 
-Two forms of the same limits: :meth:`TargetLimiter.apply` takes one command's 12 values as Python floats and runs all
-three limits in one pass (the supervisor's every tick: on this few values a Python loop costs less than the dozen
-numpy calls of the array form), and the array methods clamp (12,) arrays in place, one limit each. Both do the same
-IEEE operations per joint, so they give the same bits (a zero limit aside, where the sign of a clamped zero may differ).
+Three forms of the same limits: :meth:`TargetLimiter.apply` takes one command's 12 values as Python floats and runs
+all three limits in one pass (on this few values a Python loop costs less than the dozen numpy calls of the array
+form); the array methods clamp (12,) arrays in place, one limit each; and :meth:`TargetLimiter.command`, the
+supervisor's every tick, runs the one pass straight into a :class:`~masq_deploy.drivers.base.JointCommand`, in C
+where ``_limits.c`` was built at install (:mod:`masq_deploy.native`) and through :meth:`~TargetLimiter.apply` where
+not. All do the same IEEE operations per joint, so they give the same bits (a zero limit aside, where the sign of a
+clamped zero may differ).
 """
 
 from __future__ import annotations
@@ -13,7 +16,17 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from masq_deploy import native
 from masq_deploy.config import RobotConfig
+
+_LIMITS_NAME = "masq_deploy.safety._limits"
+#: The compiled one pass (built from ``_limits.c`` at install), or None where :meth:`TargetLimiter.apply` runs.
+_LIMITS = native.load(_LIMITS_NAME)
+
+
+def describe_limits() -> str:
+    """Which code runs the supervisor's limits by default, in words (for run summaries and benchmark reports)."""
+    return native.describe(_LIMITS, _LIMITS_NAME)
 
 
 class TargetLimiter:
@@ -21,9 +34,11 @@ class TargetLimiter:
 
     Args:
         robot: Limits and margins come from its ``joints`` and ``safety`` sections (SDK order).
+        compiled: :meth:`command` in C (True: it must be there), through :meth:`apply` (False), or in C where it was
+            built (None, the default). Both give the same bits.
     """
 
-    def __init__(self, robot: RobotConfig) -> None:
+    def __init__(self, robot: RobotConfig, *, compiled: bool | None = None) -> None:
         margin = robot.safety.joint_margin
         self.pos_lo = np.array(robot.joints.pos_min) + margin
         self.pos_hi = np.array(robot.joints.pos_max) - margin
@@ -38,6 +53,46 @@ class TargetLimiter:
         self._lo, self._hi, self._tau = self.pos_lo.tolist(), self.pos_hi.tolist(), self.tau_max.tolist()
         self._vel = self.vel_max.tolist()
         self._vel_floor = min(self._vel)
+        if compiled and _LIMITS is None:
+            raise RuntimeError(f"TargetLimiter(compiled=True): the compiled limits are not there: {describe_limits()}")
+        self._c = _LIMITS.command if _LIMITS is not None and compiled is not False else None
+        self._bounds = np.concatenate((self.pos_lo, self.pos_hi, self.tau_max))
+
+    @property
+    def compiled(self) -> bool:
+        """Whether :meth:`command` runs in C."""
+        return self._c is not None
+
+    def describe(self) -> str:
+        """Which code :meth:`command` runs, in words (for run summaries)."""
+        if self._c is None and _LIMITS is not None:
+            return "pure Python (asked for)"
+        return native.describe(_LIMITS if self._c is not None else None, _LIMITS_NAME)
+
+    def command(self, cmd: object, target: np.ndarray, prev: np.ndarray, use_prev: bool, q: np.ndarray,
+                dq: np.ndarray) -> int:
+        """:meth:`apply` into a command: ``cmd.q`` gets the limited targets and so does ``prev``; ``cmd.dq`` and
+        ``cmd.tau`` are zeroed; ``cmd.kp`` and ``cmd.kd`` are the gains the torque limit predicts with.
+
+        Args:
+            cmd: The :class:`~masq_deploy.drivers.base.JointCommand` (its kp and kd already set).
+            target: (12,) float64 targets before the limits.
+            prev: (12,) float64 the previous tick's limited targets; overwritten with this tick's.
+            use_prev: Whether to limit the change from ``prev`` (False: no previous target yet).
+            q, dq: (12,) float64 the measured joints.
+
+        Returns:
+            Flags: 1 a position was clamped, 2 a change was limited, 4 a torque was clamped.
+        """
+        if self._c is not None:
+            return self._c(cmd.buf, target, prev, use_prev, q, dq, self._bounds, self.max_step)
+        out, clamped, rated, torqued = self.apply(target.tolist(), prev.tolist() if use_prev else None, q.tolist(),
+                                                  dq.tolist(), cmd.kp.tolist(), cmd.kd.tolist())
+        cmd.q[...] = out
+        cmd.dq.fill(0.0)
+        cmd.tau.fill(0.0)
+        prev[...] = out
+        return clamped | rated << 1 | torqued << 2
 
     # ---- the supervisor's form: one command as Python floats -----------------------------------------------------
     def apply(

@@ -145,13 +145,13 @@ def _bad_state(state: RobotState, q: list[float], dq: list[float], quat: list[fl
     return None
 
 
-def _finite_target(q_policy: np.ndarray | None) -> list[float] | None:
-    """The policy's targets as Python floats, or None when there are none or one is NaN or Inf."""
+def _finite_target(q_policy: np.ndarray | None) -> np.ndarray | None:
+    """The policy's targets as a contiguous float64 array, or None when there are none or one is NaN or Inf."""
     if q_policy is None:
         return None
-    target = (q_policy if isinstance(q_policy, np.ndarray) else np.asarray(q_policy, dtype=np.float64)).tolist()
+    target = np.ascontiguousarray(q_policy, dtype=np.float64)
     # A non-finite sum is a NaN or Inf, or finite values that overflow it: only then look at each.
-    if math.isfinite(sum(target)) or np.isfinite(q_policy).all():
+    if math.isfinite(sum(target.tolist())) or np.isfinite(target).all():
         return target
     return None
 
@@ -196,14 +196,14 @@ class Supervisor:
         self._requests: collections.deque[tuple[str, str]] = collections.deque()
         self._last_logged: dict[str, float] = {}
         self._cmd = JointCommand()
-        #: The previous tick's target (Python floats), once there is one: the rate limit's reference.
-        self._q_prev = [0.0] * 12
+        #: The previous tick's target, once there is one: the rate limit's reference (the limits overwrite it).
+        self._q_prev = np.zeros(12)
         self._have_prev = False
         self._interp_from = np.zeros(12)
         self._interp_to = np.zeros(12)
-        # The interpolation's start and span (to - from) as Python floats, for the per-tick target.
-        self._interp_base = [0.0] * 12
-        self._interp_span = [0.0] * 12
+        # The interpolation's span (to - from), and the per-tick target it makes.
+        self._interp_span = np.zeros(12)
+        self._interp_target = np.zeros(12)
         self._interp_t0 = 0.0
         self._interp_T = 1.0
         self._now = 0.0
@@ -259,7 +259,7 @@ class Supervisor:
             self._start_interp(q, self.lying_pos, self.safety.sit_duration_s)
         elif mode is Mode.POLICY:
             self.policy_epoch += 1
-        self._q_prev = np.asarray(q, dtype=np.float64).tolist()
+        self._q_prev[...] = q
         self._have_prev = True
         move = Transition(old, mode, reason)
         self._event("transition", str(move), transition=move)
@@ -277,8 +277,7 @@ class Supervisor:
         self._interp_from[:] = q_from
         self.limits.clamp_position(self._interp_from)
         self._interp_to[:] = q_to
-        self._interp_base = self._interp_from.tolist()
-        self._interp_span = (self._interp_to - self._interp_from).tolist()
+        np.subtract(self._interp_to, self._interp_from, out=self._interp_span)
         self._interp_t0 = self._now
         self._interp_T = max(duration, 1e-6)
 
@@ -386,7 +385,7 @@ class Supervisor:
                     else "no policy target",
                     q,
                 )
-        return self._command(ql, dql, target, q)
+        return self._command(state, target)
 
     def _on_health(self, q: np.ndarray) -> None:
         """Act on this tick's health events: each is logged; the worst DAMPING latches DAMPING; the worst SIT sits the
@@ -415,13 +414,9 @@ class Supervisor:
         SIT), or None."""
         return self._health_sit
 
-    def _command(self, q: list[float] | None, dq: list[float] | None, target: list[float] | None,
-                 q_state: np.ndarray) -> JointCommand:
-        """The command of the mode: damping, or ``target`` (POLICY; else the STAND/SIT interpolation) limited.
-
-        ``q`` and ``dq`` are the measured joints as Python floats (None when the tick started in DAMPING),
-        ``q_state`` the state's joint array (for a transition).
-        """
+    def _command(self, state: RobotState, target: np.ndarray | None) -> JointCommand:
+        """The command of the mode: damping, or ``target`` (POLICY; else the STAND/SIT interpolation) limited."""
+        q_state = state.q
         cmd = self._cmd
         mode = self.mode
         g = self.robot.gains
@@ -439,23 +434,21 @@ class Supervisor:
                     return cmd.set_damping(g.damping_kd)
                 self._enter(Mode.PASSIVE, "sit finished", q_state)
                 return cmd.set_damping(g.passive_kd)
-            target = [span * a + base for span, base in zip(self._interp_span, self._interp_base, strict=True)]
+            target = self._interp_target
+            np.multiply(self._interp_span, a, out=target)
+            np.add(target, self._interp_from, out=target)
             kp, kd = self.stand_kp, self.stand_kd
         # (Copies with [...]: numpy's fast path for a whole-array assignment, cheaper than a [:] slice.)
         cmd.kp[...] = kp
         cmd.kd[...] = kd
-        cmd.dq.fill(0.0)
-        cmd.tau.fill(0.0)
-        out, clamped, rated, torqued = self.limits.apply(
-            target, self._q_prev if self._have_prev else None, q, dq, cmd.kp.tolist(), cmd.kd.tolist()
-        )
-        cmd.q[...] = out
-        if clamped:
-            self._event("joint_limit", "target clamped to the joint limits", throttle=True)
-        if rated:
-            self._event("rate_limit", "target change limited per tick", throttle=True)
-        if torqued:
-            self._event("torque_limit", "predicted torque clamped", throttle=True)
-        self._q_prev = out
+        # The targets limited into cmd.q (and into the rate limit's reference); dq and tau zeroed.
+        flags = self.limits.command(cmd, target, self._q_prev, self._have_prev, q_state, state.dq)
+        if flags:
+            if flags & 1:
+                self._event("joint_limit", "target clamped to the joint limits", throttle=True)
+            if flags & 2:
+                self._event("rate_limit", "target change limited per tick", throttle=True)
+            if flags & 4:
+                self._event("torque_limit", "predicted torque clamped", throttle=True)
         self._have_prev = True
         return cmd

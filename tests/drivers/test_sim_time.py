@@ -32,6 +32,7 @@ from masq_deploy.errors import DriverError, DriverTimeoutError
 from masq_deploy.runtime import estimator
 from masq_deploy.runtime.session import RunOptions, run_session
 from masq_deploy.runtime.timing import LoopTiming
+from masq_deploy.safety import limits
 
 
 def test_a_clock_sample_round_trips_and_a_foreign_frame_is_refused() -> None:
@@ -143,13 +144,14 @@ def test_two_sim_time_runs_with_one_seed_are_the_same_run_over_dds(tmp_path) -> 
 
 @pytest.mark.slow
 def test_the_compiled_and_the_pure_python_parts_make_the_same_run_over_dds(tmp_path, monkeypatch) -> None:
-    # The controller's wire codec and estimator update compiled, then both in Python (the fake robot keeps its own):
-    # the same trajectory and, frame for frame, the same LowCmds at the motors, so the two write the same bytes,
-    # read the same states and estimate the same velocities.
+    # The controller's wire codec, estimator update and supervisor limits compiled, then all in Python (the fake
+    # robot keeps its own): the same trajectory and, frame for frame, the same LowCmds at the motors, so the two
+    # write the same bytes, read the same states, estimate the same velocities and limit the same targets.
     assert compiled.WIRE is not None, compiled.describe()
     fast = _walk(tmp_path, "compiled")
     monkeypatch.setattr(compiled, "WIRE", None)
     monkeypatch.setattr(estimator, "_ESTIMATE", None)
+    monkeypatch.setattr(limits, "_LIMITS", None)
     slow = _walk(tmp_path, "python")
     (res_a, _, tr_a, cmd_a, _, _), (res_b, _, tr_b, cmd_b, _, _) = fast, slow
     assert res_a.exit_code == res_b.exit_code == 0, (res_a.reason, res_b.reason)
@@ -157,6 +159,8 @@ def test_the_compiled_and_the_pure_python_parts_make_the_same_run_over_dds(tmp_p
     assert "\nwire codec    compiled (masq_deploy.drivers.go2._wire)\n" in LoopTiming.format_dict(res_a.timing)
     assert res_a.timing["estimator_update"] == "compiled (masq_deploy.runtime._estimate)"
     assert res_b.timing["estimator_update"].startswith("pure Python")
+    assert res_a.timing["safety_limits"] == "compiled (masq_deploy.safety._limits)"
+    assert res_b.timing["safety_limits"].startswith("pure Python")
     ticks = res_a.timing["ticks"]
     assert ticks == res_b.timing["ticks"]
     for key in ("t", "qpos", "qvel"):

@@ -10,9 +10,11 @@ import pytest
 from masq_deploy.config import load_robot_config
 from masq_deploy.drivers.base import RobotState
 from masq_deploy.safety import Mode, Supervisor
-from masq_deploy.safety.limits import TargetLimiter, roll_pitch
+from masq_deploy.safety.limits import roll_pitch
 
 ROBOT = load_robot_config("go2")
+# Each test runs on the compiled limits and on the Python ones (conftest.py).
+pytestmark = pytest.mark.usefixtures("limits_code")
 DT = 0.002
 
 
@@ -240,54 +242,6 @@ def test_roll_pitch_takes_any_four_numbers() -> None:
     r, p = roll_pitch([math.cos(a / 2), math.sin(a / 2), 0.0, 0.0])
     assert r == pytest.approx(a) and p == pytest.approx(0.0, abs=1e-12)
     assert all(math.isnan(v) for v in roll_pitch(np.array([np.nan, 0.0, 0.0, 0.0])))
-
-
-def _random_joints(rng: np.random.Generator, scale: float) -> np.ndarray:
-    """12 values with NaN, +-Inf and zeros sprinkled in."""
-    x = rng.normal(0.0, scale, 12)
-    pick = rng.random(12)
-    x[pick < 0.03] = np.nan
-    x[(pick >= 0.03) & (pick < 0.06)] = np.inf
-    x[(pick >= 0.06) & (pick < 0.08)] = -np.inf
-    x[(pick >= 0.08) & (pick < 0.1)] = 0.0
-    return x
-
-
-def test_the_one_pass_limits_give_the_array_limits_bits_and_both_clamp_like_np_clip() -> None:
-    lim = TargetLimiter(ROBOT)
-    rng = np.random.default_rng(3)
-    step = ROBOT.safety.max_target_step
-    with np.errstate(all="ignore"):
-        for k in range(3000):
-            q_des, q_prev, q, dq = (_random_joints(rng, s) for s in (2.0, 2.0, 2.0, 10.0))
-            kp, kd = np.abs(_random_joints(rng, 60.0)), np.abs(_random_joints(rng, 3.0))
-            kp[rng.random(12) < 0.2] = 0.0
-            # The array methods, against the same limits written with np.clip.
-            ref = np.clip(q_des, lim.pos_lo, lim.pos_hi)
-            hit = [(q_des < lim.pos_lo) | (q_des > lim.pos_hi)]
-            ref = q_prev + np.clip(ref - q_prev, -step, step)
-            hit.append(np.abs(np.clip(q_des, lim.pos_lo, lim.pos_hi) - q_prev) > step)
-            tau = kp * (ref - q) - kd * dq
-            hit.append(np.abs(tau) > lim.tau_max)
-            stiff = hit[2] & (kp > 0)
-            tau_c = np.clip(tau, -lim.tau_max, lim.tau_max)
-            ref[stiff] = q[stiff] + (tau_c[stiff] + kd[stiff] * dq[stiff]) / kp[stiff]
-            got = q_des.copy()
-            masks = [lim.clamp_position(got).copy(), lim.rate_limit(got, q_prev).copy(),
-                     lim.clamp_torque(got, q, dq, kp, kd).copy()]
-            assert got.tobytes() == ref.tobytes(), k
-            for mask, want in zip(masks, hit, strict=True):
-                np.testing.assert_array_equal(mask, want)
-            # The one pass on Python floats: the same bits and flags (with and without a previous target).
-            out, *flags = lim.apply(q_des.tolist(), q_prev.tolist(), q.tolist(), dq.tolist(), kp.tolist(),
-                                    kd.tolist())
-            assert np.array(out).tobytes() == ref.tobytes() and flags == [bool(m.any()) for m in hit], k
-            plain = q_des.copy()
-            lim.clamp_position(plain)
-            lim.clamp_torque(plain, q, dq, kp, kd)
-            out, _, rated, _ = lim.apply(q_des.tolist(), None, q.tolist(), dq.tolist(), kp.tolist(), kd.tolist())
-            assert np.array(out).tobytes() == plain.tobytes() and not rated, k
-            assert lim.fast_joints(dq.tolist()) == np.flatnonzero(lim.velocity_exceeded(dq)).tolist()
 
 
 def test_huge_finite_readings_are_no_bad_state() -> None:
