@@ -40,3 +40,11 @@ def describe(module: ModuleType | None, name: str) -> str:
     if pure_python_asked():
         return f"pure Python ({PURE_PYTHON_ENV} is set)"
     return "pure Python (not built at install: no C compiler?)"
+
+
+def describe_choice(running: bool, module: ModuleType | None, name: str) -> str:
+    """:func:`describe` for one object that runs the compiled part or not (``running``): the Python form while the
+    compiled one is there was asked for by the object's maker."""
+    if not running and module is not None:
+        return "pure Python (asked for)"
+    return describe(module if running else None, name)

@@ -1,6 +1,9 @@
-"""Shared test set-up: keep every test's files out of $HOME, and the --hardware opt-in."""
+"""Shared test set-up: keep every test's files out of $HOME, the --hardware opt-in, and the fixtures that run a test
+once on each form of a compiled part."""
 
 from __future__ import annotations
+
+import importlib
 
 import pytest
 
@@ -38,3 +41,25 @@ def example_policy_path(tmp_path_factory: pytest.TempPathFactory):
     ex = REPO_ROOT / "examples" / "masq_example"
     export_policy(ex / "actor.pt", ex / "spec.toml", out)
     return out
+
+
+def _both_forms(name: str, module: str, attr: str, describe: str, what: str):
+    """A fixture ``name`` that runs its tests once with the compiled ``module.attr`` and once with it None (the Python
+    form); every object a test makes picks its form when it is made. Fails where the compiled part was not built."""
+
+    @pytest.fixture(params=["compiled", "python"], name=name)
+    def form(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+        mod = importlib.import_module(module)
+        if request.param == "python":
+            monkeypatch.setattr(mod, attr, None)
+        elif getattr(mod, attr) is None:
+            pytest.fail(f"the compiled {what} is not loaded: {getattr(mod, describe)()}")
+        return request.param
+
+    return form
+
+
+codec = _both_forms("codec", "masq_deploy.drivers.go2.compiled", "WIRE", "describe", "wire codec")
+estimator_update = _both_forms("estimator_update", "masq_deploy.runtime.estimator", "_ESTIMATE", "describe_update",
+                               "estimator update")
+limits_code = _both_forms("limits_code", "masq_deploy.safety.limits", "_LIMITS", "describe_limits", "limits")

@@ -220,9 +220,7 @@ class StateEstimator:
 
     def describe(self) -> str:
         """Which update this estimator runs, in words (for run summaries and benchmark reports)."""
-        if self._core is None and _ESTIMATE is not None:
-            return "pure Python (asked for)"
-        return native.describe(_ESTIMATE if self._core is not None else None, _ESTIMATE_NAME)
+        return native.describe_choice(self._core is not None, _ESTIMATE, _ESTIMATE_NAME)
 
     def bind(self, loop: object) -> None:
         """Follow a control loop's gait schedule (for contacts without sensors) and record where contacts come from

@@ -65,9 +65,7 @@ class TargetLimiter:
 
     def describe(self) -> str:
         """Which code :meth:`command` runs, in words (for run summaries)."""
-        if self._c is None and _LIMITS is not None:
-            return "pure Python (asked for)"
-        return native.describe(_LIMITS if self._c is not None else None, _LIMITS_NAME)
+        return native.describe_choice(self._c is not None, _LIMITS, _LIMITS_NAME)
 
     def command(self, cmd: object, target: np.ndarray, prev: np.ndarray, use_prev: bool, q: np.ndarray,
                 dq: np.ndarray) -> int:

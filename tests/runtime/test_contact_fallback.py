@@ -19,7 +19,7 @@ from masq_deploy.runtime.estimator import StateEstimator
 from masq_deploy.runtime.onnx_policy import OnnxPolicy
 from masq_deploy.runtime.session import DEFAULT_POLICY
 
-# Each test runs on the compiled update and on the Python one (conftest.py).
+# Each test runs on the compiled update and on the Python one (tests/conftest.py).
 pytestmark = pytest.mark.usefixtures("estimator_update")
 
 ROBOT = load_robot_config("go2")

@@ -31,7 +31,7 @@ from masq_deploy.runtime.estimator import (
 from masq_deploy.runtime.kinematics import Go2Kinematics
 
 ROBOT = load_robot_config("go2")
-# Each test runs on the compiled update and on the Python one (conftest.py).
+# Each test runs on the compiled update and on the Python one (tests/conftest.py).
 pytestmark = pytest.mark.usefixtures("estimator_update")
 DT = 0.002
 

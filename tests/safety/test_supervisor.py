@@ -13,7 +13,7 @@ from masq_deploy.safety import Mode, Supervisor
 from masq_deploy.safety.limits import roll_pitch
 
 ROBOT = load_robot_config("go2")
-# Each test runs on the compiled limits and on the Python ones (conftest.py).
+# Each test runs on the compiled limits and on the Python ones (tests/conftest.py).
 pytestmark = pytest.mark.usefixtures("limits_code")
 DT = 0.002
 
