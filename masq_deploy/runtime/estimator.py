@@ -17,7 +17,11 @@ The Go2 does not measure its linear velocity, so what the policy sees is estimat
   correction is the leg odometry moved to the IMU point. With no leg in stance the filter only predicts.
 
 Process and measurement noise are isotropic, so the 6-state covariance is a 2x2 block (velocity, bias) times
-the 3x3 identity in any frame: the filter runs on four Python floats and costs no matrix inverse.
+the 3x3 identity in any frame: the filter runs on four floats and costs no matrix inverse.
+
+The update below is the reference. Where the package was built with a C compiler, the same update runs compiled
+(``_estimate.c``, one call per tick on the estimator's own buffers) and gives the same bits; see
+:mod:`masq_deploy.native`.
 """
 
 from __future__ import annotations
