@@ -10,7 +10,8 @@ all occur), then times, one call at a time over that sequence:
   schedule every ``WATCH_EVERY`` ticks (the recorded sensors are alive, so contacts stay the sensors');
 - the baseline: plain leg odometry, the average of ``-(J dq + omega x p)`` over the legs whose force is above
   the contact threshold, no hysteresis, no filter (same kinematics code);
-- ``Go2Kinematics.update`` alone, for reference.
+- ``Go2Kinematics.update`` alone, for reference;
+- the same update in its Python form (``compiled=False``), where the run's default is the compiled one.
 
 The update runs every 2 ms command tick, so its budget is well under 100 us. The last line printed is the
 headline: ``estimator_update_us <median> us ratio <median / baseline median>``.
@@ -132,22 +133,29 @@ def main() -> None:
     loop = LoopStandIn(robot)
     est.bind(loop)
     assert est.schedule is not None and robot.estimator.foot_sensors == "auto"
+    ref = StateEstimator(robot, config=robot.estimator, compiled=False) if est.compiled else None
+    if ref is not None:
+        ref.bind(loop)
     plain = PlainLegOdometry(est.config.contact_on_n)
     kin = Go2Kinematics()
     stance_share = np.mean([(s.foot_force > est.config.contact_on_n).mean() for s in states])
     print(f"python {platform.python_version()} numpy {np.__version__} on {platform.machine()}; "
-          f"{len(states)} recorded states, {stance_share:.0%} of foot samples in stance")
+          f"{len(states)} recorded states, {stance_share:.0%} of foot samples in stance; the update: {est.describe()}")
 
     # Interleave the cases, so a noisy neighbour on a shared machine hits them alike.
-    est_us, plain_us, kin_us = [], [], []
+    est_us, plain_us, kin_us, ref_us = [], [], [], []
     chunk = max(args.iters // 10, 1)
     for _ in range(10):
         est_us.append(_time(est.update, states, chunk))
         plain_us.append(_time(plain.update, states, chunk))
         kin_us.append(_time(lambda s: kin.update(s.q, s.dq), states, chunk))
+        if ref is not None:
+            ref_us.append(_time(ref.update, states, chunk))
     est_all, plain_all, kin_all = (np.concatenate(x) for x in (est_us, plain_us, kin_us))
     _row("Go2Kinematics.update", kin_all)
     _row("plain leg odometry (baseline)", plain_all)
+    if ref is not None:
+        _row("StateEstimator.update, Python form", np.concatenate(ref_us))
     _row("StateEstimator.update", est_all)
     med = float(np.median(est_all))
     print(f"estimator_update_us {med:.2f} us ratio {med / float(np.median(plain_all)):.2f}")
