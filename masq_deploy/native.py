@@ -33,6 +33,17 @@ def load(name: str) -> ModuleType | None:
         return None
 
 
+def pick(module: ModuleType | None, name: str, compiled: bool | None, who: str, missing: str) -> ModuleType | None:
+    """The compiled module an object ``who`` runs, as its ``compiled`` argument asks: None (False, or where it is not
+    there), the module (True, or None where it is there). ``compiled=True`` where it is not there is an error: ``who``,
+    then ``missing`` (what to say of it), then why."""
+    if compiled is False:
+        return None
+    if module is None and compiled:
+        raise RuntimeError(f"{who}(compiled=True): {missing}: {describe(None, name)}")
+    return module
+
+
 def describe(module: ModuleType | None, name: str) -> str:
     """Which code runs for a part whose compiled module ``name`` is ``module`` (loaded or None), in words."""
     if module is not None:

@@ -453,7 +453,8 @@ PyMODINIT_FUNC PyInit__estimate(void)
         Py_DECREF(m);
         return NULL;
     }
-    if (PyModule_AddIntConstant(m, "CONSTANTS", K_LEN) < 0 || PyModule_AddIntConstant(m, "MEM", MEM_LEN) < 0) {
+    if (PyModule_AddIntConstant(m, "CONSTANTS", K_LEN) < 0 || PyModule_AddIntConstant(m, "MEM", MEM_LEN) < 0 ||
+        PyModule_AddIntConstant(m, "MEM_PVV", MEM_PVV) < 0 || PyModule_AddIntConstant(m, "MEM_PBB", MEM_PBB) < 0) {
         Py_DECREF(m);
         return NULL;
     }

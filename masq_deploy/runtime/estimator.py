@@ -200,21 +200,19 @@ class StateEstimator:
 
     def _make_core(self, robot: RobotConfig, compiled: bool | None) -> object | None:
         """The compiled update on this estimator's buffers, as ``compiled`` asks (see :meth:`__init__`)."""
-        if compiled is False:
-            return None
-        if _ESTIMATE is None:
-            if compiled:
-                raise RuntimeError(f"StateEstimator(compiled=True): the compiled update is not there: "
-                                   f"{native.describe(None, _ESTIMATE_NAME)}")
+        mod = native.pick(_ESTIMATE, _ESTIMATE_NAME, compiled, "StateEstimator", "the compiled update is not there")
+        if mod is None:
             return None
         cfg = self.config
         consts = (self.dt, cfg.gravity, self._qv, self._qb, self._r_leg, cfg.acc_bias_max, self._r_foot, *self._imu,
                   self._delay_ticks, self._inv_ramp, *self._on, *self._off,
                   *(v for leg in self.kin.leg_constants for v in leg))
         offsets = tuple(STATE_FLOAT_SLICES[name].start for name in ("q", "dq", "quat", "gyro", "acc", "foot_force"))
-        #: The compiled update's own state (see _estimate.c): last contacts, stance ticks, velocity, covariance.
-        self._mem = np.zeros(_ESTIMATE.MEM)
-        return _ESTIMATE.Core(consts, offsets, STATE_FLOAT_LEN, self._mem, self._out, self.estimate.contacts,
+        #: The compiled update's own state (see _estimate.c): last contacts, stance ticks, velocity, covariance; and
+        #: where in it the covariance's two diagonal terms are, which a reset sets.
+        self._mem = np.zeros(mod.MEM)
+        self._mem_diag = (mod.MEM_PVV, mod.MEM_PBB)
+        return mod.Core(consts, offsets, STATE_FLOAT_LEN, self._mem, self._out, self.estimate.contacts,
                               self.kin.buffer)
 
     @property
@@ -278,7 +276,7 @@ class StateEstimator:
         if self._core is not None:
             m = self._mem
             m[:] = 0.0
-            m[11], m[13] = self._pvv, self._pbb
+            m[self._mem_diag[0]], m[self._mem_diag[1]] = self._pvv, self._pbb
 
     def update(self, state: RobotState) -> BodyEstimate:
         """Advance the estimate to a new state: by one period, or by every period since the last update.
@@ -302,18 +300,8 @@ class StateEstimator:
             # A corrupt IMU sample would stay in the integrated velocity for good: skip the tick instead.
             self.skipped += 1
             return e
-        # Periods since the last update: one, or more where the loop missed samples (a skipped sample's period
-        # included). A sequence that went back (a new driver) counts one, and a long gap no more than MAX_SPAN,
-        # past which the newest sample says little about the periods before it.
-        span = 1 if self._seq is None else state.seq - self._seq
-        self._seq = state.seq
-        self.updates += 1
-        if span > 1:
-            self.late += 1
-            self.unseen += span - 1
-            span = min(span, MAX_SPAN)
-        else:
-            span = 1
+        span = self._span(state.seq)
+        self._count(state.seq)
         dt = self.dt * span
 
         # Body -> world rotation from the quaternion (normalised on the way: the wire carries float32).
@@ -339,9 +327,7 @@ class StateEstimator:
         kin = self.kin
         kin.update(state.q, state.dq)
         if self._watch is not None and self.schedule is not None:
-            found = self._watch.update(f, self.schedule, span)
-            if found is not None:
-                self._sensors_dead(found, f)
+            self._watch_feet(f, span)
         if self._any_sensorless:
             # The gait schedule (gated by height and torque) for the feet without a working sensor.
             fb = self._fallback.contact_list(kin.pos, (r20, r21, r22), state.tau_est, span)
@@ -452,16 +438,35 @@ class StateEstimator:
                        leg_x, leg_y, leg_z)
         return e
 
+    def _span(self, seq: int) -> int:
+        """Periods the update of sample ``seq`` integrates over: one, or more where the loop missed samples (a skipped
+        sample's period included). A sequence that went back (a new driver) counts one, and a long gap no more than
+        MAX_SPAN, past which the newest sample says little about the periods before it."""
+        span = 1 if self._seq is None else seq - self._seq
+        return 1 if span < 1 else MAX_SPAN if span > MAX_SPAN else span
+
+    def _count(self, seq: int) -> None:
+        """Count the update of sample ``seq`` (once its IMU sample was found finite) and the samples missed before
+        it."""
+        if self._seq is not None and (missed := seq - self._seq - 1) > 0:
+            self.late += 1
+            self.unseen += missed
+        self._seq = seq
+        self.updates += 1
+
+    def _watch_feet(self, force: np.ndarray, span: int) -> None:
+        """The dead-sensor watch's look at this update's readings; feet it finds dead go on the schedule."""
+        found = self._watch.update(force, self.schedule, span)
+        if found is not None:
+            self._sensors_dead(found, force)
+
     def _update_compiled(self, state: RobotState) -> BodyEstimate:
         """:meth:`update` by the compiled core: the same steps, in the same order, to the bit."""
         e, core = self.estimate, self._core
-        span = 1 if self._seq is None else state.seq - self._seq
-        clipped = span if span <= MAX_SPAN else MAX_SPAN
-        if clipped < 1:
-            clipped = 1
+        span = self._span(state.seq)
         watch = self._watch is not None and self.schedule is not None
         if not watch and not self._any_sensorless:
-            std = core.step(state.f, clipped)
+            std = core.step(state.f, span)
             if std < 0.0:
                 self.skipped += 1
                 return e
@@ -471,18 +476,12 @@ class StateEstimator:
                 self.skipped += 1
                 return e
             if watch:
-                found = self._watch.update(state.foot_force, self.schedule, clipped)
-                if found is not None:
-                    self._sensors_dead(found, state.foot_force)
+                self._watch_feet(state.foot_force, span)
             override = None
             if self._any_sensorless:
-                fb = self._fallback.contact_list(self.kin.pos, up, state.tau_est, clipped)
+                fb = self._fallback.contact_list(self.kin.pos, up, state.tau_est, span)
                 override = [b if off else None for b, off in zip(fb, self.sensorless.tolist(), strict=True)]
-            std = core.finish(state.f, clipped, override)
-        self._seq = state.seq
-        self.updates += 1
-        if span > 1:
-            self.late += 1
-            self.unseen += span - 1
+            std = core.finish(state.f, span, override)
+        self._count(state.seq)
         e.lin_vel_std = std
         return e

@@ -53,9 +53,8 @@ class TargetLimiter:
         self._lo, self._hi, self._tau = self.pos_lo.tolist(), self.pos_hi.tolist(), self.tau_max.tolist()
         self._vel = self.vel_max.tolist()
         self._vel_floor = min(self._vel)
-        if compiled and _LIMITS is None:
-            raise RuntimeError(f"TargetLimiter(compiled=True): the compiled limits are not there: {describe_limits()}")
-        self._c = _LIMITS.command if _LIMITS is not None and compiled is not False else None
+        module = native.pick(_LIMITS, _LIMITS_NAME, compiled, "TargetLimiter", "the compiled limits are not there")
+        self._c = module.command if module is not None else None
         self._bounds = np.concatenate((self.pos_lo, self.pos_hi, self.tau_max))
 
     @property
