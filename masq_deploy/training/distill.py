@@ -229,7 +229,7 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
             def task(k: int, it: int = it, beta: float = beta, weights: dict | None = weights) -> tuple:
                 spec = sample_episode(cfg.seed * 1_000_003 + it * 10_007 + k, duration_s=cfg.episode_s, beta=beta,
                                       commands=cfg.commands, randomization=cfg.randomization,
-                                      decimation=decimation)
+                                      decimation=decimation, gaits=cfg.gaits)
                 return (spec, it, weights, cfg.hidden)
 
             new: list[EpisodeData] = []

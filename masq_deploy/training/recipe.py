@@ -17,7 +17,7 @@ from masq_deploy.contract import ActionSection, CommandsSection, PolicyContract,
 from masq_deploy.errors import ExportError
 from masq_deploy.evaluation.randomization import Randomization
 from masq_deploy.runtime.gait import VELOCITY_COMMANDS
-from masq_deploy.training.episodes import CommandRanges
+from masq_deploy.training.episodes import GAIT_WEIGHTS, CommandRanges
 from masq_deploy.training.gait_controller_config import TEACHERS, GaitControllerConfig, teacher_config
 
 #: Episode walking time per wall-clock second of one collection worker on this machine (2 shared cores), with
@@ -96,12 +96,22 @@ class TrainConfig:
     #: "privileged", which reads the true dynamics of each episode's robot
     #: (:meth:`~masq_deploy.training.gait_controller_config.GaitControllerConfig.privileged_teacher`).
     expert: str = "plain"
+    #: Gait name -> how often a collection episode walks it (weights, normalized when drawn); every name must be
+    #: in the contract's gait table.
+    gaits: dict[str, float] = dataclasses.field(default_factory=lambda: dict(GAIT_WEIGHTS))
     commands: CommandRanges = dataclasses.field(default_factory=CommandRanges)
     randomization: Randomization = dataclasses.field(default_factory=Randomization)
 
     def __post_init__(self) -> None:
         if self.expert not in TEACHERS:
             raise ValueError(f"TrainConfig.expert: unknown {self.expert!r}, expected one of {', '.join(TEACHERS)}")
+        unknown = sorted(set(self.gaits) - set(GAIT_WEIGHTS))
+        if unknown:
+            raise ValueError(f"TrainConfig.gaits: unknown gait {unknown[0]!r}, expected some of "
+                             f"{', '.join(sorted(GAIT_WEIGHTS))}")
+        bad = [g for g, w in self.gaits.items() if not (math.isfinite(w) and w >= 0.0)]
+        if bad or sum(self.gaits.values()) <= 0.0:
+            raise ValueError(f"TrainConfig.gaits: expected weights >= 0 with a positive sum, got {self.gaits}")
 
     def expert_config(self) -> GaitControllerConfig:
         """The teacher's config."""

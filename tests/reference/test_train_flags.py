@@ -34,3 +34,18 @@ def test_a_privileged_teacher_on_drawn_robots(monkeypatch: pytest.MonkeyPatch) -
     assert (cfg.randomization.dynamics_set, cfg.randomization.dynamics_prob) == ("wide", 0.7)
     with pytest.raises(ValueError, match="TrainConfig.expert: unknown 'clever'"):
         TrainConfig(expert="clever")
+
+
+def test_the_gait_mix_decides_the_collection_gaits() -> None:
+    from masq_deploy.training.episodes import GAIT_WEIGHTS, sample_episode
+
+    assert TrainConfig().gaits == GAIT_WEIGHTS
+    only_pace = TrainConfig(gaits={"pace": 1.0, "trot": 0.0})
+    drawn = {sample_episode(k, duration_s=1.0, beta=1.0, gaits=only_pace.gaits).gait for k in range(20)}
+    assert drawn == {"pace"}
+    with pytest.raises(ValueError, match="TrainConfig.gaits: unknown gait 'gallop'"):
+        TrainConfig(gaits={"gallop": 1.0})
+    with pytest.raises(ValueError, match="expected weights >= 0 with a positive sum"):
+        TrainConfig(gaits={"trot": -1.0, "pace": 2.0})
+    with pytest.raises(ValueError, match="expected weights >= 0 with a positive sum"):
+        TrainConfig(gaits={"trot": 0.0})
