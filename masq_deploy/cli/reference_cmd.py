@@ -16,11 +16,14 @@ from masq_deploy.runtime.clock import CLOCKS
 
 def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("runs/reference"),
-                   help="where actor.pt, spec.toml, policy.onnx and the logs go (default runs/reference)")
-    p.add_argument("--minutes", type=_minutes, default=50.0,
+                   help="where actor.pt, spec.toml, recipe.toml, policy.onnx and the logs go (default runs/reference)")
+    p.add_argument("--recipe", type=Path, default=None, metavar="TOML",
+                   help="the run's configuration from this file (a run's recipe.toml, or any of its keys); the "
+                        "flags below override it")
+    p.add_argument("--minutes", type=_minutes, default=None,
                    help="wall-time budget on a 2-core machine; sets the policy steps collected per iteration "
-                        "(default 50)")
-    p.add_argument("--seed", type=argtypes.seed, default=0, help="seed of everything random (default 0)")
+                        "(default 50, or the recipe's steps_per_iteration)")
+    p.add_argument("--seed", type=argtypes.seed, default=None, help="seed of everything random (default 0)")
     p.add_argument("--workers", type=_workers, default=None,
                    help="collection processes (default 2; 0 collects in this process); results do not depend on it")
     p.add_argument("--hidden", type=_hidden, default=None, help="MLP width and GRU size H (default 128)")
@@ -28,14 +31,14 @@ def _add_train(p: argparse.ArgumentParser) -> None:
                    help="gradient shards per batch, side by side on the cores (default 1; 2 trains about 1.3 times "
                         "faster on two cores, and gives other weights)")
     p.add_argument("--no-eval", action="store_true", help="skip the scenario table on the exported policy")
-    p.add_argument("--expert", choices=("plain", "privileged"), default="plain",
+    p.add_argument("--expert", choices=("plain", "privileged"), default=None,
                    help="the teacher: plain (default), the gait controller on the model's dynamics, as the bundled "
                         "policy was distilled; privileged, which reads each episode's robot's true dynamics")
     p.add_argument("--dynamics-set", choices=("nominal", "wide"), default=None,
                    help="draw each episode's robot from these dynamics ranges, as 'evaluate --gauntlet' does "
                         "(default: the model's dynamics, as the bundled policy was distilled)")
-    p.add_argument("--dynamics-prob", type=argtypes.number(at_least=0.0, at_most=1.0), default=1.0,
-                   help="with --dynamics-set, the share of episodes on a drawn robot (default 1)")
+    p.add_argument("--dynamics-prob", type=argtypes.number(at_least=0.0, at_most=1.0), default=None,
+                   help="the share of episodes on a drawn robot (default 1)")
 
 
 _shards = argtypes.whole_number(1, 8)
@@ -51,19 +54,8 @@ def train(args: argparse.Namespace) -> int:
     """Plan from the budget, train, export, print the table."""
     # Imported when the verb runs: the trainer loads torch, and `masq-deploy --help` imports every verb's module.
     from masq_deploy.training.distill import train_reference
-    from masq_deploy.training.recipe import TrainConfig
 
-    overrides = {k: v for k, v in (("workers", args.workers), ("hidden", args.hidden),
-                                   ("grad_shards", args.grad_shards)) if v is not None}
-    overrides["expert"] = args.expert
-    if args.dynamics_set is not None:
-        import dataclasses
-
-        from masq_deploy.evaluation.randomization import Randomization
-
-        overrides["randomization"] = dataclasses.replace(Randomization(), dynamics_set=args.dynamics_set,
-                                                         dynamics_prob=args.dynamics_prob)
-    cfg = TrainConfig.for_budget(args.minutes, seed=args.seed, **overrides)
+    cfg = _train_config(args)
     print(f"masq-deploy train-reference: {cfg.iterations} DAgger iterations of {cfg.steps_per_iteration} policy steps "
           f"(episodes up to {cfg.episode_s:g} s), H = {cfg.hidden}, seed {cfg.seed}, {cfg.expert} teacher, robots "
           f"{cfg.randomization.dynamics_set or 'of the model'}; planned "
@@ -75,6 +67,29 @@ def train(args: argparse.Namespace) -> int:
         print(result.evaluation.table())
         return 0 if result.evaluation.passed else 1
     return 0
+
+
+def _train_config(args: argparse.Namespace) -> Any:
+    """The run's TrainConfig: the defaults, the recipe file over them, the flags over both."""
+    import dataclasses
+
+    from masq_deploy.training.recipe import TrainConfig, read_recipe
+
+    fields = read_recipe(args.recipe) if args.recipe is not None else {}
+    fields.update({k: v for k, v in (("seed", args.seed), ("workers", args.workers), ("hidden", args.hidden),
+                                     ("grad_shards", args.grad_shards), ("expert", args.expert)) if v is not None})
+    if args.dynamics_set is not None or args.dynamics_prob is not None:
+        base = fields.get("randomization", TrainConfig().randomization)
+        changed = {k: v for k, v in (("dynamics_set", args.dynamics_set), ("dynamics_prob", args.dynamics_prob))
+                   if v is not None}
+        fields["randomization"] = dataclasses.replace(base, **changed)
+    if "steps_per_iteration" in fields:
+        if args.minutes is not None:
+            raise ConfigError(f"{args.recipe}: steps_per_iteration: the recipe sets the steps per iteration; "
+                              "expected no --minutes with it (or a recipe without that key)")
+        return TrainConfig(**fields)
+    seed = fields.pop("seed", 0)
+    return TrainConfig.for_budget(args.minutes if args.minutes is not None else 50.0, seed=seed, **fields)
 
 
 def _add_eval(p: argparse.ArgumentParser) -> None:

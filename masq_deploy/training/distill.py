@@ -9,7 +9,8 @@ One call, :func:`train_reference`, does the whole job and is deterministic given
    (:mod:`masq_deploy.training.student`): truncated BPTT over each leg's sequence (the four legs are four agents
    of one shared actor), MSE to the labels, Adam. The GRU state is carried from one chunk to the next within an
    episode and starts at zero at each episode start, as it does on the robot at each entry into POLICY.
-3. Save ``actor.pt`` (MAPPO's state_dict, its key names), ``spec.toml`` (the contract), export ``policy.onnx``
+3. Save ``actor.pt`` (MAPPO's state_dict, its key names), ``spec.toml`` (the contract), ``recipe.toml`` (the
+   whole :class:`~masq_deploy.training.recipe.TrainConfig`, which ``--recipe`` reads back), export ``policy.onnx``
    through :func:`~masq_deploy.export.onnx_export.export_policy` (parity checked), and score the exported file on
    the lockstep scenario table (:func:`~masq_deploy.evaluation.lockstep.evaluate_lockstep`).
 
@@ -42,7 +43,7 @@ from masq_deploy.training.dagger import EpisodeData, run_episode
 from masq_deploy.training.episodes import sample_episode
 from masq_deploy.training.gait_controller import GaitController
 from masq_deploy.training.gait_controller_config import GaitControllerConfig
-from masq_deploy.training.recipe import TrainConfig, reference_contract, write_spec
+from masq_deploy.training.recipe import RECIPE_FILE, TrainConfig, reference_contract, write_recipe, write_spec
 from masq_deploy.training.student import build_student, train_epoch
 
 
@@ -270,6 +271,9 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
         "A MAPPO R_Actor distilled with DAgger from the model-based gait controller in\n"
         "masq_deploy/training/gait_controller.py; not the MASQ paper's trained weights.\n\n"
         f"masq-deploy export {actor_path.name} --spec {spec_path.name} -o policy.onnx"))
+    write_recipe(cfg, out / RECIPE_FILE, header=(
+        "The whole configuration of the run that made policy.onnx here. The same file makes the same policy:\n"
+        f"masq-deploy train-reference --recipe {RECIPE_FILE} --out DIR"))
     report = export_policy(actor_path, spec_path, onnx_path)
     (out / "train_log.json").write_text(json.dumps({"config": dataclasses.asdict(cfg), "history": history,
                                                     "parity": report.max_abs_err}, indent=2) + "\n")

@@ -12,9 +12,9 @@ from pathlib import Path
 from typing import Any
 
 from masq_deploy.config import RobotConfig
-from masq_deploy.config_schema import toml_value
+from masq_deploy.config_schema import from_dict, read_toml, to_dict, toml_value
 from masq_deploy.contract import ActionSection, CommandsSection, PolicyContract, PolicySection, load_policy_spec
-from masq_deploy.errors import ExportError
+from masq_deploy.errors import ConfigError, ExportError
 from masq_deploy.evaluation.randomization import Randomization
 from masq_deploy.runtime.gait import VELOCITY_COMMANDS
 from masq_deploy.training.episodes import GAIT_WEIGHTS, CommandRanges
@@ -156,6 +156,42 @@ class TrainConfig:
             else:
                 hi = n - 1
         return dataclasses.replace(cfg, steps_per_iteration=500 * lo)
+
+
+#: The file a run writes beside its policy: its whole :class:`TrainConfig`, which ``--recipe`` reads back.
+RECIPE_FILE = "recipe.toml"
+
+
+def read_recipe(path: str | Path) -> dict[str, Any]:
+    """The :class:`TrainConfig` fields a recipe file sets, checked: ``TrainConfig(**read_recipe(path))`` is valid.
+
+    A recipe is a TOML file of TrainConfig's fields (any subset; ``[commands]`` and ``[randomization]`` of
+    theirs). A table of a nested config keeps the defaults of the keys it leaves out; a mapping (``[gaits]``,
+    ``[commands.gait_scale]``) is replaced whole.
+
+    Raises:
+        ConfigError: The file cannot be read, or a key is unknown, of the wrong type or out of its range (one line
+            naming the file and the key).
+    """
+    data = read_toml(path)
+    try:
+        cfg = from_dict(TrainConfig, data, str(path))
+    except ValueError as exc:  # a __post_init__ check: it names the field and what it expected
+        raise ConfigError(f"{path}: {exc}") from None
+    return {name: getattr(cfg, name) for name in data}
+
+
+def write_recipe(cfg: TrainConfig, path: Path, header: str = "") -> None:
+    """Write ``cfg`` whole as a recipe file, and check that it reads back to the same config.
+
+    Raises:
+        ConfigError: The file does not read back to ``cfg``.
+    """
+    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
+    _toml_table("", to_dict(cfg), lines)
+    path.write_text("\n".join(lines) + "\n")
+    if TrainConfig(**read_recipe(path)) != cfg:
+        raise ConfigError(f"{path}: the written recipe does not read back to the run's config")
 
 
 def reference_contract(robot: RobotConfig, expert: GaitControllerConfig | None = None,

@@ -9,6 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from masq_deploy.cli import main  # noqa: E402
 from masq_deploy.config import load_robot_config  # noqa: E402
 from masq_deploy.contract import MASQ_DEFAULT_OBS, load_policy_spec  # noqa: E402
 from masq_deploy.evaluation.hil import evaluate_hil  # noqa: E402
@@ -23,7 +24,7 @@ from masq_deploy.training.distill import train_reference  # noqa: E402
 from masq_deploy.training.episodes import CommandRanges, EpisodeSpec, sample_episode  # noqa: E402
 from masq_deploy.training.gait_controller import GaitController  # noqa: E402
 from masq_deploy.training.gait_controller_config import GaitControllerConfig  # noqa: E402
-from masq_deploy.training.recipe import TrainConfig, reference_contract  # noqa: E402
+from masq_deploy.training.recipe import RECIPE_FILE, TrainConfig, read_recipe, reference_contract  # noqa: E402
 from masq_deploy.training.student import (  # noqa: E402
     ShardedGradient,
     _sequence_loss,
@@ -298,6 +299,13 @@ def test_tiny_dagger_run_writes_a_mappo_checkpoint_that_exports_with_parity(tmp_
         assert sorted(c.gait.table) == ["bound", "pace", "pronk", "trot"]
         assert "Not the MASQ paper's trained weights" in c.policy.description
     assert policy.recurrent and policy.obs_dim == 35 and policy.contract.network.rnn_hidden == H
+
+    # The run's recipe is its whole config, and the same file makes the same weights through the CLI.
+    assert TrainConfig(**read_recipe(tmp_path / "ref" / RECIPE_FILE)) == cfg
+    assert main(["train-reference", "--recipe", str(tmp_path / "ref" / RECIPE_FILE), "--out", str(tmp_path / "again"),
+                 "--no-eval"]) == 0
+    again = torch.load(tmp_path / "again" / "actor.pt", weights_only=True)
+    assert sd.keys() == again.keys() and all(torch.equal(sd[k], again[k]) for k in sd)
 
 
 def test_the_budget_plan_counts_the_early_iterations_extra_epochs() -> None:
