@@ -32,7 +32,7 @@ from masq_deploy.evaluation.gauntlet import (
     open_pool,
     run_gauntlet,
 )
-from masq_deploy.evaluation.gauntlet_report import telling_splits
+from masq_deploy.evaluation.gauntlet_report import SHIP_SHARE, shipping_misses, telling_splits
 from masq_deploy.evaluation.randomization import RigDraw
 from masq_deploy.evaluation.scenarios import SCENARIOS
 
@@ -153,6 +153,13 @@ def main(argv: list[str] | None = None) -> int:
         failed = [r.failure() for r in held[n].results if not r.passed]
         if failed:
             out += ["", f"{n}, held-out failures:", *[f"- {f}" for f in failed]]
+    out += ["", "## The bar for shipping", "",
+            f"A candidate replaces the bundled policy when every scenario walks without a fall on {SHIP_SHARE:.0%} "
+            f"of the draws, trot 0.5 m/s covers 4.0 m in 10 s on {SHIP_SHARE:.0%} of them, and both held-out robots "
+            "pass the whole table (and, over DDS, the table still passes on the nominal robot: not run here).", ""]
+    for n in names:
+        misses = shipping_misses(runs[n].drawn(), held[n].results)
+        out.append(f"- {n}: " + ("meets it" if not misses else "misses it: " + "; ".join(misses)))
     out += ["", "## What the failures depend on", ""]
     for n in names:
         splits = telling_splits(runs[n].drawn(), top=3)

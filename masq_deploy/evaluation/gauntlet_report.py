@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from masq_deploy.evaluation.dynamics_ranges import HELD_OUT, PARAMS
-from masq_deploy.evaluation.gauntlet import CaseResult, Gauntlet
+from masq_deploy.evaluation.gauntlet import GAUNTLET_SCENARIOS, CaseResult, Gauntlet
 from masq_deploy.evaluation.scenarios import SCENARIOS
 
 #: Parameters a split may use: every drawn dynamics field, the ground, and the sensors.
@@ -205,3 +205,40 @@ def plot(g: Gauntlet, path: Path) -> bool:
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return True
+
+
+#: The bar a candidate must meet to become the bundled reference policy: on the drawn robots every scenario walks
+#: without a fall on this share of them and trot 0.5 m/s covers its 4 m on as many; every held-out robot passes its
+#: whole table.
+SHIP_SHARE = 0.9
+
+
+def shipping_misses(drawn: Sequence[CaseResult], held_out: Sequence[CaseResult],
+                    share: float = SHIP_SHARE) -> list[str]:
+    """Where a policy misses the bundled policy's shipping bar, one line each (none: it meets it).
+
+    The gauntlet's own bar (:attr:`Gauntlet.ready`) asks every row of every case; this one asks what a robot
+    needs first: that it stays up in every gait, that it trots as far as asked, and that the held-out robots walk
+    the whole table.
+
+    Args:
+        drawn: The policy's results on the drawn robots (:meth:`Gauntlet.drawn`).
+        held_out: Its results on the held-out robots, every scenario of the table.
+        share: The share of the draws each scenario must meet it on.
+    """
+    misses = []
+    for s in GAUNTLET_SCENARIOS:
+        rs = [r for r in drawn if r.case.scenario == s]
+        up = sum(r.fell_at_s is None for r in rs)
+        if rs and up < share * len(rs):
+            misses.append(f"{s}: walks without a fall on {up}/{len(rs)} draws, below {share:.0%}")
+    trot = [r for r in drawn if r.case.scenario == "trot_0.5"]
+    far = sum(any(x.metric == "forward_4m" and x.passed for x in r.rows) for r in trot)
+    if trot and far < share * len(trot):
+        misses.append(f"trot_0.5: covers 4.0 m in 10 s on {far}/{len(trot)} draws, below {share:.0%}")
+    for robot in dict.fromkeys(r.case.robot for r in held_out):
+        failed = [r.case.scenario for r in held_out if r.case.robot == robot and not r.passed]
+        if failed:
+            misses.append(f"{robot}: fails {len(failed)} of its {sum(r.case.robot == robot for r in held_out)} "
+                          f"scenarios ({', '.join(failed)})")
+    return misses

@@ -15,6 +15,7 @@ from masq_deploy.drivers.mujoco_sim.dynamics import SimDynamics
 from masq_deploy.errors import ConfigError
 from masq_deploy.evaluation.dynamics_ranges import HELD_OUT, PARAMS, draw_dynamics, ranges_table
 from masq_deploy.evaluation.gauntlet import (
+    GAUNTLET_SCENARIOS,
     Case,
     CaseResult,
     Gauntlet,
@@ -24,7 +25,7 @@ from masq_deploy.evaluation.gauntlet import (
     open_pool,
     run_gauntlet,
 )
-from masq_deploy.evaluation.gauntlet_report import summary, telling_splits
+from masq_deploy.evaluation.gauntlet_report import shipping_misses, summary, telling_splits
 from masq_deploy.evaluation.randomization import RigDraw
 from masq_deploy.evaluation.scenarios import Row
 from masq_deploy.runtime.session import DEFAULT_POLICY
@@ -86,6 +87,35 @@ def test_the_telling_split_finds_the_parameter_the_failures_follow() -> None:
     assert re.search(r"bound_0.3 fails in 10 of 10 robots with joint_damping > 1\.\d+, 0 of 10", best[0].describe(
         "bound_0.3"))
     assert telling_splits([_result("x", d, True, i) for i, d in enumerate((0.1, 0.2))]) == []
+
+
+def _walked(scenario: str, robot: str, *, fell: bool = False, far: bool = True) -> CaseResult:
+    case = Case(policy="p", robot_config="go2", heading_hold=None, scenario=scenario, robot=robot,
+                index=-1 if robot in HELD_OUT else 0, draw=RigDraw(), seed=0)
+    rows = [Row(scenario=scenario, metric="max_tilt", value=3.1 if fell else 0.1, target="< 0.6", passed=not fell)]
+    if scenario == "trot_0.5":
+        rows.append(Row(scenario=scenario, metric="forward_4m", value=4.2 if far else 3.5, target=">= 4.0 m",
+                        passed=far))
+    return CaseResult(case=case, rows=rows, fell_at_s=1.0 if fell else None, max_tilt=rows[0].value, wall_s=1.0)
+
+
+def test_the_shipping_bar_asks_no_falls_the_trots_distance_and_whole_held_out_tables() -> None:
+    draws = [_walked(s, f"draw {i}") for s in GAUNTLET_SCENARIOS for i in range(10)]
+    held = [_walked(s, robot) for robot in HELD_OUT for s in ("zero", "pace_0.3")]
+    assert shipping_misses(draws, held) == []
+    # One fall in ten is within the bar, two are not; a short trot counts against the distance, not the falls.
+    one_fall = [_walked("pace_0.3", "draw 0", fell=True) if r.case.scenario == "pace_0.3" and r.case.robot == "draw 0"
+                else r for r in draws]
+    assert shipping_misses(one_fall, held) == []
+    two = [_walked("pace_0.3", r.case.robot, fell=True) if r.case.scenario == "pace_0.3" and r.case.robot in
+           ("draw 0", "draw 1") else r for r in draws]
+    short = [_walked("trot_0.5", r.case.robot, far=False) if r.case.scenario == "trot_0.5" and r.case.robot in
+             ("draw 0", "draw 1") else r for r in draws]
+    assert shipping_misses(two, held) == ["pace_0.3: walks without a fall on 8/10 draws, below 90%"]
+    assert shipping_misses(short, held) == ["trot_0.5: covers 4.0 m in 10 s on 8/10 draws, below 90%"]
+    robot = next(iter(HELD_OUT))
+    held[1] = _walked("pace_0.3", robot, fell=True)
+    assert shipping_misses(draws, held) == [f"{robot}: fails 1 of its 2 scenarios (pace_0.3)"]
 
 
 def test_the_summary_says_not_ready_below_the_bar_and_names_the_failing_robots() -> None:
