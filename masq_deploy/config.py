@@ -137,6 +137,10 @@ BOUNDS: dict[str, Bound] = {
     "heading.gain": Bound(min=0.0, max=10.0, unit="(rad/s)/rad", why="a heading correction, not a yaw controller"),
     "heading.max_correction": Bound(min=0.0, max=2.0, unit="rad/s", why="the correction stays small"),
     "heading.leash": Bound(min=0.0, max=math.pi, unit="rad", why="half a turn at most"),
+    "velocity.gain": Bound(min=0.0, max=5.0, unit="1/s", why="a slow trim on the command, not a velocity controller"),
+    "velocity.max_correction": Bound(min=0.0, max=0.5, unit="m/s", why="the correction stays small"),
+    "velocity.lag_s": Bound(min=0.0, max=2.0, unit="s", why="a policy follows a new command within a stride or two"),
+    "velocity.leak": Bound(min=0.0, max=1.0, unit="1/s", why="a correction fades over a second or more"),
     # Policy contract values, checked against this robot before anything moves. legged_gym's Go2, walk-these-ways and
     # the bundled and example policies train with an action scale of 0.25 rad: 0.5 is twice that.
     "action.scale": Bound(above=0.0, max=0.5, unit="rad per unit action", why="twice the usual Go2 scale, 0.25"),
@@ -322,6 +326,28 @@ class HeadingSection:
 
 
 @dataclasses.dataclass(kw_only=True, frozen=True)
+class VelocitySection:
+    """Velocity hold in POLICY (see :mod:`masq_deploy.runtime.velocity_hold`)."""
+
+    #: Hold the planar velocity in POLICY. Off: the operator's vx and vy go to the policy unchanged.
+    hold: bool = False
+    #: Correction per metre the estimated velocity has fallen short of the expected command (1/s).
+    gain: float = dataclasses.field(default=1.0, metadata=_bound("velocity.gain"))
+    #: Largest correction added to the operator's vx or vy (m/s).
+    max_correction: float = dataclasses.field(default=0.2, metadata=_bound("velocity.max_correction"))
+    #: How far the expected command lags the operator's (s): a first-order lag, what the policy takes to follow.
+    lag_s: float = dataclasses.field(default=1.0, metadata=_bound("velocity.lag_s"))
+    #: Rate at which the correction decays (1/s); 0 keeps it.
+    leak: float = dataclasses.field(default=0.0, metadata=_bound("velocity.leak"))
+    #: Gaits (names of the policy's gait table) the hold acts in; in any other the command goes through, and the
+    #: hold starts afresh on the way back.
+    gaits: list[str] = dataclasses.field(default_factory=lambda: ["trot"])
+
+    def __post_init__(self) -> None:
+        check(not self.hold or self.gain > 0.0, "gain", "a value > 0 while velocity.hold is true")
+
+
+@dataclasses.dataclass(kw_only=True, frozen=True)
 class RobotConfig:
     """A whole firmware config file."""
 
@@ -334,6 +360,8 @@ class RobotConfig:
     safety: SafetySection
     #: Heading hold; on with the defaults when the file has no [heading] table.
     heading: HeadingSection = dataclasses.field(default_factory=HeadingSection)
+    #: Velocity hold; off with the defaults when the file has no [velocity] table.
+    velocity: VelocitySection = dataclasses.field(default_factory=VelocitySection)
     #: State estimator parameters; the defaults when the file has no [estimator] table.
     estimator: EstimatorConfig = dataclasses.field(default_factory=EstimatorConfig)
     #: Health monitor thresholds (motor temperature and flags, battery); the defaults when there is no [health] table.

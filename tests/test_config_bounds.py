@@ -169,7 +169,7 @@ def test_departures_is_empty_for_the_packaged_config() -> None:
 def test_departures_names_each_changed_value_in_file_order(tmp_path: Path) -> None:
     text = GO2.read_text().replace("tilt_limit = 0.8", "tilt_limit = 0.6")
     text = text.replace("tau_max = [23.7, 23.7, 45.43", "tau_max = [23.7, 23.7, 40.0")
-    text = text.replace('gaits = ["trot"]', 'gaits = ["trot", "pace"]').replace("gravity = 9.81", "gravity = 9.8")
+    text = text.replace('gaits = ["trot"]', 'gaits = ["trot", "pace"]', 1).replace("gravity = 9.81", "gravity = 9.8")
     path = tmp_path / "go2_site.toml"
     path.write_text(text)
     assert departures(load_robot_config(path)) == [

@@ -113,6 +113,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"  warning: {warning}")
     else:
         print("  heading hold: off; the operator's yaw rate goes to the policy unchanged")
+    v = robot.velocity
+    if v.hold:
+        print(f"  velocity hold: on in {', '.join(v.gaits) or 'no gait'}; vx and vy carry up to "
+              f"{v.max_correction:g} m/s toward the estimated velocity's shortfall (gain {v.gain:g}/s, lag "
+              f"{v.lag_s:g} s, leak {v.leak:g}/s)")
+    else:
+        print("  velocity hold: off; the operator's vx and vy go to the policy unchanged")
     code = 0 if args.latency is None else _latency(args.latency, robot)
     if args.joints:
         code = max(code, _joints(args, robot))

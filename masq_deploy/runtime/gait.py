@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from masq_deploy.contract import PolicyContract
@@ -134,6 +136,11 @@ class Commands:
         for name, v in zip(VELOCITY_COMMANDS, (vx, vy, wz), strict=True):
             if name in self._index:
                 self.set(name, v)
+
+    def bounds(self, name: str) -> tuple[float, float]:
+        """One command's range (min, max); unbounded for a name the contract lacks."""
+        i = self._index.get(name)
+        return (-math.inf, math.inf) if i is None else (float(self.low[i]), float(self.high[i]))
 
     def beyond_range(self, vx: float, vy: float, wz: float) -> dict[str, tuple[float, float, float]]:
         """The velocity commands outside the contract's ranges: name -> (value, min, max). They are clipped."""

@@ -21,12 +21,13 @@ from masq_deploy.drivers.base import Driver, JointCommand, RobotState
 from masq_deploy.errors import DriverError
 from masq_deploy.runtime.clock import Clock, MonotonicClock
 from masq_deploy.runtime.estimator import BodyEstimate, Estimator
-from masq_deploy.runtime.gait import Commands, GaitClock
+from masq_deploy.runtime.gait import VELOCITY_COMMANDS, Commands, GaitClock
 from masq_deploy.runtime.heading import HeadingHold, gaits_unknown, observes_yaw_command
 from masq_deploy.runtime.observation import ActionDecoder, ObservationBuilder, ObsInputs
 from masq_deploy.runtime.operator import OperatorInput, RemoteMapper
 from masq_deploy.runtime.policy_thread import PolicyThread
 from masq_deploy.runtime.timing import LoopTiming
+from masq_deploy.runtime.velocity_hold import VelocityHold
 from masq_deploy.safety.supervisor import Mode, Supervisor
 from masq_deploy.telemetry.tap import TickRecord
 
@@ -130,6 +131,8 @@ class ControlLoop:
             self.commands = Commands(c)
             self.commands.apply_gait(self.gait.gait)
             self.heading = HeadingHold(robot.heading, c.policy.dt)
+            (x_lo, x_hi), (y_lo, y_hi) = (self.commands.bounds(n) for n in VELOCITY_COMMANDS[:2])
+            self.velocity_hold = VelocityHold(robot.velocity, c.policy.dt, low=(x_lo, y_lo), high=(x_hi, y_hi))
             if observes_yaw_command(c) and (warning := gaits_unknown(robot.heading, c.gait.table)):
                 log.warning(warning)
             self._actions = np.zeros((c.num_agents, c.act_dim), dtype=np.float32)
@@ -163,6 +166,7 @@ class ControlLoop:
         self.inputs.last_last_action[:] = 0.0
         self.gait.reset()
         self.heading.reset()
+        self.velocity_hold.reset()
         self._policy_phase = tick % self.decimation
         self.q_policy = None
         log.info("policy started (hidden state reset)")
@@ -227,6 +231,9 @@ class ControlLoop:
                 log.warning("command %s %.2f is beyond the policy's range [%g, %g]: clipped to %g", name, v, lo, hi,
                             min(max(v, lo), hi))
             self._beyond = set(beyond)
+        if self.velocity_hold.config.hold:
+            v = est.base_lin_vel
+            vx, vy = self.velocity_hold.update(vx, vy, (float(v[0]), float(v[1])), self.gait.gait)
         self.commands.set_velocity(vx, vy, self.heading.update(float(st.rpy[2]), wz, self.gait.gait))
         x.q[:] = st.q
         x.dq[:] = st.dq
