@@ -52,14 +52,18 @@ def _policy(text: str) -> tuple[str, str]:
 
 
 def _key(path: str, cases: list[Case]) -> str | None:
-    """What a cached gauntlet depends on: the policy (its file's bytes, or the teacher's name), the cases, and the
-    package's code (the git tree of masq_deploy/). None when the package has uncommitted changes: never cached."""
+    """What a cached gauntlet depends on: the policy (its file's bytes, or the teacher's name), the cases (the robot
+    config among them), and the package's code (the git tree of masq_deploy/). None when the package has uncommitted
+    changes: never cached."""
     git = ["git", "-C", str(REPO)]
     if subprocess.run([*git, "status", "--porcelain", "masq_deploy"], capture_output=True, text=True).stdout.strip():
         return None
     h = hashlib.sha256()
     h.update(Path(path).read_bytes() if Path(path).is_file() else path.encode())
-    h.update(pickle.dumps([(c.scenario, c.robot, c.draw, c.seed) for c in cases]))
+    h.update(pickle.dumps([(c.scenario, c.robot, c.draw, c.seed, c.robot_config) for c in cases]))
+    for config in sorted({c.robot_config for c in cases}):
+        if Path(config).is_file():  # a config file given by path: its contents, not only its name
+            h.update(Path(config).read_bytes())
     h.update(subprocess.run([*git, "rev-parse", "HEAD:masq_deploy"], capture_output=True, text=True).stdout.encode())
     return h.hexdigest()[:16]
 
@@ -92,14 +96,14 @@ def _run_pool(name: str, cases: list[Case], workers: int) -> Gauntlet:
         pool.close()
 
 
-def _gauntlet_cases(path: str, robots: int, seed: int) -> list[Case]:
-    return build_cases(path, list(GAUNTLET_SCENARIOS), robots=robots, seed=seed,
+def _gauntlet_cases(path: str, robots: int, seed: int, robot_config: str = "go2") -> list[Case]:
+    return build_cases(path, list(GAUNTLET_SCENARIOS), robots=robots, seed=seed, robot_config=robot_config,
                        factory=FACTORIES.get(path))
 
 
-def _held_out_cases(path: str) -> list[Case]:
+def _held_out_cases(path: str, robot_config: str = "go2") -> list[Case]:
     factory = FACTORIES.get(path)
-    return [Case(policy=path, robot_config="go2", heading_hold=None, scenario=sc.name, robot=robot, index=-1,
+    return [Case(policy=path, robot_config=robot_config, heading_hold=None, scenario=sc.name, robot=robot, index=-1,
                  draw=RigDraw(dynamics=dyn), seed=0, factory=factory)
             for robot, dyn in HELD_OUT.items() for sc in SCENARIOS]
 
@@ -110,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robots", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--robot", default="go2", metavar="NAME|FILE",
+                        help="robot config every case runs the loop with (default go2)")
     parser.add_argument("--scaling", action="store_true",
                         help="rerun the first policy's gauntlet of --scaling-scenario on N workers and on one")
     parser.add_argument("--scaling-scenario", default="trot_0.5")
@@ -120,9 +126,9 @@ def main(argv: list[str] | None = None) -> int:
                                                    "cases and commit")
     args = parser.parse_args(argv)
 
-    runs = {name: _run(name, path, _gauntlet_cases(path, args.robots, args.seed), args.workers, args.cache)
-            for name, path in args.policy}
-    held = {name: _run(f"{name} held out", path, _held_out_cases(path), args.workers, args.cache)
+    runs = {name: _run(name, path, _gauntlet_cases(path, args.robots, args.seed, args.robot), args.workers,
+                       args.cache) for name, path in args.policy}
+    held = {name: _run(f"{name} held out", path, _held_out_cases(path, args.robot), args.workers, args.cache)
             for name, path in args.policy}
     names = [n for n, _ in args.policy]
     cmd = "python benchmarks/gauntlet_table.py " + " ".join(argv if argv is not None else sys.argv[1:])
