@@ -60,7 +60,7 @@ def _key(path: str, cases: list[Case]) -> str | None:
         return None
     h = hashlib.sha256()
     h.update(Path(path).read_bytes() if Path(path).is_file() else path.encode())
-    h.update(pickle.dumps([(c.scenario, c.robot, c.draw, c.seed, c.robot_config) for c in cases]))
+    h.update(pickle.dumps([(c.scenario, c.robot, c.draw, c.seed, c.robot_config, c.velocity_hold) for c in cases]))
     for config in sorted({c.robot_config for c in cases}):
         if Path(config).is_file():  # a config file given by path: its contents, not only its name
             h.update(Path(config).read_bytes())
@@ -96,15 +96,16 @@ def _run_pool(name: str, cases: list[Case], workers: int) -> Gauntlet:
         pool.close()
 
 
-def _gauntlet_cases(path: str, robots: int, seed: int, robot_config: str = "go2") -> list[Case]:
+def _gauntlet_cases(path: str, robots: int, seed: int, robot_config: str = "go2",
+                    velocity_hold: bool | None = None) -> list[Case]:
     return build_cases(path, list(GAUNTLET_SCENARIOS), robots=robots, seed=seed, robot_config=robot_config,
-                       factory=FACTORIES.get(path))
+                       velocity_hold=velocity_hold, factory=FACTORIES.get(path))
 
 
-def _held_out_cases(path: str, robot_config: str = "go2") -> list[Case]:
+def _held_out_cases(path: str, robot_config: str = "go2", velocity_hold: bool | None = None) -> list[Case]:
     factory = FACTORIES.get(path)
-    return [Case(policy=path, robot_config=robot_config, heading_hold=None, scenario=sc.name, robot=robot, index=-1,
-                 draw=RigDraw(dynamics=dyn), seed=0, factory=factory)
+    return [Case(policy=path, robot_config=robot_config, heading_hold=None, velocity_hold=velocity_hold,
+                 scenario=sc.name, robot=robot, index=-1, draw=RigDraw(dynamics=dyn), seed=0, factory=factory)
             for robot, dyn in HELD_OUT.items() for sc in SCENARIOS]
 
 
@@ -116,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--robot", default="go2", metavar="NAME|FILE",
                         help="robot config every case runs the loop with (default go2)")
+    parser.add_argument("--velocity-hold", choices=("on", "off"), default=None,
+                        help="the velocity hold on or off in every case (default: the robot config's)")
     parser.add_argument("--scaling", action="store_true",
                         help="rerun the first policy's gauntlet of --scaling-scenario on N workers and on one")
     parser.add_argument("--scaling-scenario", default="trot_0.5")
@@ -126,9 +129,10 @@ def main(argv: list[str] | None = None) -> int:
                                                    "cases and commit")
     args = parser.parse_args(argv)
 
-    runs = {name: _run(name, path, _gauntlet_cases(path, args.robots, args.seed, args.robot), args.workers,
+    hold = None if args.velocity_hold is None else args.velocity_hold == "on"
+    runs = {name: _run(name, path, _gauntlet_cases(path, args.robots, args.seed, args.robot, hold), args.workers,
                        args.cache) for name, path in args.policy}
-    held = {name: _run(f"{name} held out", path, _held_out_cases(path, args.robot), args.workers, args.cache)
+    held = {name: _run(f"{name} held out", path, _held_out_cases(path, args.robot, hold), args.workers, args.cache)
             for name, path in args.policy}
     names = [n for n, _ in args.policy]
     cmd = "python benchmarks/gauntlet_table.py " + " ".join(argv if argv is not None else sys.argv[1:])

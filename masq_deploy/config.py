@@ -392,6 +392,11 @@ class RobotConfig:
         """This config with the heading hold switched on or off, everything else as it is."""
         return dataclasses.replace(self, heading=dataclasses.replace(self.heading, hold=hold))
 
+    def with_velocity_hold(self, hold: bool | None) -> RobotConfig:
+        """This config with the velocity hold switched on or off (None: as it is), everything else as it is."""
+        return self if hold is None else dataclasses.replace(self, velocity=dataclasses.replace(self.velocity,
+                                                                                                 hold=hold))
+
     def to_dict(self) -> dict:
         """Plain values, as they would be written back to TOML."""
         return to_dict(self)

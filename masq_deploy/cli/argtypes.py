@@ -104,3 +104,10 @@ def _spans(ids: list[int]) -> str:
         else:
             runs.append([i, i])
     return ", ".join(f"{a}-{b}" if b > a else f"{a}" for a, b in runs)
+
+
+def switch(text: str) -> bool:
+    """``on`` or ``off`` (a setting turned either way from the command line)."""
+    if text not in ("on", "off"):
+        raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
+    return text == "on"

@@ -83,6 +83,7 @@ def run_gauntlet_cli(args: argparse.Namespace, policy: str, scenarios: Sequence[
     heading_hold = False if args.no_heading_hold else None
     cases = build_cases(policy, names, robots=args.robots, which=args.dynamics_set, seed=seed,
                         held_out=not args.no_held_out, robot_config=args.robot, heading_hold=heading_hold,
+                        velocity_hold=args.velocity_hold,
                         start_pose=args.start_pose, factory=EXPERTS.get(policy))
     workers = args.gauntlet_workers if args.gauntlet_workers is not None else default_workers()
     args.out.mkdir(parents=True, exist_ok=True)

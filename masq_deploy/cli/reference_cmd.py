@@ -115,6 +115,8 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
                    help="the fake robot's pose before STAND stands it up (default lying, as a robot is powered on)")
     p.add_argument("--no-heading-hold", action="store_true",
                    help="pass the scenario's yaw-rate command to the policy unchanged (default: the config's hold)")
+    p.add_argument("--velocity-hold", type=argtypes.switch, default=None, metavar="on|off",
+                   help="the velocity hold on or off (default: the config's [velocity] hold)")
     p.add_argument("--trials", type=_trials, default=None, metavar="N",
                    help="run each scenario N times and print how many passed: in lockstep each trial on a robot "
                         "drawn from the training's randomization (noise, latency, friction, payload), over DDS "
@@ -181,7 +183,7 @@ def evaluate(args: argparse.Namespace) -> int:
 
     if args.model is not None and not args.model.is_file():
         raise ConfigError(f"--model: no such file {args.model}")
-    robot = load_robot_config(args.robot)
+    robot = load_robot_config(args.robot).with_velocity_hold(args.velocity_hold)
     if args.no_heading_hold:
         robot = robot.with_heading_hold(False)
     if args.expert:

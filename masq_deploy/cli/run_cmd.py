@@ -64,6 +64,13 @@ def _common(p: argparse.ArgumentParser) -> None:
         help="pass the yaw-rate command to the policy unchanged (default: the config's [heading] hold)",
     )
     p.add_argument(
+        "--velocity-hold",
+        type=argtypes.switch,
+        default=None,
+        metavar="on|off",
+        help="the velocity hold on or off (default: the config's [velocity] hold)",
+    )
+    p.add_argument(
         "--commands",
         type=Path,
         default=None,
@@ -190,6 +197,7 @@ def _options(args: argparse.Namespace, *, interface: str | None, domain: int | N
         realtime=not args.no_rt,
         cpu=args.cpu,
         heading_hold=args.heading_hold,
+        velocity_hold=args.velocity_hold,
         clock=clock,
         shadow=args.shadow,
         kp=args.kp,

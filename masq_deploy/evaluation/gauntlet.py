@@ -53,6 +53,8 @@ class Case:
     draw: RigDraw
     seed: int
     start_pose: str = START_POSE
+    #: The velocity hold on or off; None keeps the robot config's.
+    velocity_hold: bool | None = None
     #: Makes the policy from the robot config, in place of loading ``policy`` (e.g. the gait controller): a
     #: top-level function, so a case stays picklable.
     factory: Callable[[Any], Any] | None = None
@@ -83,19 +85,19 @@ class CaseResult:
         return f"{self.case.scenario} on {self.case.robot}: {what}"
 
 
-_POLICIES: dict[tuple[str, str, bool | None], Any] = {}
+_POLICIES: dict[tuple[str, str, bool | None, bool | None], Any] = {}
 
 
-def _robot(name: str, heading_hold: bool | None) -> Any:
+def _robot(case: Case) -> Any:
     from masq_deploy.config import load_robot_config
 
-    robot = load_robot_config(name)
-    return robot if heading_hold is None else robot.with_heading_hold(heading_hold)
+    robot = load_robot_config(case.robot_config).with_velocity_hold(case.velocity_hold)
+    return robot if case.heading_hold is None else robot.with_heading_hold(case.heading_hold)
 
 
 def _policy(case: Case, robot: Any) -> Any:
     """The case's policy, loaded once per worker process."""
-    key = (case.policy, case.robot_config, case.heading_hold)
+    key = (case.policy, case.robot_config, case.heading_hold, case.velocity_hold)
     if key not in _POLICIES:
         if case.factory is not None:
             _POLICIES[key] = case.factory(robot)
@@ -112,7 +114,7 @@ def run_case(case: Case) -> CaseResult:
     from masq_deploy.evaluation.rig import quiet_supervisor
     from masq_deploy.evaluation.scoring import score_rows
 
-    robot = _robot(case.robot_config, case.heading_hold)
+    robot = _robot(case)
     sc = next(s for s in SCENARIOS if s.name == case.scenario)
     with quiet_supervisor():
         trace, _, wall = run_lockstep_scenario(_policy(case, robot), sc, robot=robot, start_pose=case.start_pose,
@@ -134,7 +136,8 @@ def draw_robot(seed: int, index: int, which: str, decimation: int = 10) -> RigDr
 
 def build_cases(policy: str, scenarios: Sequence[str], *, robots: int, which: str = "wide", seed: int = 0,
                 held_out: bool = True, robot_config: str = "go2", heading_hold: bool | None = None,
-                start_pose: str = START_POSE, factory: Callable[[Any], Any] | None = None) -> list[Case]:
+                velocity_hold: bool | None = None, start_pose: str = START_POSE,
+                factory: Callable[[Any], Any] | None = None) -> list[Case]:
     """Every case of a gauntlet: each scenario on each drawn robot, then on each held-out robot (the nominal
     sensors: no noise, no latency).
 
@@ -151,8 +154,8 @@ def build_cases(policy: str, scenarios: Sequence[str], *, robots: int, which: st
         raise ConfigError(f"--robots: expected at least 1, got {robots}")
     draws = [draw_robot(seed, k, which) for k in range(robots)]
     cases = []
-    common = {"policy": policy, "robot_config": robot_config, "heading_hold": heading_hold, "start_pose": start_pose,
-              "factory": factory}
+    common = {"policy": policy, "robot_config": robot_config, "heading_hold": heading_hold,
+              "velocity_hold": velocity_hold, "start_pose": start_pose, "factory": factory}
     for name in scenarios:
         cases.extend(Case(**common, scenario=name, robot=f"draw {k}", index=k, draw=d, seed=k)
                      for k, d in enumerate(draws))

@@ -40,6 +40,8 @@ class RunOptions:
     sit_timeout_s: float = 6.0
     #: Heading hold on or off for this run; None keeps the robot config's [heading] hold.
     heading_hold: bool | None = None
+    #: Velocity hold on or off for this run; None keeps the robot config's [velocity] hold.
+    velocity_hold: bool | None = None
     #: Whose clock the loop runs on: "wall" (the robot's only one), or "sim", the fake robot's simulated clock
     #: (lockstep over the same DDS link; see :mod:`~masq_deploy.drivers.mujoco_sim.simtime`).
     clock: str = "wall"
@@ -89,6 +91,7 @@ def preflight(opts: RunOptions, *, robot: RobotConfig | None = None, policy: Pol
     robot = robot or load_robot_config(opts.robot)
     if opts.heading_hold is not None:
         robot = robot.with_heading_hold(opts.heading_hold)
+    robot = robot.with_velocity_hold(opts.velocity_hold)
     policy = policy if policy is not None else load_policy(opts.policy)
     contract, gains = with_gains(policy.contract, opts.kp, opts.kd)
     if contract is not policy.contract:

@@ -167,6 +167,8 @@ def test_preflight_names_where_an_unknown_gait_was_asked_for(example_policy_path
         preflight(RunOptions(profile=profile), policy=policy)
     checked = preflight(RunOptions(gait="trot", heading_hold=False), policy=policy)
     assert checked.policy is policy and checked.profile is None and not checked.robot.heading.hold
+    assert not checked.robot.velocity.hold
+    assert preflight(RunOptions(gait="trot", velocity_hold=True), policy=policy).robot.velocity.hold
 
 
 @pytest.mark.parametrize("policy_thread", [False, True], ids=["inline", "thread"])

@@ -111,3 +111,18 @@ def test_velocity_hold_keeps_a_rear_heavy_robot_in_place_and_walks_it_up_to_spee
     # Trotting 0.5 m/s it falls short of 4 m in 10 s; held, it covers them.
     off, on = _heavy_weak(False, "trot_0.5"), _heavy_weak(True, "trot_0.5")
     assert off < 4.0 <= on
+
+
+def test_the_flags_turn_it_either_way_and_refuse_anything_else(capsys) -> None:
+    from masq_deploy.cli import EXIT_USAGE, main
+    from masq_deploy.evaluation.gauntlet import _robot, build_cases
+
+    cases = build_cases("p.onnx", ["trot_0.5"], robots=1, velocity_hold=True)
+    assert all(_robot(c).velocity.hold for c in cases)
+    assert not any(_robot(c).velocity.hold for c in build_cases("p.onnx", ["trot_0.5"], robots=1))
+    for verb in ("evaluate", "dry-run"):
+        with pytest.raises(SystemExit) as stop:
+            main([verb, "--velocity-hold", "maybe"])
+        assert stop.value.code == EXIT_USAGE
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "--velocity-hold" in err and "expected on or off, got 'maybe'" in err, err
