@@ -204,7 +204,7 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
     out.mkdir(parents=True, exist_ok=True)
     prog = progress if progress is not None else Progress()
     base_robot = robot if robot is not None else load_robot_config("go2")
-    rig_robot = base_robot.with_heading_hold(cfg.heading_hold)
+    rig_robot = base_robot.with_heading_hold(cfg.heading_hold).with_velocity_hold(cfg.velocity_hold)
     expert_cfg = cfg.expert_config()
     contract = reference_contract(base_robot, expert_cfg, cfg.commands)
     pool = None

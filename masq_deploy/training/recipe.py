@@ -78,6 +78,9 @@ class TrainConfig:
     #: student learns to hold its heading from its gait alone, and the hold closes the loop when it is deployed
     #: (the final evaluation runs with the robot config's setting).
     heading_hold: bool = False
+    #: The robot config's velocity hold in the collection loop: off, so the student learns to follow its command
+    #: from its gait, whatever the config's default; the final evaluation runs with the robot config's setting.
+    velocity_hold: bool = False
     #: Collection worker processes; 0 collects in this process. Changes speed only.
     workers: int = PLAN_WORKERS
     #: torch threads for training. One: on two shared cores a second thread made an epoch 15 times slower here,
