@@ -6,7 +6,7 @@ import pytest
 
 from masq_deploy.cli import main
 from masq_deploy.training import distill
-from masq_deploy.training.recipe import TrainConfig
+from masq_deploy.training.recipe import TrainConfig, read_recipe
 
 
 def _captured(monkeypatch: pytest.MonkeyPatch, argv: list[str], budget: tuple[str, ...] = ("--minutes", "1")
@@ -94,3 +94,16 @@ def test_a_bad_recipe_is_one_line_naming_the_file_and_the_key(tmp_path, capsys, 
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and str(path) in err and says in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_the_example_recipes_read_and_plan(monkeypatch: pytest.MonkeyPatch) -> None:
+    from pathlib import Path
+
+    recipes = sorted((Path(__file__).parents[2] / "examples" / "recipes").glob("*.toml"))
+    assert recipes
+    for path in recipes:
+        cfg = _captured(monkeypatch, ["--recipe", str(path)], budget=("--minutes", "50"))
+        assert cfg.steps_per_iteration == TrainConfig.for_budget(50, **read_recipe(path)).steps_per_iteration
+    pace = _captured(monkeypatch, ["--recipe", str(recipes[0].with_name("privileged_pace.toml"))])
+    assert (pace.expert, pace.gaits["pace"], pace.commands.start_cruise_prob) == ("privileged", 0.3, 0.8)
+    assert (pace.randomization.dynamics_set, pace.randomization.dynamics_prob) == ("wide", 0.7)
