@@ -231,7 +231,9 @@ class ControlLoop:
                 log.warning("command %s %.2f is beyond the policy's range [%g, %g]: clipped to %g", name, v, lo, hi,
                             min(max(v, lo), hi))
             self._beyond = set(beyond)
-        if self.velocity_hold.config.hold:
+        if halted:
+            self.velocity_hold.reset()  # a halt is the operator's zero, no correction on it
+        elif self.velocity_hold.config.hold:
             v = est.base_lin_vel
             vx, vy = self.velocity_hold.update(vx, vy, (float(v[0]), float(v[1])), self.gait.gait)
         self.commands.set_velocity(vx, vy, self.heading.update(float(st.rpy[2]), wz, self.gait.gait))

@@ -12,7 +12,8 @@ correction that integrates what the estimate falls short of the command, as the 
   toward a bound once the command it makes lies outside the policy's range (the range clips it anyway), and it
   decays at ``leak`` per second, so a correction the robot no longer needs fades.
 - An estimate that is not finite skips the step (the operator's command goes through, the correction holds).
-- It acts only in ``gaits``; outside them, and at each entry into POLICY, it starts afresh.
+- It acts only in ``gaits``; outside them, and at each entry into POLICY, it starts afresh. A halt (a stop, a
+  lost operator) is the operator's zero as it is: the loop resets the hold for it.
 
 The correction is visible in the command the policy observes and in telemetry (``velocity``), not hidden.
 """

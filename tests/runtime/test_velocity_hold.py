@@ -126,3 +126,24 @@ def test_the_flags_turn_it_either_way_and_refuse_anything_else(capsys) -> None:
         assert stop.value.code == EXIT_USAGE
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "--velocity-hold" in err and "expected on or off, got 'maybe'" in err, err
+
+
+def test_a_halt_is_a_plain_zero_whatever_the_hold_had_built_up() -> None:
+    from masq_deploy.evaluation.dynamics_ranges import HELD_OUT
+    from masq_deploy.evaluation.rig import LockstepRig, quiet_supervisor
+    from masq_deploy.runtime.onnx_policy import OnnxPolicy
+    from masq_deploy.runtime.session import DEFAULT_POLICY
+
+    robot = load_robot_config("go2").with_velocity_hold(True)
+    rig = LockstepRig(robot, OnnxPolicy.load(DEFAULT_POLICY), dynamics=HELD_OUT["heavy_weak"])
+    with quiet_supervisor():
+        rig.start_policy("trot", (0.5, 0.0, 0.0))
+        for _ in range(round(3.0 / rig.period)):
+            rig.tick()
+        # The weak robot walks short of 0.5 m/s: the policy sees more than the operator asked.
+        assert rig.loop.velocity_hold.correction[0] > 0.05 and rig.loop.commands.velocity()[0] > 0.55
+        rig.loop.soft_stop("test")
+        for _ in range(rig.loop.decimation + 1):
+            rig.tick()
+        assert rig.loop.commands.velocity()[:2] == (0.0, 0.0) and rig.loop.velocity_hold.correction == [0.0, 0.0]
+        rig.close()
