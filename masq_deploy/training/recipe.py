@@ -190,9 +190,7 @@ def write_recipe(cfg: TrainConfig, path: Path, header: str = "") -> None:
     Raises:
         ConfigError: The file does not read back to ``cfg``.
     """
-    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
-    _toml_table("", to_dict(cfg), lines)
-    path.write_text("\n".join(lines) + "\n")
+    _write_toml(path, to_dict(cfg), header)
     if TrainConfig(**read_recipe(path)) != cfg:
         raise ConfigError(f"{path}: the written recipe does not read back to the run's config")
 
@@ -249,6 +247,13 @@ def _toml_table(path: str, table: dict[str, Any], out: list[str]) -> None:
                 out.extend(f"{ik} = {toml_value(iv)}" for ik, iv in item.items() if iv is not None)
 
 
+def _write_toml(path: Path, data: dict[str, Any], header: str) -> None:
+    """``data`` as a TOML file at ``path``, under ``header`` as comment lines."""
+    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
+    _toml_table("", data, lines)
+    path.write_text("\n".join(lines) + "\n")
+
+
 def write_spec(contract: PolicyContract, path: Path, header: str = "") -> None:
     """Write a contract as a policy spec (TOML) and check that it reads back to the same contract.
 
@@ -257,9 +262,7 @@ def write_spec(contract: PolicyContract, path: Path, header: str = "") -> None:
     """
     data = contract.to_dict()
     data.pop("network", None)
-    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
-    _toml_table("", data, lines)
-    path.write_text("\n".join(lines) + "\n")
+    _write_toml(path, data, header)
     back = load_policy_spec(path).to_dict()
     back.pop("network", None)
     if back != data:
