@@ -388,9 +388,10 @@ class RobotConfig:
             f"at rates.command_hz {hz}), got {step}",
         )
 
-    def with_heading_hold(self, hold: bool) -> RobotConfig:
-        """This config with the heading hold switched on or off, everything else as it is."""
-        return dataclasses.replace(self, heading=dataclasses.replace(self.heading, hold=hold))
+    def with_heading_hold(self, hold: bool | None) -> RobotConfig:
+        """This config with the heading hold switched on or off (None: as it is), everything else as it is."""
+        return self if hold is None else dataclasses.replace(self, heading=dataclasses.replace(self.heading,
+                                                                                               hold=hold))
 
     def with_velocity_hold(self, hold: bool | None) -> RobotConfig:
         """This config with the velocity hold switched on or off (None: as it is), everything else as it is."""

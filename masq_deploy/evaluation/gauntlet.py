@@ -91,8 +91,8 @@ _POLICIES: dict[tuple[str, str, bool | None, bool | None], Any] = {}
 def _robot(case: Case) -> Any:
     from masq_deploy.config import load_robot_config
 
-    robot = load_robot_config(case.robot_config).with_velocity_hold(case.velocity_hold)
-    return robot if case.heading_hold is None else robot.with_heading_hold(case.heading_hold)
+    return load_robot_config(case.robot_config).with_heading_hold(case.heading_hold).with_velocity_hold(
+        case.velocity_hold)
 
 
 def _policy(case: Case, robot: Any) -> Any:

@@ -233,7 +233,7 @@ class ControlLoop:
             self._beyond = set(beyond)
         if halted:
             self.velocity_hold.reset()  # a halt is the operator's zero, no correction on it
-        elif self.velocity_hold.config.hold:
+        else:
             v = est.base_lin_vel
             vx, vy = self.velocity_hold.update(vx, vy, (float(v[0]), float(v[1])), self.gait.gait)
         self.commands.set_velocity(vx, vy, self.heading.update(float(st.rpy[2]), wz, self.gait.gait))

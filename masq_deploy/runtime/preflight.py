@@ -83,15 +83,13 @@ def preflight(opts: RunOptions, *, robot: RobotConfig | None = None, policy: Pol
         policy: A loaded policy, instead of loading ``opts.policy``.
 
     Returns:
-        The checked inputs (the robot config with the options' heading hold applied).
+        The checked inputs (the robot config with the options' heading and velocity holds applied).
 
     Raises:
         ConfigError, PolicyLoadError, SafetyError: one line naming the file, the field and what was expected.
     """
     robot = robot or load_robot_config(opts.robot)
-    if opts.heading_hold is not None:
-        robot = robot.with_heading_hold(opts.heading_hold)
-    robot = robot.with_velocity_hold(opts.velocity_hold)
+    robot = robot.with_heading_hold(opts.heading_hold).with_velocity_hold(opts.velocity_hold)
     policy = policy if policy is not None else load_policy(opts.policy)
     contract, gains = with_gains(policy.contract, opts.kp, opts.kd)
     if contract is not policy.contract:
