@@ -2,7 +2,7 @@
 
 A policy trained on one model tracks its velocity command as well as it learnt to there. On a robot whose motors
 are weaker or whose drivers' gains are lower than the model's it walks short of the command by a steady margin
-(10-25 % at 0.5 m/s on the gauntlet's low-kp draws), and at a zero command a rear-heavy robot walks off backward.
+(the gauntlet's low-kp draws, in trot_0.5), and at a zero command a rear-heavy robot walks off backward.
 The robot knows its velocity: the state estimator's. Velocity hold adds to the operator's (vx, vy) a bounded
 correction that integrates what the estimate falls short of the command, as the heading hold does for yaw.
 
