@@ -78,7 +78,7 @@ def _collect(task: tuple[Any, int, dict | None, int]) -> EpisodeData:
     student = None
     if weights is not None:
         if _WORKER["version"] != version:
-            net = build_student(hidden, 0)
+            net = build_student(hidden, 0, _WORKER["contract"].obs_dim)
             net.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
             _WORKER.update(student=net.eval(), version=version)
         student = _WORKER["student"]
@@ -206,7 +206,7 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
     base_robot = robot if robot is not None else load_robot_config("go2")
     rig_robot = base_robot.with_heading_hold(cfg.heading_hold).with_velocity_hold(cfg.velocity_hold)
     expert_cfg = cfg.expert_config()
-    contract = reference_contract(base_robot, expert_cfg, cfg.commands)
+    contract = reference_contract(base_robot, expert_cfg, cfg.commands, gyro=cfg.gyro)
     pool = None
     if cfg.workers > 0:
         # Forked before this process runs any torch operation (so no OpenMP pool is copied half-alive), and
@@ -216,7 +216,7 @@ def train_reference(out_dir: str | Path, cfg: TrainConfig, *, robot: RobotConfig
     else:
         _worker_init(rig_robot, contract, cfg.stand_s, expert_cfg)
     torch.set_num_threads(cfg.threads)
-    actor = build_student(cfg.hidden, cfg.seed)
+    actor = build_student(cfg.hidden, cfg.seed, contract.obs_dim)
     optim = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
     rng = np.random.default_rng(cfg.seed)
     decimation = contract.policy.ticks_per_step(base_robot.rates.command_hz)

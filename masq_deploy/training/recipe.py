@@ -13,7 +13,15 @@ from typing import Any
 
 from masq_deploy.config import RobotConfig
 from masq_deploy.config_schema import from_dict, read_toml, to_dict, toml_value
-from masq_deploy.contract import ActionSection, CommandsSection, PolicyContract, PolicySection, load_policy_spec
+from masq_deploy.contract import (
+    MASQ_DEFAULT_OBS,
+    ActionSection,
+    CommandsSection,
+    ObsTerm,
+    PolicyContract,
+    PolicySection,
+    load_policy_spec,
+)
 from masq_deploy.errors import ConfigError, ExportError
 from masq_deploy.evaluation.randomization import Randomization
 from masq_deploy.runtime.gait import VELOCITY_COMMANDS
@@ -102,6 +110,10 @@ class TrainConfig:
     #: Gait name -> how often a collection episode walks it (weights, normalized when drawn); every name must be
     #: in the contract's gait table.
     gaits: dict[str, float] = dataclasses.field(default_factory=lambda: dict(GAIT_WEIGHTS))
+    #: The student also observes the body's angular velocity (the IMU's gyroscope, ``base_ang_vel`` scaled 0.25,
+    #: after the projected gravity): 38 values per leg instead of the paper's 35. The teacher's pace and yaw loops
+    #: feed back on those rates, which the paper's layout leaves the student to infer from its joints.
+    gyro: bool = False
     commands: CommandRanges = dataclasses.field(default_factory=CommandRanges)
     randomization: Randomization = dataclasses.field(default_factory=Randomization)
 
@@ -195,9 +207,21 @@ def write_recipe(cfg: TrainConfig, path: Path, header: str = "") -> None:
         raise ConfigError(f"{path}: the written recipe does not read back to the run's config")
 
 
+#: Where the gyroscope's term goes in the reference layout (:attr:`TrainConfig.gyro`): after the projected gravity.
+GYRO_TERM = ("base_ang_vel", 3, 0.25)
+
+
+def reference_obs(gyro: bool = False) -> list[ObsTerm]:
+    """The reference policy's observation: the paper's 35-value layout, with the gyroscope's term when ``gyro``."""
+    layout = list(MASQ_DEFAULT_OBS)
+    if gyro:
+        layout.insert([t for t, _, _ in layout].index("projected_gravity") + 1, GYRO_TERM)
+    return [ObsTerm(term=t, size=n, scale=float(sc)) for t, n, sc in layout]
+
+
 def reference_contract(robot: RobotConfig, expert: GaitControllerConfig | None = None,
-                       commands: CommandRanges | None = None) -> PolicyContract:
-    """The reference policy's contract: the paper's 35-value layout, the expert's gains, the default gait table.
+                       commands: CommandRanges | None = None, *, gyro: bool = False) -> PolicyContract:
+    """The reference policy's contract: the paper's layout, the expert's gains, the default gait table.
 
     The velocity commands' ranges are those the policy is trained on, not the wider defaults of the layout: the
     runtime clips every command to the contract's range, so no operator can drive the policy past what it was
@@ -207,6 +231,7 @@ def reference_contract(robot: RobotConfig, expert: GaitControllerConfig | None =
         robot: Robot config (the default pose the actions are offsets from).
         expert: The expert's config (kp, kd); its defaults when None.
         commands: The training's command ranges; their defaults when None.
+        gyro: Observe the body's angular velocity too (:func:`reference_obs`).
 
     Returns:
         The contract, without a network section (export adds it).
@@ -225,6 +250,7 @@ def reference_contract(robot: RobotConfig, expert: GaitControllerConfig | None =
                              description="Reference MASQ policy produced by masq-deploy: a MAPPO R_Actor distilled "
                                          "with DAgger from a model-based gait controller on the MuJoCo fake Go2. "
                                          "Not the MASQ paper's trained weights."),
+        observation=reference_obs(gyro),
         action=ActionSection(scale=0.25, hip_scale_reduction=1.0, clip=100.0, kp=[float(k) for k in cfg.kp],
                              kd=[float(k) for k in cfg.kd], default_pos=default_pos),
         commands=section,

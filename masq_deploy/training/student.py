@@ -38,7 +38,7 @@ def mirror_episode(obs: np.ndarray, labels: np.ndarray, contract: PolicyContract
     angles, sideways velocity, yaw rate and roll reversed. Each leg's director value moves with it: a trot or
     a pace mirrored is the same gait half a cycle later, a bound or a pronk is unchanged. Agent ids stay with
     the leg position. Training on both halves leaves the student no preferred turning direction, which it cannot
-    correct by itself: the 35-value layout observes no yaw rate.
+    correct by itself: the paper's 35-value layout observes no yaw rate.
 
     Args:
         obs: (T, 4, obs_dim) observations, agents in the contract's leg order.
@@ -76,15 +76,16 @@ def mirror_episode(obs: np.ndarray, labels: np.ndarray, contract: PolicyContract
     return out, lab
 
 
-def build_student(hidden: int, seed: int) -> Any:
-    """A MAPPO R_Actor (obs 35, act 3, layer_N 1, recurrent_N 1, relu) with MAPPO's initialization.
+def build_student(hidden: int, seed: int, obs_dim: int = 35) -> Any:
+    """A MAPPO R_Actor (obs ``obs_dim``, the paper's 35 by default; act 3, layer_N 1, recurrent_N 1, relu) with
+    MAPPO's initialization.
 
     Linear layers orthogonal with the ReLU gain and zero bias, the action mean orthogonal with gain 0.01, GRU
     weights orthogonal with zero biases, log-std zero (MAPPO's ``AddBias(torch.zeros)``; distillation never
     trains it).
     """
     torch.manual_seed(seed)
-    actor = RecurrentActor(obs_dim=35, act_dim=3, hidden=[hidden, hidden], recurrent_n=1, rnn_hidden=hidden,
+    actor = RecurrentActor(obs_dim=obs_dim, act_dim=3, hidden=[hidden, hidden], recurrent_n=1, rnn_hidden=hidden,
                            activation="relu", feature_norm=True)
     gain = nn.init.calculate_gain("relu")
     for block in [actor.base.mlp.fc1, *actor.base.mlp.fc2]:

@@ -267,6 +267,35 @@ def test_student_in_control_is_labelled_by_the_expert(tmp_path) -> None:
     assert ep.obs[:, :, 34].tolist() == [[0.0, 1.0, 2.0, 3.0]] * 50
 
 
+def test_a_gyro_layout_adds_the_body_rates_and_changes_nothing_else() -> None:
+    robot = dataclasses.replace(ROBOT, safety=dataclasses.replace(ROBOT.safety, stand_duration_s=0.2))
+    spec = EpisodeSpec(seed=5, gait="trot", duration_s=1.5, commands=[(0.0, (0.0, 0.0, 0.8))], pushes=[], beta=1.0)
+    plain = run_episode(spec, robot, reference_contract(robot), expert_factory=GaitController)
+    contract = reference_contract(robot, gyro=True)
+    gyro = run_episode(spec, robot, contract, expert_factory=GaitController)
+    sl = contract.term_slices()["base_ang_vel"]
+    assert contract.obs_dim == 38 and (sl.start, sl.stop) == (contract.term_slices()["projected_gravity"].stop, 16 + 3)
+    # The expert acts on the same inputs either way, so the robot walks the same: the 35 columns are the same ones.
+    assert np.array_equal(np.delete(gyro.obs, np.s_[sl], axis=2), plain.obs)
+    assert np.array_equal(gyro.labels, plain.labels)
+    # The new columns are the body's, the same for every leg, and they see the turn (yaw rate, scaled 0.25).
+    rates = gyro.obs[:, :, sl]
+    assert np.array_equal(rates, np.broadcast_to(rates[:, :1], rates.shape))
+    assert rates[len(rates) // 2:, 0, 2].mean() > 0.05
+
+
+def test_a_tiny_gyro_run_trains_and_exports_a_38_value_student(tmp_path) -> None:
+    cfg = TrainConfig(seed=2, hidden=H, iterations=2, steps_per_iteration=40, episode_s=1.0, epochs=1,
+                      final_epochs=1, seq_len=10, batch_episodes=1, stand_s=0.2, workers=0, gyro=True,
+                      randomization=Randomization.none())
+    result = train_reference(tmp_path / "ref", cfg, robot=ROBOT, evaluate=False)
+    policy = OnnxPolicy.load(result.onnx_path)
+    assert policy.obs_dim == 38 and [t.term for t in policy.contract.observation][5:7] == ["projected_gravity",
+                                                                                           "base_ang_vel"]
+    assert result.parity <= 1e-5 and result.history[1]["student_fraction"] == 1.0
+    assert TrainConfig(**read_recipe(tmp_path / "ref" / RECIPE_FILE)).gyro
+
+
 def test_tiny_dagger_run_writes_a_mappo_checkpoint_that_exports_with_parity(tmp_path) -> None:
     cfg = TrainConfig(seed=1, hidden=H, iterations=2, steps_per_iteration=40, episode_s=1.0, epochs=1,
                       final_epochs=1, seq_len=10, batch_episodes=1, stand_s=0.2, workers=0,

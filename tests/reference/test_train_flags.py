@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from masq_deploy.cli import main
@@ -107,3 +109,6 @@ def test_the_example_recipes_read_and_plan(monkeypatch: pytest.MonkeyPatch) -> N
     pace = _captured(monkeypatch, ["--recipe", str(recipes[0].with_name("privileged_pace.toml"))])
     assert (pace.expert, pace.gaits["pace"], pace.commands.start_cruise_prob) == ("privileged", 0.3, 0.8)
     assert (pace.randomization.dynamics_set, pace.randomization.dynamics_prob) == ("wide", 0.7)
+    assert not pace.gyro
+    gyro = _captured(monkeypatch, ["--recipe", str(recipes[0].with_name("privileged_pace_gyro.toml"))])
+    assert gyro == dataclasses.replace(pace, gyro=True)
