@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import pickle
 import subprocess
 import sys
@@ -23,6 +24,7 @@ from pathlib import Path
 from results import REPO, provenance
 
 from masq_deploy.cli.gauntlet_run import EXPERTS, ProgressBar
+from masq_deploy.config import load_robot_config
 from masq_deploy.evaluation.dynamics_ranges import HELD_OUT, ranges_table
 from masq_deploy.evaluation.gauntlet import (
     GAUNTLET_SCENARIOS,
@@ -52,9 +54,10 @@ def _policy(text: str) -> tuple[str, str]:
 
 
 def _key(path: str, cases: list[Case]) -> str | None:
-    """What a cached gauntlet depends on: the policy (its file's bytes, or the teacher's name), the cases (the robot
-    config among them), and the package's code (the git tree of masq_deploy/). None when the package has uncommitted
-    changes: never cached."""
+    """What a cached gauntlet depends on: the policy (its file's bytes, or the teacher's name), the cases, each robot
+    config as it loads (a named one's file lives outside masq_deploy/, and a per-robot override file may change it),
+    and the package's code (the git tree of masq_deploy/). None when the package has uncommitted changes: never
+    cached."""
     git = ["git", "-C", str(REPO)]
     if subprocess.run([*git, "status", "--porcelain", "masq_deploy"], capture_output=True, text=True).stdout.strip():
         return None
@@ -62,8 +65,7 @@ def _key(path: str, cases: list[Case]) -> str | None:
     h.update(Path(path).read_bytes() if Path(path).is_file() else path.encode())
     h.update(pickle.dumps([(c.scenario, c.robot, c.draw, c.seed, c.robot_config, c.velocity_hold) for c in cases]))
     for config in sorted({c.robot_config for c in cases}):
-        if Path(config).is_file():  # a config file given by path: its contents, not only its name
-            h.update(Path(config).read_bytes())
+        h.update(json.dumps(load_robot_config(config).to_dict(), sort_keys=True).encode())
     h.update(subprocess.run([*git, "rev-parse", "HEAD:masq_deploy"], capture_output=True, text=True).stdout.encode())
     return h.hexdigest()[:16]
 

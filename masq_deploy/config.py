@@ -141,6 +141,7 @@ BOUNDS: dict[str, Bound] = {
     "velocity.max_correction": Bound(min=0.0, max=0.5, unit="m/s", why="the correction stays small"),
     "velocity.lag_s": Bound(min=0.0, max=2.0, unit="s", why="a policy follows a new command within a stride or two"),
     "velocity.leak": Bound(min=0.0, max=1.0, unit="1/s", why="a correction fades over a second or more"),
+    "velocity.max_speed": Bound(min=0.0, max=5.0, unit="m/s", why="a trim at walking speeds, not past them"),
     # Policy contract values, checked against this robot before anything moves. legged_gym's Go2, walk-these-ways and
     # the bundled and example policies train with an action scale of 0.25 rad: 0.5 is twice that.
     "action.scale": Bound(above=0.0, max=0.5, unit="rad per unit action", why="twice the usual Go2 scale, 0.25"),
@@ -339,6 +340,10 @@ class VelocitySection:
     lag_s: float = dataclasses.field(default=1.0, metadata=_bound("velocity.lag_s"))
     #: Rate at which the correction decays (1/s); 0 keeps it.
     leak: float = dataclasses.field(default=0.0, metadata=_bound("velocity.leak"))
+    #: Fastest operator command (planar speed, m/s) the hold acts on; above it the command goes through and the
+    #: hold starts afresh. At the top of its range a policy has no margin for a trim: the reference policy's
+    #: training draws nothing on two axes past 0.8 m/s, the envelope its teacher walks.
+    max_speed: float = dataclasses.field(default=0.8, metadata=_bound("velocity.max_speed"))
     #: Gaits (names of the policy's gait table) the hold acts in; in any other the command goes through, and the
     #: hold starts afresh on the way back.
     gaits: list[str] = dataclasses.field(default_factory=lambda: ["trot"])

@@ -115,8 +115,8 @@ def run(args: argparse.Namespace) -> int:
         print("  heading hold: off; the operator's yaw rate goes to the policy unchanged")
     v = robot.velocity
     if v.hold:
-        print(f"  velocity hold: on in {', '.join(v.gaits) or 'no gait'}; vx and vy carry up to "
-              f"{v.max_correction:g} m/s toward the estimated velocity's shortfall (gain {v.gain:g}/s, lag "
+        print(f"  velocity hold: on in {', '.join(v.gaits) or 'no gait'} up to {v.max_speed:g} m/s; vx and vy carry "
+              f"up to {v.max_correction:g} m/s toward the estimated velocity's shortfall (gain {v.gain:g}/s, lag "
               f"{v.lag_s:g} s, leak {v.leak:g}/s)")
     else:
         print("  velocity hold: off; the operator's vx and vy go to the policy unchanged")

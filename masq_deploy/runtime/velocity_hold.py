@@ -12,7 +12,8 @@ correction that integrates what the estimate falls short of the command, as the 
   toward a bound once the command it makes lies outside the policy's range (the range clips it anyway), and it
   decays at ``leak`` per second, so a correction the robot no longer needs fades.
 - An estimate that is not finite skips the step (the operator's command goes through, the correction holds).
-- It acts only in ``gaits``; outside them, and at each entry into POLICY, it starts afresh. A halt (a stop, a
+- It acts only in ``gaits`` and on commands no faster than ``max_speed``; outside them, and at each entry into
+  POLICY, it starts afresh. A halt (a stop, a
   lost operator) is the operator's zero as it is: the loop resets the hold for it.
 
 The correction is visible in the command the policy observes and in telemetry (``velocity``), not hidden.
@@ -61,8 +62,8 @@ class VelocityHold:
             vx: The operator's forward command (m/s).
             vy: The operator's lateral command (m/s).
             v_est: The estimated body velocity (m/s), forward and lateral.
-            gait: The gait walked now; outside ``config.gaits`` the hold rests and forgets. None: hold whatever
-                the gait.
+            gait: The gait walked now; outside ``config.gaits`` the hold rests and forgets, as it does while the
+                command is faster than ``config.max_speed``. None: hold whatever the gait.
 
         Returns:
             The commands plus the correction; the commands alone when the hold is off or resting.
@@ -70,7 +71,7 @@ class VelocityHold:
         c = self.config
         if not c.hold:
             return vx, vy
-        if gait is not None and gait not in c.gaits:
+        if (gait is not None and gait not in c.gaits) or math.hypot(vx, vy) > c.max_speed:
             self.reset()
             return vx, vy
         cmd = (vx, vy)

@@ -36,12 +36,13 @@ def test_a_steady_shortfall_is_integrated_and_a_start_winds_nothing_up() -> None
 
 
 def test_the_correction_is_bounded_and_does_not_wind_past_the_policys_range() -> None:
-    hold = VelocityHold(ON, DT, low=(-0.5, -0.3), high=(1.0, 0.3))
+    fast = dataclasses.replace(ON, max_speed=2.0)
+    hold = VelocityHold(fast, DT, low=(-0.5, -0.3), high=(1.0, 0.3))
     for _ in range(2000):
         vx, vy = hold.update(0.5, 0.0, (0.0, -0.5))
     assert hold.correction == pytest.approx([0.2, 0.2]) and (vx, vy) == pytest.approx((0.7, 0.2))
     # At the top of the range the command is clipped anyway: a shortfall there adds nothing ...
-    hold = VelocityHold(ON, DT, low=(-0.5, -0.3), high=(1.0, 0.3))
+    hold = VelocityHold(fast, DT, low=(-0.5, -0.3), high=(1.0, 0.3))
     hold.expected = [1.0, 0.0]
     for _ in range(500):
         hold.update(1.0, 0.0, (0.7, 0.0))
@@ -75,6 +76,22 @@ def test_off_outside_its_gaits_or_without_a_finite_estimate_the_command_goes_thr
     # Another gait: the command unchanged, and the hold forgets.
     assert hold.update(0.3, 0.0, (0.0, 0.0), "bound") == (0.3, 0.0)
     assert hold.correction == [0.0, 0.0] and hold.expected == [0.0, 0.0]
+
+
+def test_above_its_top_speed_the_command_goes_through_and_the_hold_forgets() -> None:
+    assert ON.max_speed == 0.8 == load_robot_config("go2").velocity.max_speed
+    hold = VelocityHold(ON, DT)
+    hold.expected = [0.5, 0.3]
+    for _ in range(50):
+        hold.update(0.5, 0.3, (0.4, 0.2), "trot")
+    assert hold.correction[0] > 0.0 and hold.correction[1] > 0.0
+    # 0.8 m/s planar speed still holds; just past it, on either axis or both, nothing is added and nothing kept.
+    assert hold.update(0.8, 0.0, (0.4, 0.0), "trot")[0] > 0.8
+    for vx, vy in ((1.0, 0.0), (-0.81, 0.0), (0.6, 0.6)):
+        assert hold.update(vx, vy, (0.0, 0.0), "trot") == (vx, vy)
+        assert hold.correction == [0.0, 0.0] and hold.expected == [0.0, 0.0]
+    # Back at walking speed it starts from nothing, the command lagged from zero.
+    assert hold.update(0.5, 0.0, (0.0, 0.0), "trot")[0] == pytest.approx(0.5 + ON.gain * DT * 0.5 * DT / ON.lag_s)
 
 
 def test_the_config_bounds_the_hold() -> None:
