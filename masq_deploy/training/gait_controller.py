@@ -220,6 +220,9 @@ class GaitController:
         self._steps = 0
         # The velocity command as the plan follows it, rate-limited (m/s, m/s, rad/s).
         self._cmd = np.zeros(3)
+        # The forward speed command lagged (m/s), and how far the measured speed falls short of it.
+        self._cmd_lagged = 0.0
+        self._short = 0.0
         # Each leg's latest stance foot, level frame (m), and the ground's gradient fitted through them
         # (dz/dx, dz/dy in the level frame), low-passed.
         self._ground_feet = np.zeros((4, 3))
@@ -280,8 +283,12 @@ class GaitController:
 
         # Velocity errors: ground-plane velocity in the level frame, and yaw rate (the gyro's z is close enough
         # to the vertical at the tilts this controller allows).
-        v_err = r_level @ np.asarray(base_lin_vel, dtype=np.float64) - v_cmd
+        v_level = r_level @ np.asarray(base_lin_vel, dtype=np.float64)
+        v_err = v_level - v_cmd
         v_err[2] = 0.0
+        self._cmd_lagged += min(1.0, dt / max(cfg.passive_short_lag_s, dt)) * (abs(vx) - self._cmd_lagged)
+        if math.isfinite(float(v_level[0])):
+            self._short = self._cmd_lagged - abs(float(v_level[0]))
         wz_err = float(omega[2]) - wz_cmd
         lim, wlim = cfg.vel_max, cfg.yaw_max
         self._v_int = np.clip(self._v_int - cfg.vel_int * dt * v_err, -lim, lim)
@@ -411,6 +418,11 @@ class GaitController:
         gain = np.where(stance, cfg.vel_ff, cfg.swing_vel_ff)
         lo, hi = cfg.passive_fade_vx
         fade = 1.0 if hi <= lo else min(1.0, max(0.0, (hi - abs(float(self._cmd[0]))) / (hi - lo)))
+        s_lo, s_hi = cfg.passive_short_vx
+        if fade < 1.0 and s_hi > s_lo:
+            d_lo, d_hi = cfg.passive_short_damping
+            damped = 1.0 if d_hi <= d_lo else min(1.0, max(0.0, (float(np.mean(self._damping)) - d_lo) / (d_hi - d_lo)))
+            fade = max(fade, damped * min(1.0, max(0.0, (self._short - s_lo) / (s_hi - s_lo))))
         passive = fade > 0.0 and (cfg.damping_ff != 0.0 or cfg.friction_ff != 0.0 or cfg.kd_restore != 0.0)
         # Damping made up about the plan where the drivers' kd falls short (none in the plain controller).
         restore = fade * np.maximum(cfg.kd_restore * self.kd - self.kd_true, 0.0) if cfg.kd_restore else None

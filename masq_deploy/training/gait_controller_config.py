@@ -79,6 +79,18 @@ class GaitControllerConfig:
     #: Forward speeds (m/s) over which :attr:`damping_ff`, :attr:`friction_ff` and :attr:`kd_restore` fade out,
     #: linearly from all of them at the first to none at the second; (0, 0) never fades.
     passive_fade_vx: tuple[float, float] = (0.0, 0.0)
+    #: Where the robot walks short of its command, the faded terms come back: by how much the measured forward
+    #: speed falls short of the forward command lagged by :attr:`passive_short_lag_s` (m/s), from none at the
+    #: first to all at the second; (0, 0) never. The fade is there because on most robots making up the losses at
+    #: speed made the trot at 1 m/s fall; on joints damped 2 N m s/rad it left the trot at 1 m/s slower (0.34 m/s)
+    #: than at 0.8 (0.56 m/s).
+    passive_short_vx: tuple[float, float] = (0.0, 0.0)
+    #: Lag (s) of the forward command the shortfall is taken against: what the trot takes to follow it.
+    passive_short_lag_s: float = 1.0
+    #: Mean joint damping (N m s/rad) over which the shortfall's share comes in, from none at the first to all at
+    #: the second: a robot slow for its damping, not for a slope, a low kd or a forward centre of mass, on which
+    #: the terms made the trot fall.
+    passive_short_damping: tuple[float, float] = (0.0, 0.0)
     #: Share per policy step by which the plan follows the ground's gradient, fitted through the legs' latest
     #: stance feet, so that on a slope its feet land on the ground (0: a level plane through the body's height).
     #: Off in the plain controller.
@@ -178,6 +190,8 @@ class GaitControllerConfig:
         overrides = {gait: dict(fields) for gait, fields in cfg.gait_overrides.items()}
         overrides["trot"]["swing_vel_ff"] = 0.5
         overrides["trot"]["passive_fade_vx"] = TROT_PASSIVE_FADE_VX
+        overrides["trot"]["passive_short_vx"] = TROT_PASSIVE_SHORT_VX
+        overrides["trot"]["passive_short_damping"] = TROT_PASSIVE_SHORT_DAMPING
         overrides["trot"]["kd_restore"] = PRIVILEGED_TROT_KD_RESTORE
         overrides["bound"]["swing_vel_ff"] = 0.0
         overrides["bound"].update(PRIVILEGED_BOUND)
@@ -208,6 +222,14 @@ _TUNABLE = {f.name for f in dataclasses.fields(GaitControllerConfig)} - {"kp", "
 #: the wide set, all of it at 1.0 m/s made 18 of them fall in trot_1.0 (4 with none), while none of it at 0.5 m/s
 #: left 21 short of 4.0 m in trot_0.5 (5 with all of it); fading from 0.5 to 1.0 m/s fell in 4 and left 5 short.
 TROT_PASSIVE_FADE_VX = (0.5, 1.0)
+
+#: The privileged trot's shortfall past which its faded terms come back, and the joint damping they come back on
+#: (:attr:`GaitControllerConfig.passive_short_vx`). trot_1.0 on the held-out soft_joints robot: 3.46 m without,
+#: 6.55 m with. On 30 robots of the wide set (``evaluate --gauntlet --expert privileged --scenario trot_1.0``) it
+#: passed 24 and fell on 3 (seed 0; 19 and 3 without) and passed 18 and fell on 7 (seed 1; 16 and 6). Without the
+#: damping's share the shortfall alone passed 23 and fell on 7 (seed 0): the robots slow for other reasons fell.
+TROT_PASSIVE_SHORT_VX = (0.15, 0.4)
+TROT_PASSIVE_SHORT_DAMPING = (0.8, 1.5)
 
 #: The privileged teacher's bound: its feet rise 0.08 m, not the plain bound's 0.05. In bound_0.3 on 30 robots of the
 #: wide set (``evaluate --gauntlet --expert privileged``) it fell on 4 and passed 20 (seed 0; 0.05 m: fell on 20,

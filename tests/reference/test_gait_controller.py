@@ -432,6 +432,54 @@ def test_passive_compensation_fades_out_over_the_forward_speeds_given(robot: Rob
     assert GaitControllerConfig.privileged_teacher().gait_overrides["trot"]["passive_fade_vx"] == fade
 
 
+def test_the_faded_terms_come_back_where_a_damped_robot_walks_short(robot: RobotConfig,
+                                                                     contract: PolicyContract) -> None:
+    from masq_deploy.training.gait_controller_config import KnownDynamics
+
+    def lead(damping: float, walks: float, fade: tuple[float, float] = (0.5, 1.0)) -> float:
+        """How far the damped robot's targets lead the undamped one's, commanded 1 m/s and walking ``walks``, over
+        the last second of 5 (the lagged command has settled)."""
+        out = []
+        for dyn in (KnownDynamics(joint_damping=(damping,) * 12, frictionloss=(0.5,) * 12),
+                    KnownDynamics(joint_damping=(0.0,) * 12, frictionloss=(0.0,) * 12)):
+            cfg = plain_config(damping_ff=1.0, friction_ff=1.0, passive_fade_vx=fade, passive_short_vx=(0.15, 0.4),
+                               passive_short_damping=(0.8, 1.5))
+            out.append(run_open_loop(GaitController(robot, contract, cfg, dynamics=dyn), robot, contract,
+                                     (1.0, 0.0, 0.0), steps=250, lin_vel=(walks, 0.0, 0.0))[2][-50:])
+        return float(np.abs(out[0] - out[1]).max())
+
+    # Walking at its command, or 0.1 m/s short of it, a robot gets none of the faded terms, however damped.
+    assert lead(2.0, 1.0) == 0.0 and lead(2.0, 0.9) == 0.0
+    # 0.7 m/s short on joints damped 2 N m s/rad: all of them, as if they never faded.
+    assert lead(2.0, 0.3) == pytest.approx(lead(2.0, 0.3, fade=(0.0, 0.0)), rel=1e-9) and lead(2.0, 0.3) > 0.01
+    # As short on joints damped 0.5: none (slow for some other reason); on joints damped 1.15, half.
+    assert lead(0.5, 0.3) == 0.0
+    assert lead(1.15, 0.3) == pytest.approx(0.5 * lead(1.15, 0.3, fade=(0.0, 0.0)), rel=1e-6)
+    trot = GaitControllerConfig.privileged_teacher().gait_overrides["trot"]
+    assert (trot["passive_short_vx"], trot["passive_short_damping"]) == ((0.15, 0.4), (0.8, 1.5))
+    assert GaitControllerConfig().passive_short_vx == (0.0, 0.0)
+
+
+def test_the_privileged_teacher_trots_one_metre_per_second_on_damped_joints(robot: RobotConfig) -> None:
+    from masq_deploy.evaluation.dynamics_ranges import HELD_OUT
+    from masq_deploy.evaluation.randomization import RigDraw
+    from masq_deploy.evaluation.scenarios import SCENARIOS
+
+    deployed = reference_contract(robot)
+    fast = next(sc for sc in SCENARIOS if sc.name == "trot_1.0")
+    teacher = GaitControllerConfig.privileged_teacher()
+    faded = dataclasses.replace(teacher, gait_overrides={
+        **teacher.gait_overrides, "trot": {**teacher.gait_overrides["trot"], "passive_short_vx": (0.0, 0.0)}})
+    tracking = {}
+    for name, cfg in (("teacher", teacher), ("faded", faded)):
+        agent = DaggerAgent(deployed, GaitController(robot, deployed, cfg))
+        trace = run_lockstep_scenario(agent, fast, robot=robot, draw=RigDraw(dynamics=HELD_OUT["soft_joints"]))[0]
+        assert trace is not None and not fell(trace)
+        tracking[name] = next(r for r in score_scenario(trace, fast) if r.metric == "tracking")
+    # The held-out soft_joints robot: 5 m in 10 s is the row's bar; with its terms faded out the teacher walked 3.5.
+    assert tracking["teacher"].passed and not tracking["faded"].passed, tracking
+
+
 def test_weak_drivers_get_their_damping_made_up_about_the_plan(robot: RobotConfig, contract: PolicyContract) -> None:
     from masq_deploy.training.gait_controller_config import KnownDynamics
 
